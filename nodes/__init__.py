@@ -1,0 +1,1 @@
+"""The processes of the graph; each package keeps a pure core apart from its node loop."""

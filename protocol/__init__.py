@@ -1,0 +1,1 @@
+"""What travels between torquematch processes: messages, codec, bus, node base."""

@@ -1,0 +1,1 @@
+"""The ``torquematch`` command: launch engine, topic/bag/db/query/eval/bench tools."""

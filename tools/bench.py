@@ -1,0 +1,22 @@
+"""``torquematch bench WHAT``: benchmarks that print their figures as JSON on stdout."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "bus": ("tools.bench_bus", "pose throughput and latency through the bus, beside raw pyzmq"),
+    "features": ("tools.bench_features", "input frames per second of the feature pipeline"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    benches = parser.add_subparsers(dest="bench", metavar="WHAT", required=True)
+    for name, (module_name, summary) in BENCHES.items():
+        sub = benches.add_parser(name, help=summary, description=summary)
+        importlib.import_module(module_name).add_arguments(sub)
+
+
+def main(args: argparse.Namespace) -> int:
+    return int(importlib.import_module(BENCHES[args.bench][0]).main(args))
