@@ -1,0 +1,192 @@
+"""Bag files: lossless round trip, MCAP layout, and reading a cut or damaged bag."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+
+from protocol.bagfile import (
+    MESSAGE_ENCODING,
+    PROFILE,
+    BagError,
+    BagMessage,
+    BagReader,
+    BagWriter,
+    summarize,
+)
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _messages(count: int) -> list[BagMessage]:
+    """Alternating poses and status messages, with frames of varied sizes (one empty)."""
+    out = []
+    for i in range(count):
+        pose = i % 2 == 1
+        out.append(BagMessage(
+            topic="/mocap/pose" if pose else "/status",
+            message_type="Pose" if pose else "Status",
+            version=1,
+            frames=(msgpack.packb({"seq": i}), bytes(range(256)) * (i % 5), b""),
+            log_time_ns=T0 + i * 8_333_333,
+            publish_time_ns=T0 + i * 8_333_333 - 1_000,
+            sequence=i,
+        ))
+    return out
+
+
+def _write(path: Path, messages: list[BagMessage]) -> None:
+    with BagWriter(path) as writer:
+        for message in messages:
+            writer.write(message)
+
+
+def test_round_trip_is_frame_for_frame(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    messages = _messages(50)
+    _write(path, messages)
+    with BagReader(path) as reader:
+        read = list(reader.messages())
+        assert reader.damage is None
+    assert read == messages
+
+
+def test_standard_mcap_reader_sees_topics_encoding_and_schema(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write(path, _messages(10))
+    with open(path, "rb") as handle:
+        reader = make_reader(handle)
+        assert reader.get_header().profile == PROFILE
+        seen = [(schema.name, channel.topic, channel.message_encoding, message.data)
+                for schema, channel, message in reader.iter_messages()]
+    assert len(seen) == 10
+    name, topic, encoding, data = seen[1]
+    assert (name, topic, encoding) == ("torquematch/Pose", "/mocap/pose", MESSAGE_ENCODING)
+    assert msgpack.unpackb(data) == list(_messages(10)[1].frames)
+
+
+def test_summary_of_a_complete_bag(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write(path, _messages(21))
+    summary = summarize(path)
+    assert summary.complete and summary.damage is None
+    assert summary.message_count == 21
+    assert summary.duration_s == pytest.approx(20 * 8_333_333 / 1e9)
+    counts = {(t.topic, t.message_type): t.count for t in summary.topics}
+    assert counts == {("/status", "Status"): 11, ("/mocap/pose", "Pose"): 10}
+
+
+def test_empty_bag(tmp_path: Path) -> None:
+    path = tmp_path / "empty.mcap"
+    _write(path, [])
+    summary = summarize(path)
+    assert (summary.message_count, summary.start_ns, summary.duration_s) == (0, None, 0.0)
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == []
+
+
+@pytest.mark.parametrize("keep", [0.3, 0.5, 0.9, 0.999])
+def test_a_cut_bag_reads_up_to_the_cut_and_says_where(tmp_path: Path, keep: float) -> None:
+    whole = tmp_path / "whole.mcap"
+    messages = _messages(200)
+    _write(whole, messages)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    with BagReader(cut) as reader:
+        read = list(reader.messages())
+        damage = reader.damage
+    assert damage is not None
+    assert 0 < len(read) <= len(messages)
+    assert read == messages[: len(read)]
+    assert damage.messages == len(read)
+    assert damage.size == cut.stat().st_size
+    assert damage.offset <= damage.size
+    assert f"after message {len(read)}" in str(damage)
+    assert "cut short" in str(damage)
+    summary = summarize(cut)
+    assert not summary.complete
+    assert summary.message_count == len(read)
+
+
+def test_a_bag_cut_after_its_data_keeps_every_message(tmp_path: Path) -> None:
+    """A recorder killed while writing the summary loses no message."""
+    whole = tmp_path / "whole.mcap"
+    messages = _messages(30)
+    _write(whole, messages)
+    data = whole.read_bytes()
+    footer = len(data) - 8 - 29  # magic, then the footer record: opcode, length, 3 fields
+    (summary_start,) = struct.unpack_from("<Q", data, footer + 9)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:summary_start])
+    with BagReader(cut) as reader:
+        assert list(reader.messages()) == messages
+        assert reader.damage is not None
+        assert reader.damage.offset == summary_start
+
+
+def test_corrupted_message_data_stops_reading_there(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    messages = _messages(5)
+    _write(path, messages)
+    data = bytearray(path.read_bytes())
+    marker = msgpack.packb([bytes(f) for f in messages[3].frames], use_bin_type=True)
+    at = bytes(data).index(marker)
+    data[at] = 0xC1  # never used by msgpack
+    path.write_bytes(bytes(data))
+    with BagReader(path) as reader:
+        read = list(reader.messages())
+        damage = reader.damage
+    assert read == messages[:3]
+    assert damage is not None and "message 4 is damaged" in damage.reason
+
+
+def test_not_a_bag(tmp_path: Path) -> None:
+    path = tmp_path / "notes.mcap"
+    path.write_bytes(b"hello, this is not MCAP at all" * 10)
+    with BagReader(path) as reader, pytest.raises(BagError, match="not an MCAP file"):
+        list(reader.messages())
+
+
+def test_writer_refuses_to_overwrite_unless_asked(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write(path, _messages(2))
+    with pytest.raises(FileExistsError):
+        BagWriter(path)
+    with BagWriter(path, overwrite=True) as writer:
+        writer.write(_messages(1)[0])
+    assert summarize(path).message_count == 1
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"topic": ""}, "needs a topic"),
+        ({"frames": ()}, "at least one frame"),
+        ({"log_time_ns": -1}, "log_time_ns=-1"),
+    ],
+)
+def test_writer_rejects_messages_it_cannot_store(
+    tmp_path: Path, change: dict[str, object], match: str
+) -> None:
+    base = _messages(1)[0]
+    fields = {name: getattr(base, name) for name in base.__dataclass_fields__}
+    bad = BagMessage(**{**fields, **change})  # type: ignore[arg-type]
+    with BagWriter(tmp_path / "a.mcap") as writer, pytest.raises(BagError, match=match):
+        writer.write(bad)
+
+
+def test_sequence_wraps_in_mcap_but_frames_keep_it(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    base = _messages(1)[0]
+    fields = {name: getattr(base, name) for name in base.__dataclass_fields__}
+    big = BagMessage(**{**fields, "sequence": 2**32 + 7})
+    _write(path, [big])
+    with BagReader(path) as reader:
+        (read,) = list(reader.messages())
+    assert read.sequence == 7
+    assert read.frames == big.frames

@@ -1,0 +1,1 @@
+"""Launch actions, one per module; each parses its own entity and resolves itself."""
