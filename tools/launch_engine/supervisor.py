@@ -1,0 +1,262 @@
+"""Run a set of processes: own sessions, prefixed output, respawn, and a bounded stop.
+
+Each child is started in its own session (so its process group can be signalled as a
+whole and a terminal's Ctrl-C reaches only the supervisor), with its stdout and stderr
+read by threads and re-printed line by line as ``[name] line``. A child that exits is
+restarted if its spec says ``respawn``, after ``respawn_delay``; a child that keeps dying
+soon after starting is restarted with a growing delay, and the loop is reported.
+
+``stop`` sends SIGINT to every running child's process group (infrastructure processes
+such as the bus last), waits up to ``stop_timeout`` seconds, then SIGKILLs what is left
+and reaps it, so nothing outlives the supervisor.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import IO, TextIO
+
+logger = logging.getLogger(__name__)
+
+QUICK_DEATH_S = 2.0
+"""A child that exits sooner than this after starting counts towards a crash loop."""
+
+BACKOFF_AFTER = 3
+"""Consecutive quick deaths before restarts are delayed."""
+
+MAX_BACKOFF_S = 10.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ProcessSpec:
+    """A process to supervise."""
+
+    name: str                       # prefix of its output lines, and its name in reports
+    argv: tuple[str, ...]
+    respawn: bool = False
+    respawn_delay: float = 0.0      # seconds, >= 0
+    stop_last: bool = False         # infrastructure (the bus): stopped after the others
+
+    def __post_init__(self) -> None:
+        if not self.argv:
+            raise ValueError(f"`argv` of process {self.name!r} must not be empty")
+        if self.respawn_delay < 0:
+            raise ValueError(f"`respawn_delay` must be >= 0, got {self.respawn_delay}")
+
+
+@dataclass(slots=True)
+class _Child:
+    spec: ProcessSpec
+    process: subprocess.Popen[bytes] | None = None
+    started_at: float = 0.0
+    quick_deaths: int = 0
+    restart_at: float | None = None
+    starts: int = 0
+    readers: list[threading.Thread] = field(default_factory=list)
+
+
+def backoff_delay(spec: ProcessSpec, quick_deaths: int) -> float:
+    """Seconds before restarting ``spec`` after ``quick_deaths`` consecutive quick deaths."""
+    if quick_deaths < BACKOFF_AFTER:
+        return spec.respawn_delay
+    growing = 0.5 * 2.0 ** (quick_deaths - BACKOFF_AFTER)
+    return max(spec.respawn_delay, min(growing, MAX_BACKOFF_S))
+
+
+class Supervisor:
+    """Starts, watches, respawns and stops child processes.
+
+    Parameters
+    ----------
+    env : mapping
+        The environment of every child.
+    stdout, stderr : text streams
+        Where the children's prefixed lines go (their stdout to ``stdout``, stderr to
+        ``stderr``).
+    stop_timeout : float
+        Seconds between SIGINT and SIGKILL when stopping.
+    poll_interval : float
+        Seconds between checks of the children.
+    """
+
+    def __init__(
+        self, *, env: Mapping[str, str], stdout: TextIO, stderr: TextIO,
+        stop_timeout: float = 1.5, poll_interval: float = 0.02,
+    ) -> None:
+        if stop_timeout <= 0:
+            raise ValueError(f"`stop_timeout` must be > 0, got {stop_timeout}")
+        self._env = dict(env)
+        self._out = stdout
+        self._err = stderr
+        self._lock = threading.Lock()
+        self._stop_timeout = stop_timeout
+        self._poll = poll_interval
+        self._children: list[_Child] = []
+        self._stop_requested = False
+        self._failed = False
+
+    def add(self, spec: ProcessSpec) -> None:
+        """Start ``spec`` now and supervise it."""
+        if any(child.spec.name == spec.name for child in self._children):
+            raise ValueError(f"a process named {spec.name!r} is already supervised")
+        child = _Child(spec)
+        self._children.append(child)
+        self._start(child)
+
+    def request_stop(self) -> None:
+        """Ask ``run`` to stop everything; safe to call from a signal handler."""
+        self._stop_requested = True
+
+    def pids(self) -> dict[str, int]:
+        """Process ids of the running children, by name."""
+        return {
+            child.spec.name: child.process.pid
+            for child in self._children
+            if child.process is not None and child.process.poll() is None
+        }
+
+    def _relay(self, name: str, stream: IO[bytes], sink: TextIO) -> None:
+        for raw in iter(stream.readline, b""):
+            line = raw.decode("utf-8", errors="replace").rstrip("\n")
+            with self._lock:
+                sink.write(f"[{name}] {line}\n")
+                sink.flush()
+        stream.close()
+
+    def _start(self, child: _Child) -> None:
+        spec = child.spec
+        child.restart_at = None
+        try:
+            process = subprocess.Popen(
+                spec.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, env=self._env, start_new_session=True,
+            )
+        except OSError as error:
+            logger.error("cannot start %s (%s): %s", spec.name, spec.argv[0], error)
+            child.process = None
+            self._after_exit(child, None)
+            return
+        child.process = process
+        child.started_at = time.monotonic()
+        child.starts += 1
+        assert process.stdout is not None and process.stderr is not None  # PIPE was asked for
+        child.readers = [
+            threading.Thread(target=self._relay, args=(spec.name, stream, sink), daemon=True,
+                             name=f"relay-{spec.name}")
+            for stream, sink in ((process.stdout, self._out), (process.stderr, self._err))
+        ]
+        for reader in child.readers:
+            reader.start()
+        verb = "started" if child.starts == 1 else "restarted"
+        logger.info("%s %s (pid %d)", verb, spec.name, process.pid)
+
+    def _after_exit(self, child: _Child, code: int | None) -> None:
+        spec = child.spec
+        now = time.monotonic()
+        quick = child.process is None or now - child.started_at < QUICK_DEATH_S
+        child.quick_deaths = child.quick_deaths + 1 if quick else 0
+        how = "could not start" if code is None else (
+            f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
+        )
+        if not spec.respawn:
+            logger.log(logging.INFO if code == 0 else logging.WARNING, "%s %s", spec.name, how)
+            self._failed = self._failed or code != 0
+            child.process = None
+            return
+        delay = backoff_delay(spec, child.quick_deaths)
+        if child.quick_deaths >= BACKOFF_AFTER:
+            logger.warning(
+                "%s %s, %d times in a row within %.0f s of starting; restarting in %.1f s",
+                spec.name, how, child.quick_deaths, QUICK_DEATH_S, delay,
+            )
+        else:
+            logger.warning("%s %s; restarting in %.1f s", spec.name, how, delay)
+        child.process = None
+        child.restart_at = now + delay
+
+    def _check(self) -> None:
+        now = time.monotonic()
+        for child in self._children:
+            if child.process is not None:
+                code = child.process.poll()
+                if code is not None:
+                    self._after_exit(child, code)
+            if child.process is None and child.restart_at is not None and now >= child.restart_at:
+                self._start(child)
+
+    def _finished(self) -> bool:
+        workers = [child for child in self._children if not child.spec.stop_last]
+        return bool(workers) and all(
+            child.process is None and child.restart_at is None for child in workers
+        )
+
+    def run(self) -> int:
+        """Supervise until ``request_stop`` or until every non-infrastructure child has
+        exited for good; then stop the rest. Returns 0, or 1 if a child failed without
+        respawn."""
+        try:
+            while not self._stop_requested and not self._finished():
+                self._check()
+                time.sleep(self._poll)
+        finally:
+            self.stop()
+        return 1 if self._failed else 0
+
+    def _signal(self, child: _Child, signum: int) -> None:
+        if child.process is None or child.process.poll() is not None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.process.pid, signum)
+
+    def _wait_until(self, children: list[_Child], deadline: float) -> None:
+        while time.monotonic() < deadline and any(
+            child.process is not None and child.process.poll() is None for child in children
+        ):
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        """Stop every child: SIGINT, up to ``stop_timeout`` s, then SIGKILL; reap them all."""
+        for child in self._children:
+            child.restart_at = None
+        running = [c for c in self._children if c.process is not None and c.process.poll() is None]
+        if not running:
+            self._join_readers()
+            return
+        logger.info("stopping %s", ", ".join(child.spec.name for child in running))
+        start = time.monotonic()
+        deadline = start + self._stop_timeout
+        first = [child for child in running if not child.spec.stop_last]
+        last = [child for child in running if child.spec.stop_last]
+        for child in first:
+            self._signal(child, signal.SIGINT)
+        share = 2 / 3 if last else 1.0
+        self._wait_until(first, start + self._stop_timeout * share)
+        for child in last:
+            self._signal(child, signal.SIGINT)
+        self._wait_until(running, deadline)
+        for child in running:
+            if child.process is not None and child.process.poll() is None:
+                logger.warning("%s did not stop within %.1f s; killing it",
+                               child.spec.name, self._stop_timeout)
+                self._signal(child, signal.SIGKILL)
+        for child in running:
+            if child.process is not None:
+                try:
+                    child.process.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    logger.error("%s (pid %d) survived SIGKILL", child.spec.name, child.process.pid)
+        self._join_readers()
+        logger.info("stopped in %.2f s", time.monotonic() - start)
+
+    def _join_readers(self) -> None:
+        for child in self._children:
+            for reader in child.readers:
+                reader.join(timeout=0.2)
