@@ -115,6 +115,11 @@ class Supervisor:
         """Ask ``run`` to stop everything; safe to call from a signal handler."""
         self._stop_requested = True
 
+    @property
+    def stop_requested(self) -> bool:
+        """Whether ``request_stop`` was called."""
+        return self._stop_requested
+
     def pids(self) -> dict[str, int]:
         """Process ids of the running children, by name."""
         return {
