@@ -119,7 +119,7 @@ def feature_vector(features: Features, name: str) -> np.ndarray:
     if size is None:
         raise ValueError(f"unknown feature set {name!r}; known: {', '.join(FEATURE_SETS)}")
     if name in ("T5", "T10"):
-        return np.linalg.norm(features.torques[:size], axis=1)
+        return np.asarray(np.linalg.norm(features.torques[:size], axis=1), dtype=np.float64)
     source = {"T": features.torques, "P": features.positions, "J": features.rotations}[kind]
     return np.asarray(source[: size // 3], dtype=np.float64).reshape(size)
 

@@ -1,0 +1,611 @@
+"""The wire codec: typed messages to msgpack frames and back, checking everything decoded.
+
+A message travels as ``[header, payload, *buffers]`` (the bus adds the topic frame in
+front):
+
+- ``header``: a msgpack array ``[type, version, seq, stamp_ns, source]`` (see `Header`).
+- ``payload``: a msgpack array with one entry per dataclass field of the message, in
+  declaration order. ``str`` and ``int`` fields are msgpack str and int (int64 range),
+  ``float`` fields msgpack float64, ``tuple[str, ...]`` fields msgpack arrays of str, and
+  numpy array fields ``[dtype, shape, data]``: ``dtype`` a numpy type string
+  (little-endian, e.g. ``"<f8"``), ``shape`` an array of ints and ``data`` either the
+  C-order bytes (a msgpack bin) or, for arrays of at least `ZERO_COPY_BYTES`, the index
+  ``i`` of a separate frame ``buffers[i]`` that carries the bytes without a copy.
+
+Every array field has a fixed dtype and a shape with fixed or symbolic dimensions (``J``
+joints, ``N`` queries, ...; see `ARRAY_FIELDS`); a symbol must take the same value in every
+field of one message (``Skeleton.joint_names`` has ``J`` entries, ``Skeleton.offsets`` is
+``(J, 3)``). `encode` converts arrays to the field's dtype where that is a safe cast and
+checks the shapes, so a bad message fails at the sender. `decode` trusts nothing: frame
+count and sizes, header, msgpack structure, Python types, string and sequence lengths,
+dtypes, shapes, buffer sizes, extra or missing fields and the few cross-field rules
+(indices of a skeleton, the dimension of a kNN query); anything wrong raises
+`ProtocolError` naming the message type and field. There is no pickle anywhere.
+
+Decoded arrays are **read-only views** of the received buffers (no copy; ``np.array(x)``
+gives a writable copy). Strings are ``str``; ``tuple[str, ...]`` fields are tuples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import operator
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import msgpack
+import numpy as np
+
+from protocol.messages import (
+    FEATURE_SETS,
+    MESSAGE_TYPES,
+    SEMANTIC_JOINTS,
+    KnnRequest,
+    Message,
+    Skeleton,
+)
+
+__all__ = [
+    "ARRAY_FIELDS",
+    "DEFAULT_LIMITS",
+    "SEQUENCE_FIELDS",
+    "ZERO_COPY_BYTES",
+    "Frame",
+    "Header",
+    "Limits",
+    "ProtocolError",
+    "decode",
+    "decode_header",
+    "encode",
+]
+
+Frame = bytes | bytearray | memoryview
+"""One frame as `encode` returns it and `decode` accepts it (anything with the buffer
+protocol, such as a ``zmq.Frame``, is accepted by `decode` too)."""
+
+ZERO_COPY_BYTES = 65536
+"""Arrays of at least this many bytes travel in their own frame, as a view of the array."""
+
+_INT64_MIN = -(2**63)
+_INT64_MAX = 2**63 - 1
+
+
+class ProtocolError(ValueError):
+    """A frame or message that does not follow the wire format; the text names the field."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class Limits:
+    """Size limits that `decode` enforces (and `encode` too, so a sender fails first)."""
+
+    max_message_bytes: int = 64 * 2**20    # all frames of one message together, bytes
+    max_frames: int = 16                   # header, payload and zero-copy buffers
+    max_string_chars: int = 4096           # any one str field or sequence entry
+    max_sequence_length: int = 65536       # entries of a tuple[str, ...] field
+    max_array_elements: int = 2**24        # elements of any one array field
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if type(value) is not int or value < 1:
+                raise ValueError(f"`{field.name}` must be an int >= 1, got {value!r}")
+        if self.max_frames < 2:
+            raise ValueError(f"`max_frames` must be >= 2, got {self.max_frames}")
+
+
+DEFAULT_LIMITS = Limits()
+
+
+class Header(NamedTuple):
+    """The envelope of every message (the first frame after the topic).
+
+    ``stamp_ns`` is the sender's wall-clock time (``time.time_ns()``) at publication;
+    ``seq`` counts the sender's messages on one topic from 0, so gaps reveal drops;
+    ``source`` is the sending node's fully qualified name.
+    """
+
+    type: str
+    version: int
+    seq: int
+    stamp_ns: int
+    source: str
+
+
+ARRAY_FIELDS: dict[tuple[str, str], tuple[str, tuple[int | str, ...]]] = {
+    ("Skeleton", "parents"): ("<i4", ("J",)),
+    ("Skeleton", "offsets"): ("<f8", ("J", 3)),
+    ("Skeleton", "rest_rotations"): ("<f8", ("J", 4)),
+    ("Skeleton", "semantic"): ("<i4", (len(SEMANTIC_JOINTS),)),
+    ("Pose", "root_position"): ("<f8", (3,)),
+    ("Pose", "rotations"): ("<f8", ("J", 4)),
+    ("Features", "com"): ("<f8", (3,)),
+    ("Features", "torques"): ("<f8", (len(SEMANTIC_JOINTS), 3)),
+    ("Features", "positions"): ("<f8", (len(SEMANTIC_JOINTS), 3)),
+    ("Features", "rotations"): ("<f8", (len(SEMANTIC_JOINTS), 3)),
+    ("Features", "contact_force"): ("<f8", (3,)),
+    ("Features", "residual"): ("<f8", (6,)),
+    ("KnnRequest", "queries"): ("<f4", ("N", "D")),
+    ("KnnReply", "distances"): ("<f4", ("N", "k")),
+    ("KnnReply", "rows"): ("<i8", ("N", "k")),
+    ("Match", "scores"): ("<f4", ("M",)),
+    ("Match", "spans"): ("<i4", ("M", 2)),
+}
+"""``(type, field) -> (dtype, shape)`` of every array field; str dimensions are symbols
+that must agree across the fields of one message."""
+
+SEQUENCE_FIELDS: dict[tuple[str, str], str] = {
+    ("Skeleton", "joint_names"): "J",
+    ("Match", "motions"): "M",
+    ("Match", "labels"): "M",
+}
+"""``(type, field) -> symbol`` of the length of every ``tuple[str, ...]`` field."""
+
+def _shape_text(dims: Sequence[object]) -> str:
+    inner = ", ".join(str(d) for d in dims)
+    return f"({inner},)" if len(dims) == 1 else f"({inner})"
+
+
+def _describe(value: object) -> str:
+    """A short description of an unexpected value for an error message."""
+    text = repr(value)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    return f"{type(value).__name__} {text}"
+
+
+_STR, _INT, _FLOAT, _STRS, _ARRAY = range(5)
+_KINDS = {"str": _STR, "int": _INT, "float": _FLOAT, "tuple[str, ...]": _STRS, "np.ndarray": _ARRAY}
+
+
+class _Field:
+    """What the codec knows about one field of one message type."""
+
+    __slots__ = ("dims", "dtype", "itemsize", "kind", "label", "name", "shape_text", "symbol")
+
+    def __init__(self, type_name: str, field: dataclasses.Field[Any]) -> None:
+        self.name = field.name
+        self.label = f"{type_name}.{field.name}"
+        annotation = field.type if isinstance(field.type, str) else field.type.__name__
+        kind = _KINDS.get(annotation)
+        if kind is None:
+            raise TypeError(f"{self.label}: the codec has no wire form for {annotation!r}")
+        self.kind = kind
+        self.symbol = SEQUENCE_FIELDS.get((type_name, field.name), "")
+        if kind == _STRS and not self.symbol:
+            raise TypeError(f"{self.label}: no length symbol in SEQUENCE_FIELDS")
+        self.dims: tuple[int | str, ...] = ()
+        self.dtype = np.dtype("<u1")
+        if kind == _ARRAY:
+            spec = ARRAY_FIELDS.get((type_name, field.name))
+            if spec is None:
+                raise TypeError(f"{self.label}: no dtype and shape in ARRAY_FIELDS")
+            self.dtype, self.dims = np.dtype(spec[0]), spec[1]
+        self.itemsize = self.dtype.itemsize
+        self.shape_text = _shape_text(self.dims)
+
+
+class _Schema:
+    """Per message class: its fields in wire order and its cross-field check."""
+
+    __slots__ = ("check", "cls", "fields", "getter", "names", "post_init", "setters")
+
+    def __init__(self, cls: type[Message]) -> None:
+        self.cls = cls
+        self.fields = tuple(_Field(cls.TYPE, f) for f in dataclasses.fields(cls))
+        self.names = tuple(f.name for f in self.fields)
+        self.getter = operator.attrgetter(*self.names)
+        self.setters = tuple(getattr(cls, name).__set__ for name in self.names)
+        self.post_init: Callable[[Any], None] | None = getattr(cls, "__post_init__", None)
+        self.check: Callable[[Any], None] | None = _CHECKS.get(cls)
+
+    def build(self, values: Sequence[object]) -> Any:
+        """A message from checked field values, without the keyword-argument overhead of
+        ``cls(**kwargs)`` (``__post_init__`` still runs if the class has one)."""
+        msg = object.__new__(self.cls)
+        for setter, value in zip(self.setters, values, strict=True):
+            setter(msg, value)
+        if self.post_init is not None:
+            self.post_init(msg)
+        return msg
+
+
+def _check_skeleton(msg: Skeleton) -> None:
+    count = len(msg.joint_names)
+    if count == 0:
+        raise ProtocolError("Skeleton.joint_names: a skeleton needs at least one joint")
+    parents = msg.parents
+    if parents[0] != -1:
+        raise ProtocolError(f"Skeleton.parents: the root's parent must be -1, got {parents[0]}")
+    bad = np.flatnonzero((parents[1:] < 0) | (parents[1:] >= np.arange(1, count)))
+    if bad.size:
+        joint = int(bad[0]) + 1
+        raise ProtocolError(
+            f"Skeleton.parents: joint {joint} has parent {parents[joint]}, "
+            f"expected an index in [0, {joint})"
+        )
+    bad = np.flatnonzero((msg.semantic < 0) | (msg.semantic >= count))
+    if bad.size:
+        raise ProtocolError(
+            f"Skeleton.semantic: {SEMANTIC_JOINTS[int(bad[0])]} -> {msg.semantic[bad[0]]}, "
+            f"expected a joint index in [0, {count})"
+        )
+
+
+def _check_knn_request(msg: KnnRequest) -> None:
+    size = FEATURE_SETS.get(msg.feature_set)
+    if size is None:
+        raise ProtocolError(
+            f"KnnRequest.feature_set: unknown feature set {msg.feature_set!r}; "
+            f"known: {', '.join(FEATURE_SETS)}"
+        )
+    if msg.queries.shape[1] != size:
+        raise ProtocolError(
+            f"KnnRequest.queries: expected shape (N, {size}) for {msg.feature_set}, "
+            f"got {msg.queries.shape}"
+        )
+    if msg.k < 1:
+        raise ProtocolError(f"KnnRequest.k: must be >= 1, got {msg.k}")
+
+
+_CHECKS: dict[type[Any], Callable[[Any], None]] = {
+    Skeleton: _check_skeleton,
+    KnnRequest: _check_knn_request,
+}
+_SCHEMAS: dict[str, _Schema] = {name: _Schema(cls) for name, cls in MESSAGE_TYPES.items()}
+_SCHEMAS_BY_CLASS: dict[type[Any], _Schema] = {s.cls: s for s in _SCHEMAS.values()}
+_KNOWN_TYPES = ", ".join(_SCHEMAS)
+
+
+def _frame_size(frame: object, index: int) -> int:
+    if type(frame) is bytes:
+        return len(frame)
+    try:
+        return memoryview(frame).nbytes  # type: ignore[arg-type]
+    except TypeError as exc:
+        raise ProtocolError(f"frame {index}: expected a bytes-like object, got "
+                            f"{type(frame).__name__}") from exc
+
+
+def _unpack(frame: object, what: str, limits: Limits) -> object:
+    try:
+        return msgpack.unpackb(
+            frame,
+            raw=False,
+            use_list=False,
+            strict_map_key=True,
+            max_str_len=limits.max_message_bytes,
+            max_bin_len=limits.max_message_bytes,
+            max_array_len=limits.max_sequence_length,
+            max_map_len=0,
+            max_ext_len=0,
+        )
+    except (ValueError, TypeError) as exc:
+        raise ProtocolError(f"{what}: not a valid msgpack value ({exc})") from exc
+
+
+# ----------------------------------------------------------------------------- encode
+
+
+def encode(
+    msg: Message, *, seq: int, stamp_ns: int, source: str, limits: Limits = DEFAULT_LIMITS
+) -> list[Frame]:
+    """The frames ``[header, payload, *buffers]`` of ``msg``.
+
+    Parameters
+    ----------
+    msg : Message
+        Any message of `protocol.messages`; array fields are converted to the field's
+        dtype when that is a safe (same-kind) cast and made C-contiguous.
+    seq : int
+        Sequence number, >= 0 (per sender and topic).
+    stamp_ns : int
+        Wall-clock publication time, ns.
+    source : str
+        The sending node's fully qualified name.
+    limits : Limits
+        Checked here as `decode` will check them.
+
+    Returns
+    -------
+    list of bytes or memoryview
+        ``bytes`` for the header and payload; arrays of at least `ZERO_COPY_BYTES` are
+        extra frames that are read-only memoryviews of the array's buffer (send them with
+        ``copy=False``, or ``bytes()`` them to keep them).
+
+    Raises
+    ------
+    ProtocolError
+        ``msg`` is not a message, or a field has the wrong type, dtype, shape or size.
+    """
+    schema = _SCHEMAS_BY_CLASS.get(type(msg))
+    if schema is None:
+        raise ProtocolError(f"cannot encode {type(msg).__name__}: not a message type "
+                            f"(known: {_KNOWN_TYPES})")
+    cls = schema.cls
+    if type(seq) is not int or not 0 <= seq <= _INT64_MAX:
+        raise ProtocolError(f"header.seq: expected an int in [0, 2**63), got {_describe(seq)}")
+    if type(stamp_ns) is not int or not _INT64_MIN <= stamp_ns <= _INT64_MAX:
+        raise ProtocolError(f"header.stamp_ns: expected an int64, got {_describe(stamp_ns)}")
+    if type(source) is not str or len(source) > limits.max_string_chars:
+        raise ProtocolError(
+            f"header.source: expected a str of at most {limits.max_string_chars} chars, "
+            f"got {_describe(source)}"
+        )
+    values: list[object] = []
+    converted: list[object] = []
+    frames: list[Frame] = []
+    dims: dict[str, tuple[int, str]] = {}
+    for field, value in zip(schema.fields, schema.getter(msg), strict=True):
+        kind = field.kind
+        if kind == _STR:
+            if type(value) is not str:
+                raise ProtocolError(f"{field.label}: expected str, got {_describe(value)}")
+            if len(value) > limits.max_string_chars:
+                raise _too_long(field.label, len(value), limits.max_string_chars)
+        elif kind == _INT:
+            if type(value) is not int and not isinstance(value, np.integer):
+                raise ProtocolError(f"{field.label}: expected int, got {_describe(value)}")
+            value = int(value)
+            if not _INT64_MIN <= value <= _INT64_MAX:
+                raise ProtocolError(f"{field.label}: {value} is outside the int64 range")
+        elif kind == _FLOAT:
+            if type(value) is bool or not isinstance(value, int | float | np.floating):
+                raise ProtocolError(f"{field.label}: expected float, got {_describe(value)}")
+            value = float(value)
+        elif kind == _STRS:
+            value = _check_strings(field, value, dims, limits)
+        else:
+            array = _as_array(field, value, dims, limits)
+            converted.append(array)
+            if array.nbytes >= ZERO_COPY_BYTES:
+                frames.append(array.data.cast("B").toreadonly())
+                values.append((field.dtype.str, array.shape, len(frames) - 1))
+            else:
+                values.append((field.dtype.str, array.shape, array.data))
+            continue
+        converted.append(value)
+        values.append(value)
+    if schema.check is not None:
+        schema.check(schema.build(converted))
+    header = msgpack.packb((cls.TYPE, cls.VERSION, seq, stamp_ns, source))
+    payload = msgpack.packb(values)
+    total = len(header) + len(payload) + sum(memoryview(f).nbytes for f in frames)
+    if total > limits.max_message_bytes:
+        raise ProtocolError(
+            f"{cls.TYPE}: message of {total} bytes exceeds the limit of "
+            f"{limits.max_message_bytes}"
+        )
+    return [header, payload, *frames]
+
+
+def _too_long(label: str, size: int, limit: int) -> ProtocolError:
+    return ProtocolError(f"{label}: string of {size} chars exceeds the limit of {limit}")
+
+
+def _bind(field: _Field, symbol: str, size: int, dims: dict[str, tuple[int, str]],
+          got: str) -> None:
+    """Record that ``symbol`` is ``size`` in this message, or fail if it already differs."""
+    bound = dims.setdefault(symbol, (size, field.label))
+    if bound[0] != size:
+        raise ProtocolError(
+            f"{field.label}: expected {field.shape_text if field.kind == _ARRAY else symbol}"
+            f" with {symbol}={bound[0]} (from {bound[1]}), got {got}"
+        )
+
+
+def _check_strings(field: _Field, value: object, dims: dict[str, tuple[int, str]],
+                   limits: Limits) -> tuple[str, ...]:
+    if type(value) is not tuple:
+        raise ProtocolError(f"{field.label}: expected a tuple of str, got {_describe(value)}")
+    if len(value) > limits.max_sequence_length:
+        raise ProtocolError(
+            f"{field.label}: {len(value)} entries exceed the limit of "
+            f"{limits.max_sequence_length}"
+        )
+    for index, item in enumerate(value):
+        if type(item) is not str:
+            raise ProtocolError(f"{field.label}[{index}]: expected str, got {_describe(item)}")
+        if len(item) > limits.max_string_chars:
+            raise _too_long(f"{field.label}[{index}]", len(item), limits.max_string_chars)
+    _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
+    return value
+
+
+def _check_shape(field: _Field, shape: tuple[int, ...], dims: dict[str, tuple[int, str]],
+                 limits: Limits) -> int:
+    """Check ``shape`` against the field's and return its element count."""
+    if len(shape) != len(field.dims):
+        raise ProtocolError(f"{field.label}: expected shape {field.shape_text}, got "
+                            f"{_shape_text(shape)}")
+    count = 1
+    for size, want in zip(shape, field.dims, strict=True):
+        if type(size) is not int or not 0 <= size <= limits.max_array_elements:
+            raise ProtocolError(
+                f"{field.label}: dimension {_describe(size)} of shape "
+                f"{_shape_text(shape)} is not an int in [0, {limits.max_array_elements}]"
+            )
+        if isinstance(want, int):
+            if size != want:
+                raise ProtocolError(f"{field.label}: expected shape {field.shape_text}, got "
+                                    f"{_shape_text(shape)}")
+        else:
+            _bind(field, want, size, dims, _shape_text(shape))
+        count *= size
+    if count > limits.max_array_elements:
+        raise ProtocolError(
+            f"{field.label}: {count} elements exceed the limit of {limits.max_array_elements}"
+        )
+    return count
+
+
+def _as_array(field: _Field, value: object, dims: dict[str, tuple[int, str]],
+              limits: Limits) -> np.ndarray:
+    """``value`` as a C-contiguous array of the field's dtype and a valid shape."""
+    dtype = field.dtype
+    if type(value) is not np.ndarray or value.dtype != dtype or not value.flags.c_contiguous:
+        try:
+            array = np.asarray(value)
+        except (TypeError, ValueError) as exc:
+            raise ProtocolError(f"{field.label}: not an array ({exc})") from exc
+        if array.dtype != dtype and not np.can_cast(array.dtype, dtype, "same_kind"):
+            raise ProtocolError(
+                f"{field.label}: expected dtype {dtype.name}, got {array.dtype.name}"
+            )
+        value = np.ascontiguousarray(array, dtype=dtype)
+    _check_shape(field, value.shape, dims, limits)
+    return value
+
+
+# ----------------------------------------------------------------------------- decode
+
+
+def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
+    """The checked `Header` of a header frame (type and version must be known).
+
+    Raises
+    ------
+    ProtocolError
+        The frame is not a header, or names an unknown message type or schema version.
+    """
+    if _frame_size(frame, 0) > limits.max_message_bytes:
+        raise ProtocolError(f"header: frame exceeds the limit of {limits.max_message_bytes}")
+    return _header(_unpack(frame, "header", limits), limits)
+
+
+def _header(value: object, limits: Limits) -> Header:
+    if type(value) is not tuple or len(value) != 5:
+        raise ProtocolError(
+            f"header: expected [type, version, seq, stamp_ns, source], got {_describe(value)}"
+        )
+    type_name, version, seq, stamp_ns, source = value
+    schema = _SCHEMAS.get(type_name) if type(type_name) is str else None
+    if schema is None:
+        raise ProtocolError(
+            f"header.type: unknown message type {_describe(type_name)} (known: {_KNOWN_TYPES})"
+        )
+    if version != schema.cls.VERSION or type(version) is not int:
+        raise ProtocolError(
+            f"header.version: unknown schema version {_describe(version)} of {type_name} "
+            f"(this build speaks version {schema.cls.VERSION})"
+        )
+    if type(seq) is not int or not 0 <= seq <= _INT64_MAX:
+        raise ProtocolError(f"header.seq: expected an int in [0, 2**63), got {_describe(seq)}")
+    if type(stamp_ns) is not int or not _INT64_MIN <= stamp_ns <= _INT64_MAX:
+        raise ProtocolError(f"header.stamp_ns: expected an int64, got {_describe(stamp_ns)}")
+    if type(source) is not str or len(source) > limits.max_string_chars:
+        raise ProtocolError(
+            f"header.source: expected a str of at most {limits.max_string_chars} chars, "
+            f"got {_describe(source)}"
+        )
+    return Header(type_name, version, seq, stamp_ns, source)
+
+
+def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple[Header, Message]:
+    """The header and message of ``frames = [header, payload, *buffers]``.
+
+    Arrays in the message are read-only views of the frames (see the module docstring).
+
+    Raises
+    ------
+    ProtocolError
+        For anything malformed: frame count or sizes, msgpack syntax, unknown type or
+        schema version, a field's type, length, dtype or shape, extra or missing fields,
+        unused buffers. The message names the type and field.
+    """
+    if not isinstance(frames, list | tuple):
+        raise ProtocolError(f"expected a list of frames, got {type(frames).__name__}")
+    count = len(frames)
+    if not 2 <= count <= limits.max_frames:
+        raise ProtocolError(
+            f"message has {count} frame(s), expected a header, a payload and at most "
+            f"{limits.max_frames - 2} buffers"
+        )
+    total = 0
+    for index, frame in enumerate(frames):
+        total += _frame_size(frame, index)
+    if total > limits.max_message_bytes:
+        raise ProtocolError(
+            f"message of {total} bytes exceeds the limit of {limits.max_message_bytes}"
+        )
+    header = _header(_unpack(frames[0], "header", limits), limits)
+    schema = _SCHEMAS[header.type]
+    label = header.type
+    values = _unpack(frames[1], f"{label} payload", limits)
+    fields = schema.fields
+    if type(values) is not tuple or len(values) != len(fields):
+        got = f"{len(values)} fields" if type(values) is tuple else _describe(values)
+        raise ProtocolError(
+            f"{label}: expected {len(fields)} fields ({', '.join(schema.names)}), got {got}"
+        )
+    buffers = frames[2:]
+    used = 0
+    dims: dict[str, tuple[int, str]] = {}
+    decoded: list[object] = []
+    for field, value in zip(fields, values, strict=True):
+        kind = field.kind
+        if kind == _STR:
+            if type(value) is not str:
+                raise ProtocolError(f"{field.label}: expected str, got {_describe(value)}")
+            if len(value) > limits.max_string_chars:
+                raise _too_long(field.label, len(value), limits.max_string_chars)
+        elif kind == _INT:
+            if type(value) is not int or not _INT64_MIN <= value <= _INT64_MAX:
+                raise ProtocolError(f"{field.label}: expected an int64, got {_describe(value)}")
+        elif kind == _FLOAT:
+            if type(value) is not float:
+                raise ProtocolError(f"{field.label}: expected float, got {_describe(value)}")
+        elif kind == _STRS:
+            _check_strings(field, value, dims, limits)
+        else:
+            value, taken = _decode_array(field, value, dims, buffers, used, limits)
+            used += taken
+        decoded.append(value)
+    if used != len(buffers):
+        raise ProtocolError(
+            f"{label}: {len(buffers)} buffer frame(s) but {used} referenced by fields"
+        )
+    msg = schema.build(decoded)
+    if schema.check is not None:
+        schema.check(msg)
+    return header, msg
+
+
+def _decode_array(field: _Field, value: object, dims: dict[str, tuple[int, str]],
+                  buffers: Sequence[Frame], used: int,
+                  limits: Limits) -> tuple[np.ndarray, int]:
+    """The array of one field and how many buffer frames it took (0 or 1); buffers are
+    referenced in order, ``used`` is the index the next one must have."""
+    if type(value) is not tuple or len(value) != 3:
+        raise ProtocolError(f"{field.label}: expected [dtype, shape, data], got "
+                            f"{_describe(value)}")
+    code, shape, data = value
+    if code != field.dtype.str:
+        raise ProtocolError(
+            f"{field.label}: expected dtype {field.dtype.str!r} ({field.dtype.name}), got "
+            f"{_describe(code)}"
+        )
+    if type(shape) is not tuple:
+        raise ProtocolError(f"{field.label}: expected a shape array, got {_describe(shape)}")
+    count = _check_shape(field, shape, dims, limits)
+    taken = 0
+    if type(data) is int:
+        if data != used or data >= len(buffers):
+            raise ProtocolError(
+                f"{field.label}: buffer frame {data} is not the next unused one "
+                f"({used} of {len(buffers)} sent)"
+            )
+        data = buffers[data]
+        taken = 1
+    elif type(data) is not bytes:
+        raise ProtocolError(f"{field.label}: expected bin data or a buffer index, got "
+                            f"{_describe(data)}")
+    size = memoryview(data).nbytes if taken else len(data)
+    if size != count * field.itemsize:
+        raise ProtocolError(
+            f"{field.label}: shape {_shape_text(shape)} of {field.dtype.name} needs "
+            f"{count * field.itemsize} bytes, got {size}"
+        )
+    array: np.ndarray = np.ndarray(shape, field.dtype, data)
+    if taken:
+        array.flags.writeable = False
+    return array, taken
