@@ -544,7 +544,9 @@ def amc_to_motion(
     for k, axis in enumerate(asf.root_axis.lower()):
         if f"r{axis}" in root_channels:
             root_angles[:, k] = root_values[:, root_channels.index(f"r{axis}")]
-    frame_c = Rotation.from_euler(asf.root_axis.lower(), asf.root_orientation, degrees=degrees)
+    frame_c = Rotation.from_euler(
+        asf.root_axis.lower(), asf.root_orientation, degrees=asf.degrees
+    )
     motion = Rotation.from_euler(asf.root_axis.lower(), root_angles, degrees=degrees)
     rotations[:, 0] = rotation_to_quaternions(frame_c * motion * frame_c.inv())
 
@@ -558,7 +560,7 @@ def amc_to_motion(
         frame_q = np.stack(
             [
                 rotation_to_quaternions(
-                    Rotation.from_euler(b.axis_order.lower(), b.axis, degrees=degrees)
+                    Rotation.from_euler(b.axis_order.lower(), b.axis, degrees=asf.degrees)
                 )
                 for b in bones
             ]

@@ -213,25 +213,35 @@ def _parse_joint(
             )
 
 
+@dataclass(frozen=True, slots=True)
+class MotionHeader:
+    """The ``Frames:`` and ``Frame Time:`` lines after ``MOTION``."""
+
+    count: int | None            # declared frames, None when the line is absent (streams)
+    count_line: int | None       # 1-based line of ``Frames:``
+    frame_time: float            # seconds
+    data_start: int              # index (0-based) of the first data line
+
+
 def parse_motion_header(
     lines: Sequence[str], start: int, *, path: Path | str, require_count: bool = True
-) -> tuple[int | None, float, int]:
-    """Parse ``Frames: N`` and ``Frame Time: dt`` from ``lines[start:]``.
+) -> MotionHeader:
+    """Parse ``Frames: N`` (optional unless ``require_count``) and ``Frame Time: dt``.
 
-    Returns the declared frame count (``None`` if absent and not required), the frame time in
-    seconds and the index of the first data line.
+    ``lines[start]`` is the line after ``MOTION``.
     """
     index = start
     while index < len(lines) and not lines[index].strip():
         index += 1
     count: int | None = None
+    count_line: int | None = None
     words = lines[index].split() if index < len(lines) else []
     if words[:1] == ["Frames:"] or (words and words[0].lower() == "frames:"):
         if len(words) != 2 or not words[1].isdigit():
             raise MocapFormatError(
                 path, index + 1, f"expected 'Frames: <count>', got {lines[index].strip()!r}"
             )
-        count = int(words[1])
+        count, count_line = int(words[1]), index + 1
         index += 1
     elif require_count:
         raise MocapFormatError(path, index + 1, "expected 'Frames: <count>' after MOTION")
@@ -247,7 +257,7 @@ def parse_motion_header(
         ) from None
     if not frame_time > 0:
         raise MocapFormatError(path, index + 1, f"expected a frame time > 0, got {frame_time}")
-    return count, frame_time, index + 1
+    return MotionHeader(count, count_line, frame_time, index + 1)
 
 
 def parse_motion_values(
@@ -472,12 +482,13 @@ def read_bvh(
     """
     lines = text.split("\n")
     hierarchy, after_motion = parse_hierarchy(lines, path=path)
-    declared, frame_time, data_start = parse_motion_header(lines, after_motion, path=path)
+    header = parse_motion_header(lines, after_motion, path=path)
+    declared = header.count
     if not declared:
         raise MocapFormatError(
-            path, data_start - 1, "the MOTION section holds no frames (Frames: 0)"
+            path, header.count_line, "the MOTION section holds no frames (Frames: 0)"
         )
-    values = parse_motion_values(lines, data_start, hierarchy, path=path)
+    values = parse_motion_values(lines, header.data_start, hierarchy, path=path)
     if len(values) != declared:
         last = len(lines) if lines[-1].strip() else len(lines) - 1
         raise MocapFormatError(
@@ -492,7 +503,7 @@ def read_bvh(
         skeleton=decoder.skeleton,
         root_positions=root_positions,
         rotations=rotations,
-        rate_hz=rate_from_frame_time(frame_time),
+        rate_hz=rate_from_frame_time(header.frame_time),
         name=name if name is not None else _clip_name(path),
         source=Path(path),
     )
