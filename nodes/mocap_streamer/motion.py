@@ -230,21 +230,54 @@ def resample(motion: Motion, rate_hz: float) -> Motion:
     fraction = source_frame - before
     fraction[np.abs(fraction) < _EXACT] = 0.0
     after = np.minimum(before + 1, motion.frames - 1)
-
-    start = quaternions_to_rotation(motion.rotations[before])
-    end = quaternions_to_rotation(motion.rotations[after])
-    arc = (start.inv() * end).as_rotvec() * fraction[:, None, None]
-    rotations = rotation_to_quaternions(start * Rotation.from_rotvec(arc))
-    exact = fraction == 0.0
-    rotations[exact] = motion.rotations[before[exact]]
-
-    weight = fraction[:, None]
-    positions = (1.0 - weight) * motion.root_positions[before]
-    positions += weight * motion.root_positions[after]
-    positions[exact] = motion.root_positions[before[exact]]
+    positions, rotations = interpolate_poses(
+        motion.root_positions[before],
+        motion.rotations[before],
+        motion.root_positions[after],
+        motion.rotations[after],
+        fraction,
+    )
     return dataclasses.replace(
         motion, root_positions=positions, rotations=rotations, rate_hz=float(rate_hz)
     )
+
+
+def interpolate_poses(
+    start_positions: np.ndarray,
+    start_rotations: np.ndarray,
+    end_positions: np.ndarray,
+    end_rotations: np.ndarray,
+    fraction: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses between pairs of poses: SLERP (shortest arc) for rotations, linear for positions.
+
+    Parameters
+    ----------
+    start_positions, end_positions : (N, 3) array_like
+        Root positions, metres.
+    start_rotations, end_rotations : (N, J, 4) array_like
+        Local rotations, wxyz.
+    fraction : (N,) array_like
+        0 gives the start pose (copied exactly), 1 the end pose.
+
+    Returns
+    -------
+    positions : (N, 3) ndarray
+    rotations : (N, J, 4) ndarray
+    """
+    start_rotations = np.asarray(start_rotations, dtype=np.float64)
+    start_positions = np.asarray(start_positions, dtype=np.float64)
+    fraction = np.asarray(fraction, dtype=np.float64)
+    start = quaternions_to_rotation(start_rotations)
+    end = quaternions_to_rotation(end_rotations)
+    arc = (start.inv() * end).as_rotvec() * fraction[:, None, None]
+    rotations = rotation_to_quaternions(start * Rotation.from_rotvec(arc))
+    exact = fraction == 0.0
+    rotations[exact] = start_rotations[exact]
+    weight = fraction[:, None]
+    positions = (1.0 - weight) * start_positions + weight * np.asarray(end_positions)
+    positions[exact] = start_positions[exact]
+    return positions, rotations
 
 
 def _root_distances(parents: np.ndarray, offsets: np.ndarray) -> np.ndarray:
