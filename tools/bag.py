@@ -1,0 +1,255 @@
+"""``torquematch bag record | play | info``: MCAP bags of bus traffic (see ``protocol.bagfile``).
+
+- ``record -o OUT.mcap [TOPIC ...] [--duration S] [--force]``: every message of the given
+  topics (all topics if none), frame for frame, until Ctrl-C/SIGTERM or ``--duration``;
+  the bag is finished properly either way.
+- ``play FILE [--rate R] [--loop] [--topic T ...] [--delay S]``: republishes the recorded
+  frames unchanged, paced by their recorded times (divided by ``R``) on a monotonic
+  clock. A bag that is cut short plays what it holds, then says on stderr where it
+  stopped, and ``play`` exits with status 1 (0 for a whole bag).
+- ``info FILE``: topics, message types, counts, duration; whether the bag is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from protocol.bagfile import BagError, BagMessage, BagReader, BagWriter, summarize
+from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.codec import ProtocolError, decode_header
+
+SPIN_NS = 600_000
+"""The last stretch before a message is due is waited by spinning, not sleeping, so that
+playback timing is not at the mercy of the scheduler's wake-up latency."""
+
+
+def _rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from error
+    if not value > 0 or math.isinf(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from error
+    if not value >= 0 or math.isinf(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def _add_bus(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument("--bus", metavar="PUB,SUB",
+                        help="bus endpoints (default: $TORQUEMATCH_BUS, else loopback)")
+    return parser
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    verbs = parser.add_subparsers(dest="bag_verb", metavar="VERB", required=True)
+    record = _add_bus(verbs.add_parser("record", help="record topics into an MCAP bag"))
+    record.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
+    record.add_argument("topics", metavar="TOPIC", nargs="*", help="topics (default: all)")
+    record.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    record.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    play = _add_bus(verbs.add_parser("play", help="republish a bag with its original timing"))
+    play.add_argument("file", metavar="FILE")
+    play.add_argument("--rate", type=_rate, default=1.0, metavar="R",
+                      help="speed factor (default 1: original timing)")
+    play.add_argument("--loop", action="store_true", help="start again at the end")
+    play.add_argument("--topic", action="append", dest="topics", metavar="T",
+                      help="play only this topic (repeatable)")
+    play.add_argument("--delay", type=_seconds, default=0.5, metavar="S",
+                      help="seconds to wait after connecting, before the first message, so "
+                           "subscriptions reach the player (default 0.5)")
+    info = verbs.add_parser("info", help="what a bag holds")
+    info.add_argument("file", metavar="FILE")
+
+
+def _endpoints(args: argparse.Namespace) -> BusEndpoints:
+    return BusEndpoints.parse(args.bus) if args.bus else BusEndpoints.from_environment()
+
+
+class _StopFlag:
+    """Set by SIGINT/SIGTERM while installed, so a loop can finish its file cleanly."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.set = True
+
+    def __enter__(self) -> _StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+
+
+def _record(args: argparse.Namespace) -> int:
+    malformed = 0
+    try:
+        bag = BagWriter(args.output, overwrite=args.force)
+    except FileExistsError:
+        print(f"bag record: {args.output} exists; use --force to overwrite it", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"bag record: cannot create {args.output}: {error}", file=sys.stderr)
+        return 2
+    start = time.monotonic()
+    deadline = None if args.duration is None else start + args.duration
+    subscriber = Subscriber(_endpoints(args), topics=args.topics, all_topics=not args.topics)
+    with _StopFlag() as stop, bag, subscriber:
+        what = ", ".join(args.topics) if args.topics else "all topics"
+        print(f"bag record: recording {what} to {args.output}", file=sys.stderr, flush=True)
+        while not stop.set and (deadline is None or time.monotonic() < deadline):
+            received = subscriber.receive_frames(timeout_s=0.05)
+            if received is None:
+                continue
+            log_time_ns = time.time_ns()
+            topic, frames = received
+            try:
+                header = decode_header(frames[0].bytes)
+            except ProtocolError as error:
+                malformed += 1
+                print(f"bag record: skipping a malformed message on {topic}: {error}",
+                      file=sys.stderr)
+                continue
+            bag.write(BagMessage(
+                topic=topic, message_type=header.type, version=header.version,
+                frames=tuple(frame.bytes for frame in frames), log_time_ns=log_time_ns,
+                publish_time_ns=header.stamp_ns, sequence=header.seq,
+            ))
+    skipped = f", {malformed} malformed skipped" if malformed else ""
+    print(f"bag record: {bag.count} messages in {time.monotonic() - start:.1f} s to "
+          f"{args.output}{skipped}", file=sys.stderr)
+    return 0
+
+
+def wait_until(due_ns: int) -> None:
+    """Return at ``due_ns`` on the monotonic clock: sleep most of the way, spin the rest."""
+    while (left := due_ns - time.monotonic_ns()) > 0:
+        if left > SPIN_NS:
+            time.sleep((left - SPIN_NS) / 1e9)
+
+
+class Pacer:
+    """When each recorded message is due: the recorded intervals, divided by ``rate``."""
+
+    def __init__(self, *, rate: float, start_ns: int) -> None:
+        self.rate = rate
+        self.start_ns = start_ns
+        self._first_log_ns: int | None = None
+        self.last_due_ns = start_ns
+
+    def due(self, log_time_ns: int) -> int:
+        """Monotonic ns at which the message recorded at ``log_time_ns`` is due."""
+        if self._first_log_ns is None:
+            self._first_log_ns = log_time_ns
+        offset = max(log_time_ns - self._first_log_ns, 0)
+        self.last_due_ns = self.start_ns + round(offset / self.rate)
+        return self.last_due_ns
+
+
+def _messages(path: str, topics: set[str] | None) -> Iterator[BagMessage | BagReader]:
+    """The bag's messages, then the reader itself (so the caller sees ``damage``)."""
+    with BagReader(path) as reader:
+        for message in reader.messages():
+            if topics is None or message.topic in topics:
+                yield message
+        yield reader
+
+
+def _play(args: argparse.Namespace) -> int:
+    topics = set(args.topics) if args.topics else None
+    if not Path(args.file).is_file():
+        print(f"bag play: {args.file} does not exist", file=sys.stderr)
+        return 2
+    damaged = False
+    published = 0
+    with Publisher(_endpoints(args), source="/bag_play") as publisher:
+        time.sleep(args.delay)
+        start_ns = time.monotonic_ns()
+        passes = 0
+        while True:
+            pacer = Pacer(rate=args.rate, start_ns=start_ns)
+            count = 0
+            try:
+                for item in _messages(args.file, topics):
+                    if isinstance(item, BagReader):
+                        if item.damage is not None and passes == 0:
+                            damaged = True
+                            print(f"bag play: {args.file}: {item.damage}; played the "
+                                  f"{count} messages before it", file=sys.stderr)
+                        continue
+                    wait_until(pacer.due(item.log_time_ns))
+                    publisher.publish_frames(item.topic, item.frames)
+                    count += 1
+            except BagError as error:
+                print(f"bag play: {error}", file=sys.stderr)
+                return 2
+            published += count
+            passes += 1
+            if not args.loop or count == 0:
+                break
+            gap = (pacer.last_due_ns - start_ns) / max(count - 1, 1)
+            start_ns = pacer.last_due_ns + round(gap)
+    print(f"bag play: published {published} messages", file=sys.stderr)
+    return 1 if damaged else 0
+
+
+def _stamp(ns: int | None) -> str:
+    if ns is None:
+        return "-"
+    moment = datetime.datetime.fromtimestamp(ns / 1e9, tz=datetime.UTC)
+    return f"{moment.isoformat(timespec='milliseconds')} ({ns} ns)"
+
+
+def _info(args: argparse.Namespace) -> int:
+    try:
+        summary = summarize(args.file)
+    except (BagError, OSError) as error:
+        print(f"bag info: {error}", file=sys.stderr)
+        return 2
+    complete = "yes" if summary.complete else f"no: {summary.damage}"
+    lines = [
+        f"path:      {args.file}",
+        f"size:      {summary.size} bytes",
+        f"complete:  {complete}",
+        f"duration:  {summary.duration_s:.3f} s",
+        f"start:     {_stamp(summary.start_ns)}",
+        f"end:       {_stamp(summary.end_ns)}",
+        f"messages:  {summary.message_count}",
+        "topics:",
+    ]
+    width = max((len(t.topic) for t in summary.topics), default=0)
+    for topic in summary.topics:
+        rate = (f", {(topic.count - 1) / summary.duration_s:.2f}/s"
+                if summary.duration_s > 0 and topic.count > 1 else "")
+        lines.append(f"  {topic.topic:<{width}}  {topic.count:>7} msgs  "
+                     f"[{topic.message_type} v{topic.version}]{rate}")
+    print("\n".join(lines))
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    verb = {"record": _record, "play": _play, "info": _info}[args.bag_verb]
+    try:
+        return verb(args)
+    except KeyboardInterrupt:
+        return 0
