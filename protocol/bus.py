@@ -464,23 +464,30 @@ class Subscriber:
         if self._topics.pop(name, None) is not None and not self._all:
             self._socket.unsubscribe(name)
 
-    def receive_raw(self, timeout_s: float | None = 0.0) -> list[bytes] | None:
-        """The next message's frames ``[topic, header, payload, *buffers]`` undecoded, or
-        None after ``timeout_s`` (None waits forever, 0 does not wait).
+    def receive_frames(self, timeout_s: float | None = 0.0) -> tuple[str, list[zmq.Frame]] | None:
+        """The next message on a subscribed topic as ``(topic, frames after the topic)``,
+        undecoded (``zmq.Frame`` objects), or None after ``timeout_s`` (None waits
+        forever, 0 does not wait).
 
-        Messages with more frames than a message can have are dropped (logged).
+        A message with more frames than a message may have comes back with
+        ``max_frames + 1`` frames, for `decode_frames` to reject.
         """
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             frames = self._next(deadline)
             if frames is None:
                 return None
-            if len(frames) > self.limits.max_frames + 1:
-                log.warning("dropped a message of more than %d frames on %r",
-                            self.limits.max_frames + 1, frames[0].bytes[:80])
-                continue
-            if self._wanted(frames[0].bytes) is not None:
-                return [frame.bytes for frame in frames]
+            topic = self._wanted(frames[0].bytes)
+            if topic is not None:
+                return topic, frames[1:]
+
+    def receive_raw(self, timeout_s: float | None = 0.0) -> list[bytes] | None:
+        """The next message's frames ``[topic, header, payload, *buffers]`` as bytes,
+        undecoded (``bag record``), or None after ``timeout_s``."""
+        got = self.receive_frames(timeout_s)
+        if got is None:
+            return None
+        return [got[0].encode(), *(frame.bytes for frame in got[1])]
 
     def receive(self, timeout_s: float | None = 0.0) -> Received | None:
         """The next decoded message, or None after ``timeout_s`` (None waits forever,
@@ -492,14 +499,10 @@ class Subscriber:
             The next message does not decode (it is consumed; the next call goes on with
             the message after it).
         """
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            frames = self._next(deadline)
-            if frames is None:
-                return None
-            topic = self._wanted(frames[0].bytes)
-            if topic is not None:
-                return self.decode_frames(topic, frames[1:])
+        got = self.receive_frames(timeout_s)
+        if got is None:
+            return None
+        return self.decode_frames(*got)
 
     def decode_frames(self, topic: str, frames: Sequence[Frame | zmq.Frame]) -> Received:
         """Decode the frames after the topic, raising `MalformedMessage` naming ``topic``."""
