@@ -1,0 +1,69 @@
+"""``torquematch bus``: run the message bus (the XSUB/XPUB proxy) until SIGINT/SIGTERM.
+
+The launch engine starts it as its own process::
+
+    torquematch bus --bus tcp://127.0.0.1:7511,tcp://127.0.0.1:7512
+
+(``--bus`` defaults to ``$TORQUEMATCH_BUS``, else `protocol.bus.DEFAULT_BUS`; add
+``,curve=DIR`` for CURVE). Once both endpoints are bound it prints one JSON line on
+stdout, ``{"publish": ..., "subscribe": ..., "pid": ...}`` with the bound addresses (so
+``tcp://127.0.0.1:*`` works), and runs until a signal, then exits 0. A port in use or a
+bad spec exits 1 or 2 with one line on stderr.
+
+``torquematch bus --generate-keys DIR`` writes a new CURVE key directory and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import types
+from pathlib import Path
+
+from protocol.bus import BusEndpoints, BusError, KeyDirectory, run_bus
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bus", metavar="PUB,SUB[,curve=DIR]",
+                        help="endpoints to bind (default: $TORQUEMATCH_BUS or loopback)")
+    parser.add_argument("--generate-keys", type=Path, metavar="DIR",
+                        help="write a CURVE key directory (server and client keys) and exit")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.generate_keys is not None:
+        try:
+            keys = KeyDirectory.generate(args.generate_keys)
+        except (BusError, OSError) as exc:
+            print(f"torquematch bus: error: {exc}", file=sys.stderr)
+            return 1
+        print(json.dumps({"keys": str(keys.path)}))
+        return 0
+    try:
+        endpoints = (BusEndpoints.parse(args.bus) if args.bus is not None
+                     else BusEndpoints.from_environment())
+    except ValueError as exc:
+        print(f"torquematch bus: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: types.FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    def ready(bound: BusEndpoints) -> None:
+        print(json.dumps({"publish": bound.publish, "subscribe": bound.subscribe,
+                          "pid": os.getpid()}), flush=True)
+
+    try:
+        run_bus(endpoints, stop=stop, ready=ready)
+    except BusError as exc:
+        print(f"torquematch bus: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
