@@ -1,0 +1,322 @@
+"""Ground contact: which body points touch the ground, and the forces there.
+
+Glossary: ``T`` frames, ``C`` contact points of the body model, ``E = 4`` edges of the
+linearised friction cone, ``N = C * E`` unknowns per frame. Forces are solved in units of body
+weight (``m g``); moments about the root origin in the root's frame (MuJoCo's free-joint
+convention), in body weight times metres.
+
+**Contact rule** (`contact_weights`), per frame and point, a weight in ``[0, 1]``:
+
+- *still*: full weight below `ContactRule.still_speed`, none above `ContactRule.moving_speed`
+  (point speed from the model's velocities);
+- *low*: the point's skin (the point minus its surface offset) is at most
+  `ContactRule.low_height` above the lowest still point within `ContactRule.near_radius`
+  horizontally (the lowest supporting point nearby; on level ground, the floor), fading out
+  by `ContactRule.fade_height`. Judging height against nearby *still* points, not a global
+  floor, keeps a still foot on a step in contact (CMU subject 03's uneven terrain) and a
+  swinging foot below it from stealing its support;
+- *below the centre of mass*: a still hand held up in the air is not a support.
+
+**Forces** (`solve_contacts`): the non-negative combination ``x`` of friction-pyramid edges
+``n ± mu t`` at the weighted points that best explains the root wrench, by regularised
+non-negative least squares::
+
+    minimise |A x - b|^2 + sum_i rho_i x_i^2  subject to  x >= 0,
+    rho_i = regularisation * prior_i / weight_i^2
+
+``rho`` keeps the split between simultaneous contacts well defined (least force), makes
+points that are about to lift off or land take load smoothly, and the prior (`model`)
+makes non-foot points carry load only when the feet cannot explain the motion. The kernel is
+a Lawson-Hanson active-set solver on the normal equations, compiled with numba;
+`solve_contacts_reference` (scipy's NNLS on the stacked system) is the slow reference the
+tests compare it with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.optimize import nnls
+
+EDGES = 4
+"""Edges of the linearised friction cone (a pyramid)."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ContactRule:
+    """Thresholds of the contact rule and the force solver (see the module docstring)."""
+
+    still_speed: float = 0.25   # m/s, full weight at or below
+    moving_speed: float = 0.6   # m/s, no weight at or above
+    low_height: float = 0.06    # m, full weight at or below this height over the support
+    fade_height: float = 0.15   # m, no weight at or above
+    near_radius: float = 0.5    # m, horizontal radius of "nearby"
+    friction: float = 0.8       # friction coefficient of the pyramid
+    regularisation: float = 1e-3  # rho of a foot point at full weight, body-weight units
+
+    def __post_init__(self) -> None:
+        for name in ("still_speed", "low_height", "near_radius", "friction", "regularisation"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"`{name}` must be > 0, got {value}")
+        if not self.moving_speed > self.still_speed:
+            raise ValueError(
+                f"`moving_speed` must be > `still_speed` ({self.still_speed}), "
+                f"got {self.moving_speed}"
+            )
+        if not self.fade_height > self.low_height:
+            raise ValueError(
+                f"`fade_height` must be > `low_height` ({self.low_height}), got {self.fade_height}"
+            )
+
+
+def friction_edges(friction: float) -> np.ndarray:
+    """``(4, 3)`` edges ``n ± mu t`` of the friction pyramid, ``n = +Z``."""
+    return np.array([
+        [friction, 0.0, 1.0], [-friction, 0.0, 1.0], [0.0, friction, 1.0], [0.0, -friction, 1.0],
+    ])
+
+
+def contact_weights(
+    heights: np.ndarray, speeds: np.ndarray, horizontal: np.ndarray, com_height: np.ndarray,
+    rule: ContactRule,
+) -> np.ndarray:
+    """Contact weight of every point in every frame (the rule of the module docstring).
+
+    Parameters
+    ----------
+    heights : (T, C) array_like
+        Height of each point's skin above the world origin (point z minus surface offset), m.
+    speeds : (T, C) array_like
+        Point speeds, m/s.
+    horizontal : (T, C, 2) array_like
+        Horizontal point positions, m.
+    com_height : (T,) array_like
+        Height of the body's centre of mass, m.
+
+    Returns
+    -------
+    (T, C) ndarray
+        Weights in ``[0, 1]``; 0 means no contact.
+    """
+    heights = np.asarray(heights, dtype=np.float64)
+    speeds = np.asarray(speeds, dtype=np.float64)
+    still = np.clip(
+        (rule.moving_speed - speeds) / (rule.moving_speed - rule.still_speed), 0.0, 1.0
+    )
+    gap = horizontal[:, :, None, :] - horizontal[:, None, :, :]
+    near = np.einsum("tijk,tijk->tij", gap, gap) <= rule.near_radius**2
+    support = np.where(near & (still > 0.0)[:, None, :], heights[:, None, :], np.inf)
+    lowest = np.minimum(support.min(axis=2), heights)
+    above = heights - lowest
+    low = np.clip((rule.fade_height - above) / (rule.fade_height - rule.low_height), 0.0, 1.0)
+    below_com = heights < np.asarray(com_height, dtype=np.float64)[:, None]
+    return still * low * below_com
+
+
+def wrench_columns(
+    points: np.ndarray, root_position: np.ndarray, root_rotation: np.ndarray, friction: float
+) -> np.ndarray:
+    """Root wrench of a unit force along each pyramid edge at each point.
+
+    Parameters
+    ----------
+    points : (T, C, 3) array_like
+        World positions of the contact points, m.
+    root_position : (T, 3) array_like
+        World position of the root body's origin, m.
+    root_rotation : (T, 3, 3) array_like
+        Root body orientation (body to world).
+
+    Returns
+    -------
+    (T, 6, C * 4) ndarray
+        Columns ``[d; R^T ((p - x_root) x d)]``, point-major then edge.
+    """
+    edges = friction_edges(friction)
+    frames, count = points.shape[:2]
+    arm = points - root_position[:, None, :]
+    moment = np.cross(arm[:, :, None, :], edges[None, None, :, :])
+    local = np.einsum("tji,tcej->tcei", root_rotation, moment)
+    columns = np.empty((frames, 6, count, EDGES))
+    columns[:, 0:3] = np.broadcast_to(edges.T[None, :, None, :], (frames, 3, count, EDGES))
+    columns[:, 3:6] = local.transpose(0, 3, 1, 2)
+    return columns.reshape(frames, 6, count * EDGES)
+
+
+@numba.njit(cache=True)
+def _cholesky_solve(
+    hessian: np.ndarray, rhs: np.ndarray, index: np.ndarray, size: int, work: np.ndarray,
+    z: np.ndarray,
+) -> None:
+    """z[:size] = H[index, index]^-1 rhs[index] by Cholesky, in the work buffer (size, size)."""
+    for r in range(size):
+        for c in range(r + 1):
+            total = hessian[index[r], index[c]]
+            for k in range(c):
+                total -= work[r, k] * work[c, k]
+            if r == c:
+                work[r, r] = math.sqrt(max(total, 1e-300))
+            else:
+                work[r, c] = total / work[c, c]
+    for r in range(size):
+        total = rhs[index[r]]
+        for k in range(r):
+            total -= work[r, k] * z[k]
+        z[r] = total / work[r, r]
+    for r in range(size - 1, -1, -1):
+        total = z[r]
+        for k in range(r + 1, size):
+            total -= work[k, r] * z[k]
+        z[r] = total / work[r, r]
+
+
+@numba.njit(cache=True)
+def _nnls_normal(hessian: np.ndarray, gradient: np.ndarray, x: np.ndarray) -> None:
+    """Lawson-Hanson NNLS on the normal equations: min ½xᵀHx - gᵀx, x >= 0 (H SPD)."""
+    n = gradient.shape[0]
+    passive = np.zeros(n, dtype=np.bool_)
+    index = np.zeros(n, dtype=np.int64)
+    work = np.zeros((n, n))
+    z = np.zeros(n)
+    residual = np.zeros(n)
+    x[:] = 0.0
+    tolerance = 1e-12 * (1.0 + np.abs(gradient).max())
+    for _ in range(3 * n + 3):
+        for i in range(n):
+            total = gradient[i]
+            for k in range(n):
+                if x[k] != 0.0:
+                    total -= hessian[i, k] * x[k]
+            residual[i] = total
+        best = tolerance
+        entering = -1
+        for i in range(n):
+            if not passive[i] and residual[i] > best:
+                best = residual[i]
+                entering = i
+        if entering < 0:
+            return
+        passive[entering] = True
+        for _ in range(3 * n + 3):
+            size = 0
+            for i in range(n):
+                if passive[i]:
+                    index[size] = i
+                    size += 1
+            _cholesky_solve(hessian, gradient, index, size, work, z)
+            feasible = True
+            for k in range(size):
+                if z[k] <= 0.0:
+                    feasible = False
+            if feasible:
+                for k in range(size):
+                    x[index[k]] = z[k]
+                break
+            alpha = 1.0
+            for k in range(size):
+                if z[k] <= 0.0:
+                    current = x[index[k]]
+                    alpha = min(alpha, current / (current - z[k]))
+            for k in range(size):
+                i = index[k]
+                x[i] = x[i] + alpha * (z[k] - x[i])
+                if x[i] <= 1e-15:
+                    x[i] = 0.0
+                    passive[i] = False
+
+
+@numba.njit(cache=True)
+def _solve_batch(columns: np.ndarray, target: np.ndarray, rho: np.ndarray, out: np.ndarray) -> None:
+    frames, rows, unknowns = columns.shape
+    used = np.zeros(unknowns, dtype=np.int64)
+    for t in range(frames):
+        out[t, :] = 0.0
+        count = 0
+        for i in range(unknowns):
+            if math.isfinite(rho[t, i]):
+                used[count] = i
+                count += 1
+        if count == 0:
+            continue
+        hessian = np.zeros((count, count))
+        gradient = np.zeros(count)
+        for r in range(count):
+            for c in range(r + 1):
+                total = 0.0
+                for k in range(rows):
+                    total += columns[t, k, used[r]] * columns[t, k, used[c]]
+                hessian[r, c] = total
+                hessian[c, r] = total
+            hessian[r, r] += rho[t, used[r]]
+            total = 0.0
+            for k in range(rows):
+                total += columns[t, k, used[r]] * target[t, k]
+            gradient[r] = total
+        x = np.zeros(count)
+        _nnls_normal(hessian, gradient, x)
+        for k in range(count):
+            out[t, used[k]] = x[k]
+
+
+def _check(columns: np.ndarray, target: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, ...]:
+    columns = np.ascontiguousarray(columns, dtype=np.float64)
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    rho = np.ascontiguousarray(rho, dtype=np.float64)
+    if columns.ndim != 3 or columns.shape[1] != 6:
+        raise ValueError(f"`columns` must have shape (T, 6, N), got {columns.shape}")
+    frames, _, unknowns = columns.shape
+    if target.shape != (frames, 6):
+        raise ValueError(f"`target` must have shape ({frames}, 6), got {target.shape}")
+    if rho.shape != (frames, unknowns):
+        raise ValueError(f"`rho` must have shape ({frames}, {unknowns}), got {rho.shape}")
+    if np.any(rho <= 0.0):
+        raise ValueError("`rho` must be > 0 (inf for an unknown that is not used)")
+    return columns, target, rho
+
+
+def solve_contacts(columns: np.ndarray, target: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Regularised non-negative least squares per frame (see the module docstring).
+
+    Parameters
+    ----------
+    columns : (T, 6, N) array_like
+        Root wrench of each unknown (`wrench_columns`).
+    target : (T, 6) array_like
+        Root wrench to explain, body weights (and body weights x m for moments).
+    rho : (T, N) array_like
+        Regularisation of each unknown, > 0; ``inf`` leaves the unknown out (zero).
+
+    Returns
+    -------
+    (T, N) ndarray
+        Edge magnitudes, >= 0.
+
+    Raises
+    ------
+    ValueError
+        If the shapes disagree or ``rho`` is not positive.
+    """
+    columns, target, rho = _check(columns, target, rho)
+    out = np.zeros(rho.shape)
+    _solve_batch(columns, target, rho, out)
+    return out
+
+
+def solve_contacts_reference(
+    columns: np.ndarray, target: np.ndarray, rho: np.ndarray
+) -> np.ndarray:
+    """`solve_contacts` by scipy's NNLS on ``[A; sqrt(rho) I] x = [b; 0]`` (slow reference)."""
+    columns, target, rho = _check(columns, target, rho)
+    out = np.zeros(rho.shape)
+    for t in range(columns.shape[0]):
+        index = np.flatnonzero(np.isfinite(rho[t]))
+        if index.size == 0:
+            continue
+        stacked = np.vstack([columns[t][:, index], np.diag(np.sqrt(rho[t, index]))])
+        rhs = np.concatenate([target[t], np.zeros(index.size)])
+        out[t, index] = nnls(stacked, rhs, maxiter=50 * index.size)[0]
+    return out

@@ -1,0 +1,303 @@
+"""Inverse dynamics of a pose sequence on a `BodyModel`, with ground contact.
+
+Stages, each a function or class shared by the offline pipeline and the live node (which
+runs them one frame at a time and gets the same numbers):
+
+1. **Segments** (`jump_starts`). A frame starts a new segment when the step from the previous
+   frame is not physical: the root moves faster than `EstimatorConfig.max_root_speed` or any
+   joint turns faster than `EstimatorConfig.max_joint_speed` (mocap glitches: CMU 03_02's root
+   jump and arm snap, the T-pose and blending frames at the start of CMU BVH 10_01/10_03,
+   HDM05's knee flip). Filtering and differences restart at a segment start instead of
+   smearing the glitch into a spike. The live node also restarts at a gap in the sequence
+   numbers or time stamps.
+2. **Low-pass filter** (`Smoother`): Butterworth of `EstimatorConfig.order` at
+   `EstimatorConfig.cutoff_hz` on the root position and the quaternion components (made
+   sign-continuous first, renormalised after): zero-phase (forward-backward) offline, causal
+   for live streams, started at the segment's first frame in steady state (no transient).
+3. **Differences** (`differences`): ``d_i = mj_differentiatePos(q_i, q_{i+1}) / dt``;
+   velocity ``(d_{i-1} + d_i) / 2`` and acceleration ``(d_i - d_{i-1}) / dt`` (central
+   differences, so the live node lags one input frame); a segment's first and last frames
+   use the one-sided difference and zero acceleration, a one-frame segment is at rest.
+4. **Inverse dynamics** (`InverseDynamics`): `mujoco.mj_inverse` with MuJoCo's contacts
+   disabled gives ``qfrc_inverse``; its 6 root components are the wrench the environment
+   must supply. Ground reaction forces at the contact points (`contact`) explain it as well
+   as the friction cone allows; the rest is the *residual*. Joint torques are
+   ``qfrc_inverse - J_cᵀ f_c`` on the ball joints' DOFs: 3D torques in each joint's own
+   (child body) frame, the torque the parent segment applies to the joint's subtree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from scipy import signal
+
+from .contact import (
+    EDGES,
+    ContactRule,
+    contact_weights,
+    friction_edges,
+    solve_contacts,
+    wrench_columns,
+)
+from .model import GRAVITY, BodyModel
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EstimatorConfig:
+    """Filtering, segmentation and contact settings of the inverse dynamics."""
+
+    cutoff_hz: float = 6.0        # low-pass cut-off
+    order: int = 2                # Butterworth order (doubled by the zero-phase filter)
+    causal: bool = False          # causal filter (live) instead of zero-phase (offline)
+    max_root_speed: float = 12.0  # m/s, faster root steps start a new segment
+    max_joint_speed: float = 60.0  # rad/s, faster joint steps start a new segment
+    ground: bool = True           # estimate ground contact (False: no floor, all residual)
+    contact: ContactRule = field(default_factory=ContactRule)
+
+    def __post_init__(self) -> None:
+        for name in ("cutoff_hz", "max_root_speed", "max_joint_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"`{name}` must be > 0, got {value}")
+        if not 1 <= self.order <= 8:
+            raise ValueError(f"`order` must be in [1, 8], got {self.order}")
+
+
+def quaternion_columns(body: BodyModel) -> np.ndarray:
+    """``(Q, 4)`` qpos columns of every quaternion (root first, then ball joints)."""
+    starts = np.concatenate([[3], body.ball_qpos])
+    return starts[:, None] + np.arange(4)
+
+
+def jump_starts(qpos: np.ndarray, body: BodyModel, rate_hz: float, config: EstimatorConfig
+                ) -> np.ndarray:
+    """Which frames start a new segment because the step into them is not physical.
+
+    Parameters
+    ----------
+    qpos : (T, nq) array_like
+        Unfiltered qpos.
+
+    Returns
+    -------
+    (T,) ndarray of bool
+        ``True`` at frame 0 and after every jump.
+    """
+    qpos = np.asarray(qpos, dtype=np.float64)
+    starts = np.zeros(len(qpos), dtype=bool)
+    if len(qpos) == 0:
+        return starts
+    starts[0] = True
+    if len(qpos) == 1:
+        return starts
+    step = np.linalg.norm(np.diff(qpos[:, 0:3], axis=0), axis=1) * rate_hz
+    quats = qpos[:, quaternion_columns(body)]
+    dots = np.abs(np.einsum("tqk,tqk->tq", quats[1:], quats[:-1]))
+    angles = 2.0 * np.arccos(np.minimum(dots, 1.0)).max(axis=1) * rate_hz
+    starts[1:] = (step > config.max_root_speed) | (angles > config.max_joint_speed)
+    return starts
+
+
+def segment_bounds(starts: np.ndarray) -> list[tuple[int, int]]:
+    """``[(begin, end), ...]`` half-open frame ranges of the segments ``starts`` marks."""
+    begins = np.flatnonzero(starts).tolist()
+    return list(zip(begins, [*begins[1:], len(starts)], strict=True))
+
+
+def continuous_signs(quats: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+    """Quaternions ``(T, Q, 4)`` with signs flipped so each is on its predecessor's side.
+
+    ``previous`` ``(Q, 4)`` is the (already continuous) quaternion before the first frame.
+    """
+    quats = np.array(quats, dtype=np.float64)
+    if len(quats) == 0:
+        return quats
+    dots = np.einsum("tqk,tqk->tq", quats[1:], quats[:-1])
+    flips = np.concatenate([np.ones((1, quats.shape[1])), np.where(dots < 0.0, -1.0, 1.0)])
+    if previous is not None:
+        flips[0] = np.where(np.einsum("qk,qk->q", quats[0], previous) < 0.0, -1.0, 1.0)
+    return quats * np.cumprod(flips, axis=0)[:, :, None]
+
+
+class Smoother:
+    """The low-pass filter of one rate (see the module docstring)."""
+
+    def __init__(self, body: BodyModel, rate_hz: float, config: EstimatorConfig) -> None:
+        self.columns = quaternion_columns(body)
+        self.causal = config.causal
+        nyquist = 0.5 * rate_hz
+        self.sos: np.ndarray | None = None
+        if config.cutoff_hz < 0.95 * nyquist:
+            self.sos = signal.butter(config.order, config.cutoff_hz, fs=rate_hz, output="sos")
+            self.steady = signal.sosfilt_zi(self.sos)
+
+    def _normalise(self, qpos: np.ndarray) -> np.ndarray:
+        quats = qpos[:, self.columns]
+        quats /= np.linalg.norm(quats, axis=2, keepdims=True)
+        qpos[:, self.columns] = quats
+        return qpos
+
+    def segment(self, qpos: np.ndarray) -> np.ndarray:
+        """A whole segment ``(n, nq)`` filtered (zero-phase or causal, as configured)."""
+        qpos = np.array(qpos, dtype=np.float64)
+        qpos[:, self.columns] = continuous_signs(qpos[:, self.columns])
+        if self.sos is None or len(qpos) < 2:
+            return self._normalise(qpos)
+        if self.causal:
+            state = self.steady[:, :, None] * qpos[0][None, None, :]
+            filtered = signal.sosfilt(self.sos, qpos, axis=0, zi=state)[0]
+        else:
+            padlen = min(3 * (2 * len(self.sos) + 1), len(qpos) - 1)
+            filtered = signal.sosfiltfilt(self.sos, qpos, axis=0, padlen=padlen)
+        return self._normalise(filtered)
+
+    def start(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Causal filter: the first frame ``(nq,)`` of a segment and the filter state."""
+        qpos = np.array(qpos, dtype=np.float64)
+        state = None if self.sos is None else self.steady[:, :, None] * qpos[None, None, :]
+        return self._normalise(qpos[None])[0], state
+
+    def step(self, qpos: np.ndarray, raw_previous: np.ndarray, state: np.ndarray | None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Causal filter: the next frame; returns (filtered, sign-continuous raw, state)."""
+        qpos = np.array(qpos, dtype=np.float64)
+        previous = raw_previous[self.columns]
+        qpos[self.columns] = continuous_signs(qpos[self.columns][None], previous)[0]
+        raw = qpos.copy()
+        if state is None or self.sos is None:
+            return self._normalise(qpos[None])[0], raw, state
+        filtered, state = signal.sosfilt(self.sos, qpos[None], axis=0, zi=state)
+        return self._normalise(filtered)[0], raw, state
+
+
+def differences(model: mujoco.MjModel, qpos: np.ndarray, rate_hz: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Velocities and accelerations ``(n, nv)`` of one filtered segment ``(n, nq)``."""
+    frames = len(qpos)
+    steps = np.zeros((max(frames - 1, 0), model.nv))
+    dt = 1.0 / rate_hz
+    for i in range(frames - 1):
+        mujoco.mj_differentiatePos(model, steps[i], dt, qpos[i], qpos[i + 1])
+    return central(steps, frames, rate_hz)
+
+
+def central(steps: np.ndarray, frames: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Velocities and accelerations from the ``frames - 1`` one-step velocities ``steps``."""
+    nv = steps.shape[1]
+    qvel = np.zeros((frames, nv))
+    qacc = np.zeros((frames, nv))
+    if frames >= 2:
+        qvel[0] = steps[0]
+        qvel[-1] = steps[-1]
+    if frames >= 3:
+        qvel[1:-1] = 0.5 * (steps[:-1] + steps[1:])
+        qacc[1:-1] = (steps[1:] - steps[:-1]) * rate_hz
+    return qvel, qacc
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrameDynamics:
+    """Inverse dynamics of ``T`` frames (world frame, SI units, not divided by mass)."""
+
+    qfrc: np.ndarray            # (T, nv) qfrc_inverse
+    root_position: np.ndarray   # (T, 3) root body origin, m
+    root_rotation: np.ndarray   # (T, 3, 3) root body orientation
+    ball_rotation: np.ndarray   # (T, K, 3, 3) ball joint frames (child bodies)
+    semantic_position: np.ndarray  # (T, 10, 3) semantic joints, m
+    com: np.ndarray             # (T, 3) whole-body centre of mass, m
+    points: np.ndarray          # (T, C, 3) contact points, m
+    point_velocity: np.ndarray  # (T, C, 3) m/s
+    weights: np.ndarray         # (T, C) contact weights in [0, 1]
+    forces: np.ndarray          # (T, C, 3) ground reaction force at each point, N
+    residual: np.ndarray        # (T, 6) root force (N, world) and moment (N·m, world, about
+                                # the root origin) the contacts do not explain
+    torques: np.ndarray         # (T, K, 3) ball joint torques, N·m, joint frames
+
+
+class InverseDynamics:
+    """`mj_inverse` plus ground contact for a body, frame by frame (module docstring, 4)."""
+
+    def __init__(self, body: BodyModel, config: EstimatorConfig) -> None:
+        self.body = body
+        self.config = config
+        self.model = body.model
+        self.data = mujoco.MjData(body.model)
+        self.weight = body.mass_kg * GRAVITY
+        self.edges = friction_edges(config.contact.friction)
+        self.in_subtree = body.contact_in_subtree.astype(np.float64)
+        dofs = body.ball_dof[:, None] + np.arange(3)
+        self.ball_columns = dofs
+
+    def run(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray) -> FrameDynamics:
+        """Inverse dynamics of ``T`` frames: ``qpos (T, nq)``, ``qvel``/``qacc (T, nv)``."""
+        model, data, body = self.model, self.data, self.body
+        frames = len(qpos)
+        qfrc = np.empty((frames, model.nv))
+        xpos = np.empty((frames, model.nbody, 3))
+        xmat = np.empty((frames, model.nbody, 9))
+        sites = np.empty((frames, model.nsite, 3))
+        cvel = np.empty((frames, model.nbody, 6))
+        com = np.empty((frames, 3))
+        for t in range(frames):
+            data.qpos[:] = qpos[t]
+            data.qvel[:] = qvel[t]
+            data.qacc[:] = qacc[t]
+            mujoco.mj_inverse(model, data)
+            qfrc[t] = data.qfrc_inverse
+            xpos[t] = data.xpos
+            xmat[t] = data.xmat
+            sites[t] = data.site_xpos
+            cvel[t] = data.cvel
+            com[t] = data.subtree_com[1]
+        root_position = xpos[:, 1]
+        root_rotation = xmat[:, 1].reshape(frames, 3, 3)
+        points = sites[:, body.contact_site]
+        spin = cvel[:, body.contact_body]
+        velocity = spin[:, :, 3:] + np.cross(spin[:, :, :3], points - com[:, None, :])
+        count = len(body.contacts)
+        if self.config.ground and count:
+            weights = contact_weights(
+                points[:, :, 2] - body.contact_surface, np.linalg.norm(velocity, axis=2),
+                points[:, :, :2], com[:, 2], self.config.contact,
+            )
+        else:
+            weights = np.zeros((frames, count))
+        columns = wrench_columns(points, root_position, root_rotation,
+                                 self.config.contact.friction)
+        with np.errstate(divide="ignore"):
+            rho = np.where(
+                weights > 0.0,
+                self.config.contact.regularisation * body.contact_prior / np.square(weights),
+                np.inf,
+            )
+        edges = solve_contacts(columns, qfrc[:, :6] / self.weight, np.repeat(rho, EDGES, axis=1))
+        forces = self.weight * np.einsum(
+            "tce,ej->tcj", edges.reshape(frames, count, EDGES), self.edges
+        )
+        explained = self.weight * np.einsum("tkn,tn->tk", columns, edges)
+        residual = qfrc[:, :6] - explained
+        residual[:, 3:6] = np.einsum("tij,tj->ti", root_rotation, residual[:, 3:6])
+        ball_position = xpos[:, body.ball_body]
+        ball_rotation = xmat[:, body.ball_body].reshape(frames, -1, 3, 3)
+        moments = np.einsum("kc,tcx->tkx", self.in_subtree, np.cross(points, forces))
+        totals = np.einsum("kc,tcx->tkx", self.in_subtree, forces)
+        world = moments - np.cross(ball_position, totals)
+        torques = qfrc[:, self.ball_columns] - np.einsum("tkji,tkj->tki", ball_rotation, world)
+        return FrameDynamics(
+            qfrc=qfrc,
+            root_position=root_position,
+            root_rotation=root_rotation,
+            ball_rotation=ball_rotation,
+            semantic_position=sites[:, body.semantic_site],
+            com=com,
+            points=points,
+            point_velocity=velocity,
+            weights=weights,
+            forces=forces,
+            residual=residual,
+            torques=torques,
+        )

@@ -1,0 +1,297 @@
+"""The torque estimator's pipeline: poses in, features out, offline (`estimate`) or live
+(`StreamEstimator`), with the same numbers for the same filter mode.
+
+Scheme: filtering and finite differences run at the input rate over every input frame;
+inverse dynamics, contact and features are evaluated at the *output* frames only (default
+30 Hz, chosen as in `features.output_selection`). Every stage after the differences is
+memoryless (a frame's features depend on its filtered pose, velocity and acceleration
+alone), so this is exactly what evaluating every input frame and keeping the output ones
+would give, at a fraction of the cost; ask for the input rate to get every frame.
+
+Input frames with non-finite numbers or zero quaternions are skipped (counted); the next
+valid frame restarts the segment (see `dynamics`), as does any other gap.
+
+Live lag: a frame's features are computed when the next frame arrives (central
+differences), so `StreamEstimator.push` returns the features of the *previous* input frame:
+one input frame of processing lag, always. The causal Butterworth filter also delays the
+signal itself by its group delay, about ``0.225 / cutoff_hz`` seconds at low frequency for
+the default 2nd order (37 ms, 4.5 frames at 120 Hz, at 6 Hz).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .dynamics import (
+    EstimatorConfig,
+    InverseDynamics,
+    Smoother,
+    differences,
+    jump_starts,
+    quaternion_columns,
+    segment_bounds,
+)
+from .features import FrameFeatures, frame_features, output_selection
+from .model import BodyModel, qpos_from_poses
+
+CHUNK = 4096
+"""Frames per inverse-dynamics batch (bounds memory on long clips)."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeatureTrack:
+    """Features of a clip's output frames."""
+
+    frame: np.ndarray           # (N,) int64, output frame numbers (ticks of the output rate)
+    time_ns: np.ndarray         # (N,) int64, capture times of the input frames used
+    input_frame: np.ndarray     # (N,) int64, their index in the input
+    features: FrameFeatures     # N rows
+    input_frames: int           # input frames given
+    skipped: int                # input frames skipped as non-finite
+    segments: int               # segments the input was split into (1 without glitches)
+
+
+def valid_frames(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """``(T,)`` bool: the frame is finite with non-zero quaternions on every moving joint."""
+    moving = np.flatnonzero(body.anatomy.moving)
+    quats = rotations[:, moving]
+    norms = np.linalg.norm(quats, axis=2)
+    return (
+        np.isfinite(root_positions).all(axis=1)
+        & np.isfinite(quats).all(axis=(1, 2))
+        & (norms > 1e-6).all(axis=1)
+    )
+
+
+def _check_inputs(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray,
+                  rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    root_positions = np.asarray(root_positions, dtype=np.float64)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    joints = len(body.skeleton.joint_names)
+    if rotations.ndim != 3 or rotations.shape[1:] != (joints, 4):
+        raise ValueError(f"`rotations` must have shape (T, {joints}, 4), got {rotations.shape}")
+    if root_positions.shape != (rotations.shape[0], 3):
+        raise ValueError(
+            f"`root_positions` must have shape ({rotations.shape[0]}, 3), "
+            f"got {root_positions.shape}"
+        )
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"`rate_hz` must be > 0, got {rate_hz}")
+    return root_positions, rotations
+
+
+def _empty_features(contacts: int) -> FrameFeatures:
+    zeros = np.zeros
+    return FrameFeatures(
+        com=zeros((0, 3)), torques=zeros((0, 10, 3)), torques_heading=zeros((0, 10, 3)),
+        positions=zeros((0, 10, 3)), rotations=zeros((0, 10, 3)), contact_force=zeros((0, 3)),
+        residual=zeros((0, 6)), point_forces=zeros((0, contacts, 3)),
+        weights=zeros((0, contacts)), yaw=zeros(0),
+    )
+
+
+def concatenate(parts: list[FrameFeatures], contacts: int) -> FrameFeatures:
+    """Frame features stacked along the frame axis."""
+    if not parts:
+        return _empty_features(contacts)
+    fields = FrameFeatures.__slots__
+    return FrameFeatures(**{
+        name: np.concatenate([getattr(p, name) for p in parts]) for name in fields
+    })
+
+
+def estimate(
+    body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray, rate_hz: float, *,
+    config: EstimatorConfig | None = None, output_rate_hz: float = 30.0,
+) -> FeatureTrack:
+    """Features of a whole clip (see the module docstring).
+
+    Parameters
+    ----------
+    body : BodyModel
+        The body of the clip's skeleton (`model.build_body`).
+    root_positions : (T, 3) array_like
+        Metres, world frame.
+    rotations : (T, J, 4) array_like
+        Local joint rotations, wxyz.
+    rate_hz : float
+        Input frame rate; frame ``i`` is at ``i / rate_hz`` seconds.
+    config : EstimatorConfig, optional
+        Zero-phase filtering by default; ``causal=True`` gives the live node's numbers.
+    output_rate_hz : float
+        Rate of the output frames.
+
+    Raises
+    ------
+    ValueError
+        If the shapes do not match the skeleton or a rate is not positive.
+    """
+    config = EstimatorConfig() if config is None else config
+    root_positions, rotations = _check_inputs(body, root_positions, rotations, rate_hz)
+    if not (math.isfinite(output_rate_hz) and output_rate_hz > 0):
+        raise ValueError(f"`output_rate_hz` must be > 0, got {output_rate_hz}")
+    total = len(rotations)
+    keep = np.flatnonzero(valid_frames(body, root_positions, rotations))
+    qpos = qpos_from_poses(body, root_positions[keep], rotations[keep])
+    times = np.round(keep * (1e9 / rate_hz)).astype(np.int64)
+    starts = jump_starts(qpos, body, rate_hz, config)
+    if len(keep):
+        starts[1:] |= np.diff(keep) > 1
+    smoother = Smoother(body, rate_hz, config)
+    filtered = np.empty_like(qpos)
+    qvel = np.empty((len(qpos), body.model.nv))
+    qacc = np.empty_like(qvel)
+    bounds = segment_bounds(starts)
+    for begin, end in bounds:
+        filtered[begin:end] = smoother.segment(qpos[begin:end])
+        qvel[begin:end], qacc[begin:end] = differences(body.model, filtered[begin:end], rate_hz)
+    selected, ticks = output_selection(times, output_rate_hz, rate_hz)
+    rows = np.flatnonzero(selected)
+    dynamics = InverseDynamics(body, config)
+    parts = []
+    for first in range(0, len(rows), CHUNK):
+        chunk = rows[first : first + CHUNK]
+        dyn = dynamics.run(filtered[chunk], qvel[chunk], qacc[chunk])
+        parts.append(frame_features(body, filtered[chunk], dyn))
+    return FeatureTrack(
+        frame=ticks[rows],
+        time_ns=times[rows],
+        input_frame=keep[rows],
+        features=concatenate(parts, len(body.contacts)),
+        input_frames=total,
+        skipped=total - len(keep),
+        segments=len(bounds),
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StreamOutput:
+    """Features of one output frame of a live stream."""
+
+    frame: int                  # output frame number
+    time_ns: int                # capture time of the input frame
+    input_index: int            # count of valid input frames before it in the stream
+    features: FrameFeatures     # one row
+
+
+@dataclass(slots=True)
+class _Pending:
+    filtered: np.ndarray        # (nq,) filtered qpos of the frame
+    time_ns: int
+    index: int
+
+
+class StreamEstimator:
+    """The pipeline one pose at a time, with the causal filter (module docstring: lag).
+
+    `push` a pose, get the output frames it completes (the previous input frame's, if that
+    is an output frame; at a restart also the segment's last). `flush` at the end of a
+    stream emits the last frame.
+    """
+
+    def __init__(self, body: BodyModel, *, rate_hz: float, config: EstimatorConfig | None = None,
+                 output_rate_hz: float = 30.0) -> None:
+        config = EstimatorConfig(causal=True) if config is None else config
+        if not config.causal:
+            raise ValueError("`config.causal` must be True for a live stream")
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"`rate_hz` must be > 0, got {rate_hz}")
+        if not (math.isfinite(output_rate_hz) and output_rate_hz > 0):
+            raise ValueError(f"`output_rate_hz` must be > 0, got {output_rate_hz}")
+        self.body = body
+        self.config = config
+        self.rate_hz = float(rate_hz)
+        self.output_rate_hz = float(output_rate_hz)
+        self.smoother = Smoother(body, rate_hz, config)
+        self.dynamics = InverseDynamics(body, config)
+        self.columns = quaternion_columns(body)
+        self.skipped = 0
+        self.segments = 0
+        self._count = 0
+        self._raw: np.ndarray | None = None
+        self._state: np.ndarray | None = None
+        self._pending: _Pending | None = None
+        self._step: np.ndarray | None = None
+        self._before_ns: int | None = None
+        self._gap = False
+        self._step_buffer = np.zeros(body.model.nv)
+
+    def push(self, root_position: np.ndarray, rotations: np.ndarray, time_ns: int, *,
+             restart: bool = False) -> list[StreamOutput]:
+        """Add one pose; ``restart`` forces a new segment (e.g. a gap in sequence numbers).
+
+        Returns the output frames completed by this pose (zero, one or two).
+        """
+        root_position = np.asarray(root_position, dtype=np.float64).reshape(1, 3)
+        rotations = np.asarray(rotations, dtype=np.float64)[None]
+        if not valid_frames(self.body, root_position, rotations)[0]:
+            self.skipped += 1
+            self._gap = True
+            return []
+        qpos = qpos_from_poses(self.body, root_position, rotations)[0]
+        outputs: list[StreamOutput] = []
+        pending = self._pending
+        gap = pending is not None and abs(
+            (time_ns - pending.time_ns) * 1e-9 * self.rate_hz - 1.0
+        ) > 0.5
+        jump = self._raw is not None and bool(
+            jump_starts(np.stack([self._raw, qpos]), self.body, self.rate_hz, self.config)[1]
+        )
+        if pending is None or restart or gap or jump or self._gap:
+            outputs += self._finish(next_ns=time_ns)
+            filtered, self._state = self.smoother.start(qpos)
+            self._raw = qpos
+            self.segments += 1
+        else:
+            filtered, self._raw, self._state = self.smoother.step(qpos, self._raw, self._state)
+            mujoco.mj_differentiatePos(
+                self.body.model, self._step_buffer, 1.0 / self.rate_hz, pending.filtered, filtered
+            )
+            step = self._step_buffer.copy()
+            if self._step is None:
+                qvel, qacc = step, np.zeros_like(step)
+            else:
+                qvel = 0.5 * (self._step + step)
+                qacc = (step - self._step) * self.rate_hz
+            outputs += self._emit(pending, qvel, qacc, next_ns=time_ns)
+            self._step = step
+        self._pending = _Pending(filtered, int(time_ns), self._count)
+        self._count += 1
+        self._gap = False
+        return outputs
+
+    def flush(self) -> list[StreamOutput]:
+        """End of stream: the last frame's output (one-sided differences), if it is one."""
+        return self._finish(next_ns=None)
+
+    def _finish(self, *, next_ns: int | None) -> list[StreamOutput]:
+        pending = self._pending
+        if pending is None:
+            return []
+        nv = self.body.model.nv
+        qvel = self._step if self._step is not None else np.zeros(nv)
+        outputs = self._emit(pending, qvel, np.zeros(nv), next_ns=next_ns)
+        self._pending = None
+        self._step = None
+        self._raw = None
+        return outputs
+
+    def _emit(self, pending: _Pending, qvel: np.ndarray, qacc: np.ndarray, *,
+              next_ns: int | None) -> list[StreamOutput]:
+        selected, ticks = output_selection(
+            np.array([pending.time_ns]), self.output_rate_hz, self.rate_hz,
+            previous_ns=self._before_ns, next_ns=next_ns,
+        )
+        self._before_ns = pending.time_ns
+        if not selected[0]:
+            return []
+        dyn = self.dynamics.run(pending.filtered[None], qvel[None], qacc[None])
+        features = frame_features(self.body, pending.filtered[None], dyn)
+        return [StreamOutput(
+            frame=int(ticks[0]), time_ns=pending.time_ns, input_index=pending.index,
+            features=features,
+        )]

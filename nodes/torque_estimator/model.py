@@ -1,0 +1,785 @@
+"""The MuJoCo body of a skeleton: MJCF with de Leva inertias, contact points, pose <-> qpos.
+
+Every joint with children gets a body at the joint's origin, oriented like the skeleton's
+joint frame (``pos`` = the joint's offset, ``quat`` = its rest rotation), with a free joint
+at the root and a ball joint elsewhere, so that a pose maps straight to ``qpos``: the root's
+position and world rotation (``rest_rotations[0] * rotations[0]``), then each ball joint's
+local rotation ``rotations[j]`` (wxyz, MuJoCo's order). End sites and the rigid small bones
+(fingers, eyes; see `anthropometry`) are sites on their parent's body.
+
+Masses: de Leva's segment mass fractions of the total body mass. Each segment's mass, centre
+of mass and inertia go to its *carrier*, the body of the segment whose bones pass closest to
+the segment's centre of mass; the segment's other bodies (twist joints, pelvis bones,
+clavicles, spare spine links, toes) carry `SHARE` of its mass in proportion to their bone
+lengths, and the carrier's centre of mass is moved so that the segment's stays where de Leva
+puts it. Limbs use the mean of the two transverse radii of gyration (they differ by a few
+per cent and the limb's roll about its axis is unknown from the bones alone); trunk parts
+and the head use the antero-posterior and medio-lateral axes of the pelvis.
+
+Two bodies (`BodyConfig.body`):
+
+- ``"actor"``: the skeleton's own bone lengths.
+- ``"canonical"``: the same lengths, masses and inertias for every actor (as the method
+  prescribes): every bone is scaled so that each segment has de Leva's mean length (the
+  thigh, shank, upper arm, forearm and mid-hip-to-cervicale trunk are measured; bones of the
+  foot, hand and neck/head scale with the shank, forearm and trunk), and root positions are
+  scaled by the ratio of canonical to actor leg length (thigh + shank), so that a stance foot
+  stays still.
+
+Contact points are sites: per foot the heel, the medial and lateral ball and the toe tip on
+the sole when the skeleton's zero pose stands upright, otherwise the ankle, ball and toe
+joints; per side the palm, knee, elbow and shoulder; the pelvis (mid-hip), the chest and the
+head. Each has a surface offset (how far the skin facing the ground is below the point) and a
+prior weight (feet are the usual support; other points carry load only when the feet cannot
+explain the motion).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from xml.sax.saxutils import quoteattr
+
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from protocol.messages import SEMANTIC_JOINTS, Skeleton
+
+from .anthropometry import (
+    DE_LEVA,
+    SEXES,
+    TRUNK_SEGMENTS,
+    Anatomy,
+    SegmentParameters,
+    analyse,
+    ancestors,
+    children_of,
+    descendants,
+    trunk_length,
+    zero_pose,
+)
+
+BODIES: tuple[str, ...] = ("canonical", "actor")
+"""The body modes (see the module docstring)."""
+
+SHARE = 0.1
+"""Fraction of a segment's mass carried by its bodies other than the carrier."""
+
+GRAVITY = 9.81
+"""Standard gravity of the model, m/s² (along -Z)."""
+
+_MIN_RADIUS = 0.01
+"""Isotropic inertia floor, metres of radius of gyration, so that no moving body is singular."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BodyConfig:
+    """How to build the body of a skeleton."""
+
+    mass_kg: float = 70.0       # total body mass
+    sex: str = "male"           # de Leva table: "male" or "female"
+    body: str = "canonical"     # "canonical" or "actor" (see module docstring)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.mass_kg) and self.mass_kg > 0):
+            raise ValueError(f"`mass_kg` must be > 0, got {self.mass_kg}")
+        if self.sex not in SEXES:
+            raise ValueError(f"`sex` must be one of {', '.join(SEXES)}, got {self.sex!r}")
+        if self.body not in BODIES:
+            raise ValueError(f"`body` must be one of {', '.join(BODIES)}, got {self.body!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class ContactPoint:
+    """A body point that may touch the ground."""
+
+    name: str                   # e.g. "l_heel"
+    joint: int                  # skeleton joint whose body carries it
+    position: np.ndarray        # (3,) float64, metres, in that body's frame
+    surface: float              # metres from the point down to the skin facing the ground
+    prior: float                # regularisation weight (1 for feet, larger elsewhere)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BodyModel:
+    """A compiled MuJoCo body for one skeleton and the maps between the two."""
+
+    skeleton: Skeleton
+    config: BodyConfig
+    anatomy: Anatomy
+    xml: str                    # the MJCF text
+    model: mujoco.MjModel
+    offsets: np.ndarray         # (J, 3) float64, metres, the model's bone offsets
+    root_scale: float           # factor applied to root positions (1 for the actor body)
+    ball_joints: np.ndarray     # (K,) int64, skeleton joint of each ball joint, qpos order
+    ball_qpos: np.ndarray       # (K,) int64, qpos address of each ball joint
+    ball_dof: np.ndarray        # (K,) int64, dof address of each ball joint
+    ball_body: np.ndarray       # (K,) int64, MuJoCo body id of each ball joint
+    joint_body: np.ndarray      # (J,) int64, body carrying each skeleton joint (self or
+                                # nearest moving ancestor)
+    semantic_site: np.ndarray   # (10,) int64, site at each semantic joint
+    semantic_ball: np.ndarray   # (10,) int64, ball joint (index into ball_joints) whose torque
+                                # represents each semantic joint, -1 for none
+    contacts: tuple[ContactPoint, ...]
+    contact_site: np.ndarray    # (C,) int64, site id of each contact point
+    contact_body: np.ndarray    # (C,) int64, body id of each contact point
+    contact_surface: np.ndarray  # (C,) float64, metres
+    contact_prior: np.ndarray   # (C,) float64
+    contact_in_subtree: np.ndarray  # (K, C) bool, contact point is on ball joint k's subtree
+    heading_axes: np.ndarray    # (3, 3) float64, columns: forward, left, up in the root frame
+    segment_mass: dict[str, float]  # kg per segment instance ("l_thigh", "upper_trunk", ...)
+
+    @property
+    def mass_kg(self) -> float:
+        """Total body mass, kg."""
+        return self.config.mass_kg
+
+
+_Item = tuple[float, np.ndarray, np.ndarray]
+"""A mass contribution to a body: mass (kg), centre of mass and inertia about it (body frame)."""
+
+
+def _unit(vector: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    norm = float(np.linalg.norm(vector))
+    if norm > 1e-6:
+        return vector / norm
+    return fallback / np.linalg.norm(fallback)
+
+
+def _perpendicular(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    first = np.cross(axis, helper)
+    first /= np.linalg.norm(first)
+    return first, np.cross(axis, first)
+
+
+def _inertia(mass: float, length: float, axes: list[tuple[np.ndarray, float]]) -> np.ndarray:
+    """Inertia tensor with radius of gyration ``radius * length`` about each unit axis."""
+    tensor = np.zeros((3, 3))
+    for axis, radius in axes:
+        tensor += mass * (radius * length) ** 2 * np.outer(axis, axis)
+    return tensor
+
+
+def _limb_inertia(
+    params: SegmentParameters, mass: float, length: float, axis: np.ndarray
+) -> np.ndarray:
+    radial = 0.5 * (params.r_sagittal + params.r_transverse)
+    first, second = _perpendicular(axis)
+    axes = [(first, radial), (second, radial), (axis, params.r_longitudinal)]
+    return _inertia(mass, length, axes)
+
+
+class _Geometry:
+    """The model skeleton's bones: per-body (pose-invariant) vectors and the zero pose."""
+
+    def __init__(self, skeleton: Skeleton, anatomy: Anatomy, offsets: np.ndarray) -> None:
+        self.skeleton = skeleton
+        self.anatomy = anatomy
+        self.parents = np.asarray(skeleton.parents)
+        self.children = children_of(self.parents)
+        self.offsets = offsets
+        self.rest = Rotation.from_quat(np.asarray(skeleton.rest_rotations), scalar_first=True)
+        self.positions, self.frames = zero_pose(skeleton, offsets)
+        self.chain = _chain_lengths(self.parents, offsets)
+        hips = self.positions[list(anatomy.hip)]
+        self.midhip = hips.mean(axis=0)
+        self.cervicale = self.positions[anatomy.cervicale]
+        self.up = _unit(self.cervicale - self.midhip, np.array([0.0, 0.0, 1.0]))
+        left = hips[0] - hips[1]
+        self.left = _unit(left - np.dot(left, self.up) * self.up, np.cross(self.up, [1.0, 0, 0]))
+        self.forward = np.cross(self.left, self.up)
+        self.trunk_length = float(np.linalg.norm(self.cervicale - self.midhip))
+
+    def carrier(self, joint: int) -> int:
+        """The joint itself if it has a body, else its nearest ancestor with one."""
+        return next(j for j in ancestors(self.parents, joint) if self.anatomy.moving[j])
+
+    def local(self, body: int, point: np.ndarray) -> np.ndarray:
+        """A zero-pose world point in the frame of ``body``'s joint."""
+        return self.frames[body].inv().apply(point - self.positions[body])
+
+    def local_direction(self, body: int, vector: np.ndarray) -> np.ndarray:
+        return self.frames[body].inv().apply(vector)
+
+    def incoming(self, joint: int) -> np.ndarray:
+        """Unit direction of the bone into ``joint``, in the joint's own frame."""
+        fallback = self.local_direction(joint, -self.up)
+        if self.parents[joint] < 0:
+            return fallback
+        return _unit(self.rest[joint].inv().apply(self.offsets[joint]), fallback)
+
+    def path(self, a: int, b: int) -> list[int]:
+        """``a`` and the joints below it on the way to ``b`` (excluding ``b``)."""
+        chain = ancestors(self.parents, b)
+        return chain[1 : chain.index(a) + 1][::-1]
+
+    def length(self, a: int, b: int) -> float:
+        """Bone length along the tree from ``a`` down to its descendant ``b``."""
+        return float(self.chain[b] - self.chain[a])
+
+    def bone_midpoint(self, joint: int) -> np.ndarray:
+        """Mean of the midpoints of a body's bones, in its frame."""
+        kids = self.children[joint]
+        if not kids:
+            return np.zeros(3)
+        return 0.5 * np.mean([self.offsets[k] for k in kids], axis=0)
+
+    def bone_length(self, joint: int) -> float:
+        return max(sum(float(np.linalg.norm(self.offsets[k])) for k in self.children[joint]), 0.01)
+
+    def spread(self, joint: int) -> np.ndarray:
+        """Mean position of a joint's descendants relative to it, in its frame (zero pose)."""
+        below = descendants(self.children, joint)[1:]
+        if not below:
+            return np.zeros(3)
+        return self.local(joint, self.positions[below].mean(axis=0))
+
+    def hand_axis(self, side: int) -> np.ndarray:
+        wrist = self.anatomy.wrist[side]
+        return _unit(self.spread(wrist), self.incoming(wrist))
+
+    def foot(self, side: int) -> tuple[int, int]:
+        """The toe tip (furthest end site below the ankle) and ball (toe joint, or the tip)."""
+        ankle = self.anatomy.ankle[side]
+        below = descendants(self.children, ankle)[1:]
+        leaves = [j for j in below if not self.children[j]]
+        if not leaves:
+            return ankle, ankle
+        tip = max(leaves, key=lambda j: self.chain[j])
+        on_path = [j for j in ancestors(self.parents, tip) if j in below and self.children[j]]
+        return tip, (on_path[-1] if on_path else tip)
+
+
+def _chain_lengths(parents: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    lengths = np.linalg.norm(offsets, axis=1)
+    distance = np.zeros(len(parents))
+    for j, parent in enumerate(parents.tolist()):
+        if parent >= 0:
+            distance[j] = distance[parent] + lengths[j]
+    return distance
+
+
+def _canonical_offsets(
+    skeleton: Skeleton, anatomy: Anatomy, sex: str
+) -> tuple[np.ndarray, float]:
+    """Bone offsets scaled to de Leva's mean segment lengths, and the root position scale."""
+    table = DE_LEVA[sex]
+    geo = _Geometry(skeleton, anatomy, np.asarray(skeleton.offsets, dtype=np.float64))
+    trunk = trunk_length(sex) / max(geo.trunk_length, 1e-3)
+    scale_of = {"trunk": trunk, "lower_trunk": trunk, "upper_trunk": trunk, "head": trunk}
+    legs = []
+    for side, prefix in enumerate("lr"):
+        limbs = {
+            "thigh": (anatomy.hip[side], anatomy.knee[side]),
+            "shank": (anatomy.knee[side], anatomy.ankle[side]),
+            "upper_arm": (anatomy.shoulder[side], anatomy.elbow[side]),
+            "forearm": (anatomy.elbow[side], anatomy.wrist[side]),
+        }
+        measured = {kind: max(geo.length(a, b), 1e-3) for kind, (a, b) in limbs.items()}
+        for kind, length in measured.items():
+            scale_of[f"{prefix}_{kind}"] = table[kind].length_m / length
+        scale_of[f"{prefix}_foot"] = scale_of[f"{prefix}_shank"]
+        scale_of[f"{prefix}_hand"] = scale_of[f"{prefix}_forearm"]
+        legs.append(measured["thigh"] + measured["shank"])
+    offsets = np.array(skeleton.offsets, dtype=np.float64)
+    for j, parent in enumerate(skeleton.parents.tolist()):
+        if parent >= 0:
+            offsets[j] *= scale_of[anatomy.segment[parent]]
+    root_scale = (table["thigh"].length_m + table["shank"].length_m) / float(np.mean(legs))
+    return offsets, root_scale
+
+
+def _mass_sum(sex: str) -> float:
+    table = DE_LEVA[sex]
+    limbs = ("upper_arm", "forearm", "hand", "thigh", "shank", "foot")
+    return table["head"].mass + sum(table[k].mass for k in TRUNK_SEGMENTS) + 2 * sum(
+        table[k].mass for k in limbs
+    )
+
+
+def _share(
+    geo: _Geometry, items: dict[int, list[_Item]], bodies: list[int], mass: float
+) -> list[float]:
+    """Spread ``mass`` over ``bodies`` by bone length, at their bone midpoints."""
+    if not bodies:
+        return []
+    lengths = np.array([geo.bone_length(j) for j in bodies])
+    parts = (mass * lengths / float(lengths.sum())).tolist()
+    for j, part, length in zip(bodies, parts, lengths.tolist(), strict=True):
+        radius = 0.3 * max(length, 0.02)
+        items[j].append((part, geo.bone_midpoint(j), part * radius**2 * np.eye(3)))
+    return parts
+
+
+def _place_chain(
+    geo: _Geometry, items: dict[int, list[_Item]], params: SegmentParameters, mass: float,
+    a: int, b: int, length: float | None,
+) -> None:
+    """A limb segment from joint ``a`` to ``b``, its CoM at de Leva's fraction along the bones.
+
+    The carrier is the body whose bone holds that point; the CoM moves along the carrier's
+    bone (within it) so that the segment's, shares included, stays at de Leva's fraction.
+    """
+    path = geo.path(a, b)
+    bones = [geo.offsets[n] for n in [*path[1:], b]]
+    lengths = np.array([float(np.linalg.norm(v)) for v in bones])
+    ends = np.cumsum(lengths)
+    total = float(ends[-1])
+    where = params.com * total
+    carrier = min(int(np.searchsorted(ends, where - 1e-12)), len(path) - 1) if total > 0 else 0
+    others = [k for k in range(len(path)) if k != carrier]
+    parts = _share(geo, items, [path[k] for k in others], SHARE * mass if others else 0.0)
+    own = mass - sum(parts)
+    moment = sum(
+        part * float(ends[k] - 0.5 * lengths[k]) for k, part in zip(others, parts, strict=True)
+    )
+    start = float(ends[carrier] - lengths[carrier])
+    along = float(np.clip((mass * where - moment) / own, start, ends[carrier]))
+    joint = path[carrier]
+    axis = _unit(bones[carrier], geo.incoming(joint))
+    inertia = _limb_inertia(params, own, length if length is not None else total, axis)
+    items[joint].append((own, axis * (along - start), inertia))
+
+
+def _place_at(
+    geo: _Geometry, items: dict[int, list[_Item]], carrier: int, members: list[int],
+    mass: float, com: np.ndarray, inertia: np.ndarray,
+) -> None:
+    """A segment carried by one body (CoM and inertia given in its frame), the rest shared."""
+    others = [j for j in members if j != carrier]
+    own = mass - sum(_share(geo, items, others, SHARE * mass if others else 0.0))
+    items[carrier].append((own, com, inertia * (own / mass)))
+
+
+def _segment_items(
+    geo: _Geometry, config: BodyConfig
+) -> tuple[dict[int, list[_Item]], dict[str, float], dict[str, np.ndarray]]:
+    """Mass contributions per body, mass per segment, and the head/palm points for contacts."""
+    anatomy = geo.anatomy
+    table = DE_LEVA[config.sex]
+    scale = config.mass_kg / _mass_sum(config.sex)
+    canonical = config.body == "canonical"
+    labels = anatomy.segment
+    moving = anatomy.moving
+    items: dict[int, list[_Item]] = {j: [] for j in range(len(labels)) if moving[j]}
+    masses: dict[str, float] = {}
+    points: dict[str, np.ndarray] = {}
+
+    def members(name: str) -> list[int]:
+        return [j for j in range(len(labels)) if moving[j] and labels[j] == name]
+
+    for side, prefix in enumerate("lr"):
+        limbs = (
+            ("thigh", anatomy.hip[side], anatomy.knee[side]),
+            ("shank", anatomy.knee[side], anatomy.ankle[side]),
+            ("upper_arm", anatomy.shoulder[side], anatomy.elbow[side]),
+            ("forearm", anatomy.elbow[side], anatomy.wrist[side]),
+        )
+        for kind, a, b in limbs:
+            mass = table[kind].mass * scale
+            masses[f"{prefix}_{kind}"] = mass
+            _place_chain(geo, items, table[kind], mass, a, b,
+                         table[kind].length_m if canonical else None)
+
+        params = table["hand"]
+        wrist = anatomy.wrist[side]
+        carrier = geo.carrier(wrist)
+        forearm = geo.length(anatomy.elbow[side], wrist)
+        ratio = params.length_m / table["forearm"].length_m
+        length = params.length_m if canonical else forearm * ratio
+        axis = geo.hand_axis(side)
+        mass = params.mass * scale
+        masses[f"{prefix}_hand"] = mass
+        _place_at(geo, items, carrier, members(f"{prefix}_hand"), mass,
+                  params.com * length * axis, _limb_inertia(params, mass, length, axis))
+        points[f"{prefix}_palm"] = 0.5 * length * axis
+
+        params = table["foot"]
+        ankle = anatomy.ankle[side]
+        tip, ball = geo.foot(side)
+        if anatomy.standing:
+            heel, toe = _sole_points(geo, side)
+            heel_local, toe_local = geo.local(ankle, heel), geo.local(ankle, toe)
+        else:
+            first = ball if ball != ankle else tip
+            direction = geo.offsets[geo.path(ankle, first)[1]] if len(geo.path(ankle, first)) > 1 \
+                else geo.offsets[first]
+            axis = _unit(direction, geo.incoming(ankle))
+            reach = geo.length(ankle, tip) / 0.78
+            heel_local, toe_local = -0.22 * reach * axis, 0.78 * reach * axis
+        axis = _unit(toe_local - heel_local, geo.incoming(ankle))
+        span = float(np.linalg.norm(toe_local - heel_local))
+        length = params.length_m if canonical else span
+        mass = params.mass * scale
+        masses[f"{prefix}_foot"] = mass
+        _place_at(geo, items, ankle, members(f"{prefix}_foot"), mass,
+                  heel_local + params.com * span * axis, _limb_inertia(params, mass, length, axis))
+
+    fractions = np.cumsum([0.0] + [table[k].length_m for k in TRUNK_SEGMENTS])
+    fractions /= trunk_length(config.sex)
+    trunk_bodies = [
+        j for j in range(len(labels))
+        if moving[j] and labels[j] in ("trunk", "lower_trunk", "upper_trunk")
+    ]
+    part_of = {}
+    for j in trunk_bodies:
+        if labels[j] != "trunk":
+            part_of[j] = labels[j]
+            continue
+        midpoint = geo.positions[j] + geo.frames[j].apply(geo.bone_midpoint(j))
+        u = float(np.dot(midpoint - geo.midhip, geo.up)) / max(geo.trunk_length, 1e-6)
+        part = int(np.clip(np.searchsorted(fractions, u, side="right") - 1, 0, 2))
+        part_of[j] = TRUNK_SEGMENTS[part]
+    spine = [j for j in anatomy.spine if moving[j]]
+    full = trunk_length(config.sex) if canonical else geo.trunk_length
+    for part, kind in enumerate(TRUNK_SEGMENTS):
+        params = table[kind]
+        caudal = geo.midhip + fractions[part] * geo.trunk_length * geo.up
+        cranial = geo.midhip + fractions[part + 1] * geo.trunk_length * geo.up
+        com = cranial + params.com * (caudal - cranial)
+        mass = params.mass * scale
+        masses[kind] = mass
+        inertia = _inertia(mass, (fractions[part + 1] - fractions[part]) * full, [
+            (geo.forward, params.r_sagittal), (geo.left, params.r_transverse),
+            (geo.up, params.r_longitudinal),
+        ])
+        carrier = min(spine, key=lambda j: _bone_distance(geo, j, com))
+        rotation = geo.frames[carrier].as_matrix()
+        _place_at(geo, items, carrier, [j for j in trunk_bodies if part_of[j] == kind], mass,
+                  geo.local(carrier, com), rotation.T @ inertia @ rotation)
+
+    params = table["head"]
+    head = geo.carrier(anatomy.head)
+    reach = geo.spread(head)
+    length = params.length_m if canonical else (
+        geo.trunk_length * params.length_m / trunk_length(config.sex)
+    )
+    skull = float(np.linalg.norm(reach))
+    if skull < 0.03:
+        skull = 0.5 * length
+    axis = _unit(reach, geo.incoming(head))
+    side_axis = geo.local_direction(head, geo.left)
+    side_axis = _unit(side_axis - np.dot(side_axis, axis) * axis, _perpendicular(axis)[0])
+    mass = params.mass * scale
+    masses["head"] = mass
+    inertia = _inertia(mass, length, [
+        (np.cross(side_axis, axis), params.r_sagittal), (side_axis, params.r_transverse),
+        (axis, params.r_longitudinal),
+    ])
+    _place_at(geo, items, head, members("head"), mass, 0.4 * skull * axis, inertia)
+    points["head"] = 0.4 * skull * axis
+    return items, masses, points
+
+
+def _sole_points(geo: _Geometry, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-pose heel and toe-tip points on the sole of a standing skeleton's foot."""
+    ankle = geo.anatomy.ankle[side]
+    tip, ball = geo.foot(side)
+    p = geo.positions
+    sole = float(min(p[ball, 2], p[tip, 2]))
+    flat = np.array([p[tip, 0] - p[ankle, 0], p[tip, 1] - p[ankle, 1], 0.0])
+    reach = float(np.linalg.norm(flat)) / 0.78
+    heel = p[ankle] - 0.22 * reach * _unit(flat, geo.forward)
+    heel[2] = sole
+    toe = p[tip].copy()
+    toe[2] = sole
+    return heel, toe
+
+
+def _bone_distance(geo: _Geometry, joint: int, point: np.ndarray) -> float:
+    """Distance from a zero-pose point to the nearest bone of a body."""
+    a = geo.positions[joint]
+    best = float(np.linalg.norm(point - a))
+    for k in geo.children[joint]:
+        span = geo.positions[k] - a
+        denom = float(np.dot(span, span))
+        t = 0.0 if denom < 1e-12 else float(np.clip(np.dot(point - a, span) / denom, 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(point - (a + t * span))))
+    return best
+
+
+OTHER_PRIOR = 30.0
+"""Regularisation weight of non-foot contact points relative to foot points."""
+
+_CONTACT_SURFACE = {
+    "ankle": 0.07, "ball": 0.02, "tip": 0.02, "heel": 0.0, "ball_medial": 0.0,
+    "ball_lateral": 0.0, "sole_tip": 0.0, "palm": 0.03, "knee": 0.05, "elbow": 0.04,
+    "shoulder": 0.06, "pelvis": 0.10, "chest": 0.10, "head": 0.09,
+}
+"""Metres from each kind of contact point down to the skin that touches the ground."""
+
+_FOOT_KINDS = frozenset({"heel", "ball_medial", "ball_lateral", "sole_tip", "ankle", "ball", "tip"})
+
+
+def _contact_points(
+    geo: _Geometry, points: dict[str, np.ndarray]
+) -> list[tuple[str, int, np.ndarray, str]]:
+    """(name, body joint, point in that body's frame, kind) of every contact point."""
+    anatomy = geo.anatomy
+    result: list[tuple[str, int, np.ndarray, str]] = []
+    for side, prefix in enumerate("lr"):
+        ankle = anatomy.ankle[side]
+        tip, ball = geo.foot(side)
+        tip_body = geo.carrier(tip)
+        if anatomy.standing:
+            heel, toe = _sole_points(geo, side)
+            p = geo.positions
+            length = float(np.linalg.norm(toe - heel))
+            at_ball = p[ball].copy() if ball != tip else p[ankle] + 0.7 * (p[tip] - p[ankle])
+            at_ball[2] = heel[2]
+            medial = (-geo.left if prefix == "l" else geo.left) * 0.18 * length
+            result += [
+                (f"{prefix}_heel", ankle, geo.local(ankle, heel), "heel"),
+                (f"{prefix}_ball_medial", ankle, geo.local(ankle, at_ball + medial), "ball_medial"),
+                (f"{prefix}_ball_lateral", ankle, geo.local(ankle, at_ball - medial),
+                 "ball_lateral"),
+                (f"{prefix}_toe", tip_body, geo.local(tip_body, toe), "sole_tip"),
+            ]
+        else:
+            result.append((f"{prefix}_ankle", ankle, np.zeros(3), "ankle"))
+            if ball != tip:
+                result.append((f"{prefix}_ball", ankle, geo.local(ankle, geo.positions[ball]),
+                               "ball"))
+            result.append((f"{prefix}_toe", tip_body, geo.local(tip_body, geo.positions[tip]),
+                           "tip"))
+        wrist = geo.carrier(anatomy.wrist[side])
+        result += [
+            (f"{prefix}_palm", wrist, points[f"{prefix}_palm"], "palm"),
+            (f"{prefix}_knee", anatomy.knee[side], np.zeros(3), "knee"),
+            (f"{prefix}_elbow", anatomy.elbow[side], np.zeros(3), "elbow"),
+            (f"{prefix}_shoulder", anatomy.shoulder[side], np.zeros(3), "shoulder"),
+        ]
+    result += [
+        ("pelvis", 0, geo.local(0, geo.midhip), "pelvis"),
+        ("chest", geo.carrier(anatomy.chest), geo.local(geo.carrier(anatomy.chest),
+                                                        geo.positions[anatomy.chest]), "chest"),
+        ("head", geo.carrier(anatomy.head), points["head"], "head"),
+    ]
+    return result
+
+
+def _combine(items: list[_Item]) -> _Item:
+    total = sum(m for m, _, _ in items)
+    com = sum(m * x for m, x, _ in items) / total
+    inertia = total * _MIN_RADIUS**2 * np.eye(3)
+    for m, x, tensor in items:
+        d = x - com
+        inertia = inertia + tensor + m * (np.dot(d, d) * np.eye(3) - np.outer(d, d))
+    return float(total), com, inertia
+
+def _fmt(values: np.ndarray | list[float] | tuple[float, ...]) -> str:
+    return " ".join(f"{float(v):.9g}" for v in values)
+
+
+def _write_mjcf(
+    geo: _Geometry, inertials: dict[int, _Item], sites: dict[int, list[tuple[str, np.ndarray]]]
+) -> str:
+    skeleton = geo.skeleton
+    lines = [
+        f"<mujoco model={quoteattr('torquematch ' + skeleton.name)}>",
+        '  <compiler angle="radian" inertiafromgeom="false"/>',
+        f'  <option gravity="0 0 {-GRAVITY:g}">',
+        '    <flag contact="disable"/>',
+        "  </option>",
+        "  <worldbody>",
+    ]
+
+    def body(j: int, depth: int) -> None:
+        pad = "  " * depth
+        name = quoteattr(skeleton.joint_names[j])
+        pos = geo.offsets[j] if geo.parents[j] >= 0 else np.zeros(3)
+        rest = np.asarray(skeleton.rest_rotations[j], dtype=np.float64)
+        lines.append(f'{pad}<body name={name} pos="{_fmt(pos)}" quat="{_fmt(rest)}">')
+        if geo.parents[j] < 0:
+            lines.append(f'{pad}  <freejoint name="root"/>')
+        else:
+            lines.append(f'{pad}  <joint name={name} type="ball"/>')
+        mass, com, inertia = inertials[j]
+        full = [inertia[0, 0], inertia[1, 1], inertia[2, 2],
+                inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+        lines.append(
+            f'{pad}  <inertial pos="{_fmt(com)}" mass="{mass:.9g}" fullinertia="{_fmt(full)}"/>'
+        )
+        for k in geo.children[j]:
+            end = geo.local(j, geo.positions[k])
+            if np.linalg.norm(end) > 1e-4:
+                lines.append(
+                    f'{pad}  <geom type="capsule" fromto="0 0 0 {_fmt(end)}" size="0.02" '
+                    'contype="0" conaffinity="0" group="1"/>'
+                )
+        for site, where in sites.get(j, []):
+            lines.append(f'{pad}  <site name={quoteattr(site)} pos="{_fmt(where)}" size="0.01"/>')
+        for k in geo.children[j]:
+            if geo.anatomy.moving[k]:
+                body(k, depth + 1)
+        lines.append(f"{pad}</body>")
+
+    body(0, 2)
+    lines += ["  </worldbody>", "</mujoco>", ""]
+    return "\n".join(lines)
+
+
+def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyModel:
+    """The MuJoCo body of ``skeleton`` (see the module docstring).
+
+    Raises
+    ------
+    ValueError
+        If the skeleton's semantic joints do not form a humanoid (see `anthropometry.analyse`)
+        or MuJoCo rejects the model.
+    """
+    config = BodyConfig() if config is None else config
+    anatomy = analyse(skeleton)
+    if config.body == "canonical":
+        offsets, root_scale = _canonical_offsets(skeleton, anatomy, config.sex)
+    else:
+        offsets, root_scale = np.array(skeleton.offsets, dtype=np.float64), 1.0
+    geo = _Geometry(skeleton, anatomy, offsets)
+    items, masses, points = _segment_items(geo, config)
+    inertials = {j: _combine(parts) for j, parts in items.items()}
+
+    sites: dict[int, list[tuple[str, np.ndarray]]] = {}
+    for j, name in enumerate(skeleton.joint_names):
+        if not anatomy.moving[j]:
+            carrier = geo.carrier(j)
+            sites.setdefault(carrier, []).append((name, geo.local(carrier, geo.positions[j])))
+    for name, j in zip(SEMANTIC_JOINTS, skeleton.semantic.tolist(), strict=True):
+        carrier = geo.carrier(j)
+        sites.setdefault(carrier, []).append(
+            (f"semantic_{name}", geo.local(carrier, geo.positions[j]))
+        )
+    contacts = []
+    for name, joint, where, kind in _contact_points(geo, points):
+        sites.setdefault(joint, []).append((f"contact_{name}", where))
+        prior = 1.0 if kind in _FOOT_KINDS else OTHER_PRIOR
+        contacts.append(ContactPoint(name, joint, where, _CONTACT_SURFACE[kind], prior))
+
+    xml = _write_mjcf(geo, inertials, sites)
+    try:
+        model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as error:
+        raise ValueError(f"skeleton {skeleton.name!r}: MuJoCo rejects its body: {error}") from error
+
+    def find(kind: mujoco.mjtObj, name: str) -> int:
+        return int(mujoco.mj_name2id(model, kind, name))
+
+    names = skeleton.joint_names
+    balls = [j for j in range(len(names)) if anatomy.moving[j] and geo.parents[j] >= 0]
+    joint_ids = [find(mujoco.mjtObj.mjOBJ_JOINT, names[j]) for j in balls]
+    order = np.argsort([int(model.jnt_qposadr[i]) for i in joint_ids], kind="stable")
+    balls = [balls[i] for i in order]
+    joint_ids = [joint_ids[i] for i in order]
+    ball_index = {j: k for k, j in enumerate(balls)}
+    ball_body = np.array([find(mujoco.mjtObj.mjOBJ_BODY, names[j]) for j in balls], dtype=np.int64)
+    contact_body = np.array(
+        [find(mujoco.mjtObj.mjOBJ_BODY, names[c.joint]) for c in contacts], dtype=np.int64
+    )
+    in_subtree = np.zeros((len(balls), len(contacts)), dtype=bool)
+    for c, b in enumerate(contact_body.tolist()):
+        chain = set()
+        while b > 0:
+            chain.add(b)
+            b = int(model.body_parentid[b])
+        in_subtree[:, c] = [int(k) in chain for k in ball_body.tolist()]
+    root_rotation = geo.frames[0].as_matrix()
+    return BodyModel(
+        skeleton=skeleton,
+        config=config,
+        anatomy=anatomy,
+        xml=xml,
+        model=model,
+        offsets=offsets,
+        root_scale=float(root_scale),
+        ball_joints=np.array(balls, dtype=np.int64),
+        ball_qpos=np.array([model.jnt_qposadr[i] for i in joint_ids], dtype=np.int64),
+        ball_dof=np.array([model.jnt_dofadr[i] for i in joint_ids], dtype=np.int64),
+        ball_body=ball_body,
+        joint_body=np.array(
+            [find(mujoco.mjtObj.mjOBJ_BODY, names[geo.carrier(j)]) for j in range(len(names))],
+            dtype=np.int64,
+        ),
+        semantic_site=np.array(
+            [find(mujoco.mjtObj.mjOBJ_SITE, f"semantic_{n}") for n in SEMANTIC_JOINTS],
+            dtype=np.int64,
+        ),
+        semantic_ball=np.array(
+            [ball_index.get(geo.carrier(j), -1) for j in skeleton.semantic.tolist()],
+            dtype=np.int64,
+        ),
+        contacts=tuple(contacts),
+        contact_site=np.array(
+            [find(mujoco.mjtObj.mjOBJ_SITE, f"contact_{c.name}") for c in contacts], dtype=np.int64
+        ),
+        contact_body=contact_body,
+        contact_surface=np.array([c.surface for c in contacts]),
+        contact_prior=np.array([c.prior for c in contacts]),
+        contact_in_subtree=in_subtree,
+        heading_axes=root_rotation.T @ np.column_stack([geo.forward, geo.left, geo.up]),
+        segment_mass=masses,
+    )
+
+
+def qpos_from_poses(
+    body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray
+) -> np.ndarray:
+    """MuJoCo ``qpos`` of poses on the body's skeleton, vectorised over frames.
+
+    Parameters
+    ----------
+    root_positions : (T, 3) array_like
+        Metres, world frame (scaled by `BodyModel.root_scale`).
+    rotations : (T, J, 4) array_like
+        Local joint rotations, wxyz.
+
+    Returns
+    -------
+    (T, nq) ndarray
+        Root position and world rotation, then each ball joint's rotation.
+
+    Raises
+    ------
+    ValueError
+        If the shapes do not match the skeleton.
+    """
+    root_positions = np.asarray(root_positions, dtype=np.float64)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    joints = len(body.skeleton.joint_names)
+    if rotations.ndim != 3 or rotations.shape[1:] != (joints, 4):
+        raise ValueError(f"`rotations` must have shape (T, {joints}, 4), got {rotations.shape}")
+    if root_positions.shape != (rotations.shape[0], 3):
+        raise ValueError(
+            f"`root_positions` must have shape ({rotations.shape[0]}, 3), "
+            f"got {root_positions.shape}"
+        )
+    frames = rotations.shape[0]
+    qpos = np.empty((frames, body.model.nq))
+    qpos[:, 0:3] = root_positions * body.root_scale
+    rest = Rotation.from_quat(body.skeleton.rest_rotations[0], scalar_first=True)
+    if frames:
+        root = rest * Rotation.from_quat(rotations[:, 0], scalar_first=True)
+        qpos[:, 3:7] = root.as_quat(scalar_first=True)
+    columns = body.ball_qpos[:, None] + np.arange(4)
+    qpos[:, columns] = rotations[:, body.ball_joints]
+    return qpos
+
+
+def poses_from_qpos(body: BodyModel, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Root positions ``(T, 3)`` and local rotations ``(T, J, 4)`` of MuJoCo ``qpos`` ``(T, nq)``.
+
+    Joints without a ball joint (end sites, rigid small bones) get the identity rotation.
+    """
+    qpos = np.asarray(qpos, dtype=np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != body.model.nq:
+        raise ValueError(f"`qpos` must have shape (T, {body.model.nq}), got {qpos.shape}")
+    frames, joints = qpos.shape[0], len(body.skeleton.joint_names)
+    rotations = np.zeros((frames, joints, 4))
+    rotations[:, :, 0] = 1.0
+    rest = Rotation.from_quat(body.skeleton.rest_rotations[0], scalar_first=True)
+    if frames:
+        root = rest.inv() * Rotation.from_quat(qpos[:, 3:7], scalar_first=True)
+        rotations[:, 0] = root.as_quat(scalar_first=True)
+    columns = body.ball_qpos[:, None] + np.arange(4)
+    rotations[:, body.ball_joints] = qpos[:, columns]
+    return qpos[:, 0:3] / body.root_scale, rotations
