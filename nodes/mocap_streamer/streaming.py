@@ -2,8 +2,9 @@
 
 No ZeroMQ here; ``node.py`` drives these from its loop.
 
-- `ClipPlayer` says which frames of a clip are due after some elapsed time, for real-time
-  playback, a rate factor, or as fast as possible, looping or not.
+- `Schedule` says which items of a timed sequence are due after some elapsed time, for
+  real-time playback, a rate factor, or as fast as possible, looping or not; `ClipPlayer`
+  plays a clip's frames with it (bags are played with it too).
 - `BvhStream` parses a live BVH broadcast incrementally: the HIERARCHY (with ``MOTION``,
   optionally ``Frames:`` and ``Frame Time:``), then one motion line per frame, the way mocap
   software (Axis Neuron, Motive, MotionBuilder plug-ins) streams a performance. A new
@@ -40,14 +41,68 @@ MAX_HEADER_LINES = 20_000
 """A HIERARCHY longer than this is an error."""
 
 
-class ClipPlayer:
-    """Which frames of a clip are due, for a playback clock that starts at 0.
+class Schedule:
+    """Which items of a timed sequence are due, for a playback clock that starts at 0.
 
-    Frame ``k`` of pass ``n`` is due ``(n * frames + k) / (rate_hz * speed)`` seconds after
-    the start (one frame period separates the last frame of a pass from the first of the
-    next); ``speed == 0`` plays as fast as the caller asks. `Pose.frame` counts frames at
-    the clip's rate from ``first_frame``, ``Pose.time_ns`` is ``first_time_s`` plus
-    ``k / rate_hz``; both restart with each pass of a loop.
+    Item ``i`` of pass ``n`` is due at ``(n * period_s + times_s[i]) / speed`` seconds;
+    ``speed == 0`` hands items out as fast as the caller asks. Without ``loop`` there is one
+    pass. Indices returned by `take` count across passes (``index % len(times_s)`` is the
+    item).
+    """
+
+    def __init__(
+        self, times_s: np.ndarray, *, period_s: float, speed: float = 1.0, loop: bool = False
+    ) -> None:
+        if not (math.isfinite(speed) and speed >= 0):
+            raise ValueError(f"`speed` must be >= 0 (0 = as fast as possible), got {speed}")
+        times = np.asarray(times_s, dtype=np.float64)
+        if times.ndim != 1 or len(times) == 0 or (np.diff(times) < 0).any():
+            raise ValueError("`times_s` must be a non-empty, non-decreasing 1-D array")
+        if loop and not period_s > times[-1] - times[0]:
+            raise ValueError(f"`period_s` must exceed the span of `times_s`, got {period_s}")
+        self.times = times - times[0]
+        self.period_s = period_s
+        self.speed = speed
+        self.loop = loop
+        self.next_index = 0
+
+    @property
+    def count(self) -> int:
+        """Items per pass."""
+        return len(self.times)
+
+    @property
+    def finished(self) -> bool:
+        """True once every item has been handed out (never when looping)."""
+        return not self.loop and self.next_index >= self.count
+
+    def due_s(self, index: int) -> float:
+        """Playback time at which overall item ``index`` is due (``speed > 0``)."""
+        passes, item = divmod(index, self.count)
+        return (passes * self.period_s + float(self.times[item])) / self.speed
+
+    def take(self, elapsed_s: float, *, limit: int) -> range:
+        """Overall indices due by ``elapsed_s`` and not taken before, at most ``limit``."""
+        stop = self.next_index + limit
+        if not self.loop:
+            stop = min(stop, self.count)
+        if self.speed > 0:
+            due = self.next_index
+            while due < stop and self.due_s(due) <= elapsed_s + 1e-9:
+                due += 1
+            stop = due
+        taken = range(self.next_index, stop)
+        self.next_index = max(self.next_index, stop)
+        return taken
+
+
+class ClipPlayer:
+    """Frames of a clip as `Pose` messages, on a `Schedule` at the clip's rate.
+
+    Frame ``k`` is due ``k / (rate_hz * speed)`` seconds after the start, and a loop's next
+    pass one frame period after the last frame. `Pose.frame` is ``first_frame + k`` and
+    `Pose.time_ns` is ``first_time_s + k / rate_hz`` (the capture time, whatever the speed);
+    both restart with each pass of a loop.
     """
 
     def __init__(
@@ -59,37 +114,31 @@ class ClipPlayer:
         first_frame: int = 0,
         first_time_s: float = 0.0,
     ) -> None:
-        if not (math.isfinite(speed) and speed >= 0):
-            raise ValueError(f"`speed` must be >= 0 (0 = as fast as possible), got {speed}")
         self.motion = motion
-        self.speed = speed
-        self.loop = loop
+        self.schedule = Schedule(
+            np.arange(motion.frames) / motion.rate_hz,
+            period_s=motion.frames / motion.rate_hz,
+            speed=speed,
+            loop=loop,
+        )
         self.first_frame = first_frame
         self.first_time_s = first_time_s
         self.fingerprint = motion.skeleton.fingerprint()
-        self.next_index = 0
 
     @property
     def finished(self) -> bool:
         """True once every frame has been handed out (never when looping)."""
-        return not self.loop and self.next_index >= self.motion.frames
-
-    def due_count(self, elapsed_s: float) -> int:
-        """How many frames in total are due after ``elapsed_s`` (``speed > 0``)."""
-        count = math.floor(elapsed_s * self.motion.rate_hz * self.speed + 1e-9) + 1
-        return count if self.loop else min(count, self.motion.frames)
+        return self.schedule.finished
 
     def take(self, elapsed_s: float, *, limit: int) -> list[Pose]:
         """The frames due now that were not taken before, at most ``limit`` of them."""
-        if self.speed == 0:
-            stop = self.next_index + limit
-            if not self.loop:
-                stop = min(stop, self.motion.frames)
-        else:
-            stop = min(self.due_count(elapsed_s), self.next_index + limit)
-        poses = [self.pose(index) for index in range(self.next_index, stop)]
-        self.next_index = max(self.next_index, stop)
-        return poses
+        return [self.pose(index) for index in self.schedule.take(elapsed_s, limit=limit)]
+
+    def next_due_s(self) -> float | None:
+        """When the next frame is due (None when finished or playing as fast as possible)."""
+        if self.finished or self.schedule.speed == 0:
+            return None
+        return self.schedule.due_s(self.schedule.next_index)
 
     def pose(self, index: int) -> Pose:
         """The `Pose` of overall frame ``index`` (passes of a loop included)."""
