@@ -42,6 +42,16 @@ API
     The root rest rotation every reader uses: source +Z (facing) -> world +X, source +Y (up)
     -> world +Z, source +X (the performer's left) -> world +Y.
 
+Semantic joints (``skeleton.semantic``) are joints, i.e. pivots: for CMU/HDM05 ASF,
+``lwrist`` is the joint ``lwrist`` (the start of the wrist bone, the end of ``lradius``),
+``lankle`` is ``lfoot``, ``lelbow`` ``lradius``, ``lknee`` ``ltibia``, ``chest`` ``thorax``; for
+BVH the joint of that name (``LeftHand``, ``LeftFoot``, ``LeftForeArm``, ``LeftLeg``, the
+spine joint the arms branch from).
+
+The node (``node.py``, ``torquematch run mocap_streamer``) streams a file, a bag, a live
+BVH broadcast over TCP or another publisher's poses; ``streaming.py`` holds its pure parts
+(playback schedule, incremental BVH parser, reconnecting TCP client, pose validation).
+
 Conventions of the readers: joints are ordered parents first with the root at 0; BVH ``End
 Site`` blocks and the ends of ASF leaf bones are leaf joints ``<name>_end`` with identity
 rotation; ASF joints are world-aligned (joint ``j`` at the start of bone ``j``, rest

@@ -21,8 +21,9 @@ Publishes ``/mocap/skeleton`` (at start, whenever it changes, and every
   ``host``:``port`` and reconnects every ``reconnect_s`` after a refusal or a disconnect.
   Each connection sends the HIERARCHY (with ``MOTION`` and ``Frame Time:``) and then one
   motion line per frame; a new HIERARCHY replaces the skeleton, a bad line is counted
-  malformed and skipped. Frames are resampled to ``rate`` when it is set; their capture
-  time is their index over the stream's rate (``Frame Time``, else ``rate``, else 30 Hz).
+  malformed and skipped. Frames are resampled to ``rate`` when it is set; ``Pose.frame``
+  counts from 0 at each HIERARCHY (so at each connection) and the capture time is the frame
+  over the stream's rate (its ``Frame Time``, else ``rate``, else 30 Hz).
 - ``topic``: skeletons and poses from ``input_skeleton_topic`` / ``input_pose_topic`` (an
   external publisher), each pose checked against its skeleton (`validate_pose`: shapes,
   finite values, unit quaternions, renormalised) before it is republished; rejected ones
