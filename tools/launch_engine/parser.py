@@ -126,9 +126,9 @@ class Parser:
         for argument in missing:
             how = (f"give {argument.name}:=VALUE on the command line" if where is None
                    else f"give it in the arg list of the include at {where.file}:{where.line}")
-            about = f" ({argument.description})" if argument.description else ""
+            about = f"; it is {argument.description}" if argument.description else ""
             problems.extend(argument.entity.error(
-                f"is required and has no default{about}; {how}"
+                f"is required and has no default; {how}{about}"
             ).problems)
         if problems:
             raise LaunchError(problems)

@@ -86,8 +86,8 @@ def test_run_arguments_follow_the_process_contract() -> None:
 def test_missing_required_argument_is_listed_with_its_description() -> None:
     (problem,) = _problems(REPLAY)
     assert problem == (
-        "test.launch.yaml:2: arg 'clip': is required and has no default (the clip to play); "
-        "give clip:=VALUE on the command line"
+        "test.launch.yaml:2: arg 'clip': is required and has no default; "
+        "give clip:=VALUE on the command line; it is the clip to play"
     )
 
 

@@ -1,0 +1,196 @@
+"""``torquematch launch FILE [name:=value ...]``: start a graph from a launch file.
+
+The whole file (and every file it includes) is checked first; any problem is printed, one
+line each with file, line, entity and attribute, and nothing starts (exit 2). Then the bus
+proxy is started (unless ``--no-bus``) and every node as its own process
+(``torquematch run NODE --name ... --namespace ... --param ... --remap ...``) with
+``TORQUEMATCH_BUS`` set, their output lines prefixed with the node name. Ctrl-C (or
+SIGTERM) stops them all within about 2 s. Exit status: 0 after a requested stop or when
+every node ended well, 1 if a node without ``respawn`` failed, 2 for a bad launch file.
+
+The bus endpoints come from ``--bus PUB,SUB``, else ``TORQUEMATCH_BUS``, else the
+loopback default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import re
+import shlex
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from protocol.bus import BusEndpoints
+from tools.launch_engine import LaunchError, LaunchGraph, load
+from tools.launch_engine.supervisor import ProcessSpec, Supervisor
+
+logger = logging.getLogger(__name__)
+
+BUS_READY_TIMEOUT_S = 5.0
+_ASSIGNMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_]*):=(.*)\Z", re.DOTALL)
+
+
+def _assignment(text: str) -> tuple[str, str]:
+    match = _ASSIGNMENT.match(text)
+    if match is None:
+        raise argparse.ArgumentTypeError(f"expected name:=value, got {text!r}")
+    return match.group(1), match.group(2)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from error
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE", help="a *.launch.yaml file")
+    parser.add_argument("arguments", metavar="name:=value", nargs="*", type=_assignment,
+                        help="launch arguments")
+    parser.add_argument("--bus", metavar="PUB,SUB",
+                        help="bus endpoints (default: $TORQUEMATCH_BUS, else loopback)")
+    parser.add_argument("--no-bus", action="store_true",
+                        help="do not start a bus; attach the nodes to one already running")
+    shown = parser.add_mutually_exclusive_group()
+    shown.add_argument("--print", action="store_true", dest="print_graph",
+                       help="print the resolved graph as YAML and exit without starting it")
+    shown.add_argument("--check", action="store_true",
+                       help="only check the launch file; exit 0 if it is valid")
+    parser.add_argument("--stop-timeout", type=_positive, default=1.5, metavar="S",
+                        help="seconds between SIGINT and SIGKILL at shutdown (default 1.5)")
+
+
+def _cli(*words: str) -> tuple[str, ...]:
+    return (sys.executable, "-m", "tools.cli", *words)
+
+
+def _node_specs(graph: LaunchGraph) -> list[ProcessSpec]:
+    return [
+        ProcessSpec(
+            name=node.full_name.lstrip("/"),
+            argv=_cli("run", *node.run_arguments()),
+            respawn=node.respawn,
+            respawn_delay=node.respawn_delay,
+        )
+        for node in graph.nodes
+    ]
+
+
+def _graph_document(graph: LaunchGraph, bus: str, starts_bus: bool) -> dict[str, object]:
+    return {
+        "file": graph.file,
+        "arguments": dict(graph.arguments),
+        "bus": {"endpoints": bus, "started_by_launch": starts_bus},
+        "nodes": [
+            {
+                "name": node.full_name,
+                "exec": node.exec,
+                "params": dict(node.params),
+                "remaps": dict(node.remaps),
+                "respawn": node.respawn,
+                "respawn_delay": node.respawn_delay,
+                "origin": node.origin,
+                "command": shlex.join(["torquematch", "run", *node.run_arguments()]),
+            }
+            for node in graph.nodes
+        ],
+    }
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    match = re.match(r"tcp://(\[[^\]]+\]|[^:/]+):(\d+)\Z", endpoint)
+    if match is None:
+        return None
+    host = match.group(1).strip("[]")
+    return ("127.0.0.1" if host in ("*", "0.0.0.0") else host), int(match.group(2))
+
+
+def _listening(endpoint: str) -> bool:
+    if endpoint.startswith("ipc://"):
+        return Path(endpoint.removeprefix("ipc://")).exists()
+    address = _tcp_address(endpoint)
+    if address is None:
+        return True
+    try:
+        with socket.create_connection(address, timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def _wait_for_bus(endpoints: BusEndpoints, supervisor: Supervisor) -> None:
+    """Wait until the proxy listens, so the nodes' first messages are not lost."""
+    deadline = time.monotonic() + BUS_READY_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if all(_listening(e) for e in (endpoints.publish, endpoints.subscribe)):
+            return
+        if "bus" not in supervisor.pids():
+            break
+        time.sleep(0.02)
+    logger.warning("the bus is not listening on %s yet; starting the nodes anyway",
+                   str(endpoints))
+
+
+def main(args: argparse.Namespace) -> int:
+    given: dict[str, str] = {}
+    for name, value in args.arguments:
+        if name in given:
+            print(f"error: launch argument {name!r} is given twice", file=sys.stderr)
+            return 2
+        given[name] = value
+    try:
+        graph = load(args.file, arguments=given)
+        endpoints = (BusEndpoints.parse(args.bus) if args.bus
+                     else BusEndpoints.from_environment())
+    except LaunchError as error:
+        for problem in error.problems:
+            print(f"error: {problem}", file=sys.stderr)
+        return 2
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    bus = str(endpoints)
+    if not args.no_bus and any(node.full_name == "/bus" for node in graph.nodes):
+        print(f"error: {args.file}: the node name /bus is taken by the bus proxy; rename the "
+              "node or run with --no-bus", file=sys.stderr)
+        return 2
+    if args.print_graph:
+        yaml.safe_dump(_graph_document(graph, bus, not args.no_bus), sys.stdout,
+                       sort_keys=False, default_flow_style=False)
+        return 0
+    if args.check:
+        print(f"{args.file}: ok, {len(graph.nodes)} node(s)", file=sys.stderr)
+        return 0
+
+    env = {**os.environ, "TORQUEMATCH_BUS": bus, "PYTHONUNBUFFERED": "1"}
+    supervisor = Supervisor(env=env, stdout=sys.stdout, stderr=sys.stderr,
+                            stop_timeout=args.stop_timeout)
+
+    def stop(signum: int, frame: object) -> None:
+        supervisor.request_stop()
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if not args.no_bus:
+            supervisor.add(ProcessSpec(name="bus", argv=_cli("bus"), respawn=True,
+                                       stop_last=True))
+            _wait_for_bus(endpoints, supervisor)
+        for spec in _node_specs(graph) if not supervisor.stop_requested else ():
+            supervisor.add(spec)
+        logger.info("launched %d node(s) from %s on bus %s", len(graph.nodes), args.file, bus)
+        return supervisor.run()
+    finally:
+        supervisor.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
