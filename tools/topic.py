@@ -243,7 +243,7 @@ def _list(args: argparse.Namespace) -> int:
             topic, frames = received
             try:
                 header = decode_header(frames[0].bytes)
-            except ProtocolError:
+            except (ProtocolError, IndexError):
                 malformed += 1
                 continue
             _, count = seen.get(topic, ("", 0))
@@ -275,8 +275,7 @@ def _echo(args: argparse.Namespace) -> int:
             except MalformedMessage as error:
                 malformed += 1
                 last = time.monotonic()
-                print(f"topic echo: malformed message ({malformed} so far): {error}",
-                      file=sys.stderr)
+                print(f"topic echo: {error} ({malformed} malformed so far)", file=sys.stderr)
                 continue
             if received is None:
                 continue
@@ -302,17 +301,27 @@ def _hz(args: argparse.Namespace) -> int:
     start = time.monotonic()
     deadline = None if args.duration is None else start + args.duration
     next_report = start + 1.0
+    malformed = 0
     with Subscriber(_endpoints(args), topics=[args.topic]) as subscriber:
         while deadline is None or time.monotonic() < deadline:
             now = time.monotonic()
             until = next_report if deadline is None else min(next_report, deadline)
-            if subscriber.receive_frames(timeout_s=max(until - now, 0.001)) is not None:
-                meter.add(time.monotonic())
+            received = subscriber.receive_frames(timeout_s=max(until - now, 0.001))
+            if received is not None:
+                arrival = time.monotonic()
+                try:
+                    decode_header(received[1][0].bytes)
+                except (ProtocolError, IndexError):
+                    malformed += 1
+                else:
+                    meter.add(arrival)
             if time.monotonic() >= next_report:
                 next_report += 1.0
                 stats = meter.stats()
                 if stats is not None:
                     print(stats, flush=True)
+    if malformed:
+        print(f"topic hz: {malformed} malformed message(s) not counted", file=sys.stderr)
     stats = meter.stats()
     if stats is None:
         print(f"topic hz: fewer than two messages on {args.topic}", file=sys.stderr)

@@ -1,0 +1,129 @@
+"""``topic list``, ``echo`` and ``hz`` against a private bus fed by this test: fields, CSV,
+malformed messages counted but not fatal, timeouts."""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zmq
+
+from protocol.bus import BusEndpoints, Publisher
+from protocol.messages import Pose, Status
+from tools.launch_engine.testing import Command, free_bus
+
+RATE_HZ = 50.0
+
+
+def _pose(frame: int) -> Pose:
+    rotations = np.zeros((4, 4))
+    rotations[:, 0] = 1.0
+    return Pose(skeleton="feedface", clip="synthetic", frame=frame, time_ns=frame * 20_000_000,
+                root_position=np.array([0.25, -0.5, float(frame)]), rotations=rotations)
+
+
+class Feed:
+    """Publishes poses at `RATE_HZ` (every fifth one preceded by a garbage message on the
+    same topic) and a status now and then, from a thread."""
+
+    def __init__(self, bus: str) -> None:
+        endpoints = BusEndpoints.parse(bus)
+        self._publisher = Publisher(endpoints, source="/feed")
+        self._raw = zmq.Context.instance().socket(zmq.PUB)
+        self._raw.linger = 0
+        self._raw.connect(endpoints.publish)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        frame = 0
+        while not self._stop.is_set():
+            if frame % 5 == 4:
+                self._raw.send_multipart([b"/mocap/pose", b"\xc1 not msgpack", b"junk"])
+            self._publisher.publish("/mocap/pose", _pose(frame))
+            if frame % 25 == 0:
+                self._publisher.publish("/status", Status(
+                    node="/feed", pid=1, uptime_s=frame / RATE_HZ, received=0, sent=frame,
+                    dropped=0, malformed=0, state="running", detail=""))
+            frame += 1
+            self._stop.wait(max(0.0, start + frame / RATE_HZ - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._publisher.close()
+        self._raw.close(0)
+
+
+@pytest.fixture(scope="module")
+def bus() -> Iterator[str]:
+    endpoints = free_bus()
+    with Command("bus", "--bus", endpoints) as proxy:
+        proxy.wait_for_line(r'"publish"', timeout=20)
+        feed = Feed(endpoints)
+        try:
+            yield endpoints
+        finally:
+            feed.close()
+
+
+def test_list_shows_topics_types_and_counts(bus: str) -> None:
+    with Command("topic", "list", "--duration", "1", "--bus", bus) as command:
+        assert command.wait(20) == 0, command.stderr
+    lines = command.lines("out")
+    assert [line.split()[:2] for line in lines] == [["/mocap/pose", "[Pose]"],
+                                                    ["/status", "[Status]"]]
+    count = int(re.search(r"\[Pose\]\s+(\d+) messages", lines[0]).group(1))  # type: ignore[union-attr]
+    assert 30 <= count <= 60
+    assert re.fullmatch(r"topic list: \d+ malformed message\(s\) ignored", command.stderr)
+
+
+def test_echo_a_field_as_csv_and_survive_malformed_messages(bus: str) -> None:
+    with Command("topic", "echo", "/mocap/pose", "--field", "root_position", "--csv",
+                 "--bus", bus) as command:
+        command.wait_for_line(r"\(2 malformed so far\)", timeout=20, stream="err")
+        time.sleep(0.2)
+        command.interrupt()
+        assert command.wait(10) == 0
+    rows = [[float(value) for value in line.split(",")] for line in command.lines("out")]
+    assert len(rows) >= 5
+    assert all(row[:2] == [0.25, -0.5] and row[2].is_integer() for row in rows)
+    assert np.all(np.diff([row[2] for row in rows]) == 1)
+    assert "malformed message on /mocap/pose: header: " in command.stderr
+
+
+def test_echo_once_prints_one_whole_message(bus: str) -> None:
+    with Command("topic", "echo", "/mocap/pose", "--once", "--full", "--bus", bus) as command:
+        assert command.wait(20) == 0
+    lines = command.lines("out")
+    assert lines[:2] == ["skeleton: feedface", "clip: synthetic"]
+    assert lines[5] == "rotations: [" + ", ".join(["[1.0, 0.0, 0.0, 0.0]"] * 4) + "]"
+    assert lines[6:] == ["---"]
+
+
+def test_echo_of_an_unknown_field_says_what_exists(bus: str) -> None:
+    with Command("topic", "echo", "/mocap/pose", "--field", "root", "--bus", bus) as command:
+        assert command.wait(20) == 2
+    assert command.stderr.endswith("Pose has no field 'root'; it has: skeleton, clip, frame, "
+                                   "time_ns, root_position, rotations")
+
+
+def test_echo_times_out_on_a_silent_topic(bus: str) -> None:
+    with Command("topic", "echo", "/nobody", "--timeout", "0.5", "--bus", bus) as command:
+        assert command.wait(20) == 1
+    assert command.stderr == "topic echo: no message on /nobody within 0.5 s"
+
+
+def test_hz_of_the_feed(bus: str) -> None:
+    with Command("topic", "hz", "/mocap/pose", "--duration", "2.5", "--bus", bus) as command:
+        assert command.wait(20) == 0, command.stderr
+    rates = [float(x) for x in re.findall(r"average rate: ([0-9.]+)", command.stdout)]
+    assert rates and rates[-1] == pytest.approx(RATE_HZ, rel=0.05)
+    assert re.search(r"min: [0-9.]+s max: [0-9.]+s std dev: [0-9.]+s window: \d+",
+                     command.stdout)
