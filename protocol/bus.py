@@ -46,9 +46,9 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
-import msgpack
+import msgspec
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
@@ -669,22 +669,19 @@ def run_bus(endpoints: BusEndpoints, *, stop: threading.Event,
 # ---------------------------------------------------------------------------- services
 
 
-def _pack_envelope(first: int, second: int | str) -> bytes:
-    return msgpack.packb((first, second))  # type: ignore[no-any-return]
+_ENVELOPE_TEXT = Annotated[str, msgspec.Meta(max_length=DEFAULT_LIMITS.max_string_chars)]
+_REQUEST_ENVELOPE = msgspec.msgpack.Decoder(tuple[int, int])
+_REPLY_ENVELOPE = msgspec.msgpack.Decoder(tuple[int, _ENVELOPE_TEXT])
+_encode_envelope = msgspec.msgpack.Encoder().encode
 
 
-def _unpack_envelope(frame: Frame | zmq.Frame, second: type[Any]) -> tuple[int, Any]:
+def _unpack_envelope(frame: zmq.Frame, decoder: msgspec.msgpack.Decoder[Any],
+                     what: str) -> tuple[int, Any]:
     try:
-        value = msgpack.unpackb(frame, raw=False, use_list=False, max_bin_len=0,
-                                max_map_len=0, max_ext_len=0, max_array_len=2,
-                                max_str_len=DEFAULT_LIMITS.max_string_chars * 4)
-    except (ValueError, TypeError) as exc:
-        raise ProtocolError(f"service envelope: not valid msgpack ({exc})") from exc
-    if (type(value) is not tuple or len(value) != 2 or type(value[0]) is not int
-            or type(value[1]) is not second):
-        raise ProtocolError(f"service envelope: expected [request_id, "
-                            f"{second.__name__}], got {value!r:.60}")
-    return value[0], value[1]
+        value: tuple[int, Any] = decoder.decode(frame.buffer)
+    except msgspec.DecodeError as exc:
+        raise ProtocolError(f"service envelope: expected {what} ({exc})") from exc
+    return value
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -763,7 +760,8 @@ class ServiceServer:
             log.warning("service %s: empty request from %r", self.endpoint, client)
             return None
         try:
-            request_id, deadline_ns = _unpack_envelope(frames[1], int)
+            request_id, deadline_ns = _unpack_envelope(frames[1], _REQUEST_ENVELOPE,
+                                                       "[request_id, deadline_ns]")
         except ProtocolError as exc:
             self.malformed += 1
             log.warning("service %s: %s", self.endpoint, exc)
@@ -793,7 +791,7 @@ class ServiceServer:
         self._send(request.client, request.request_id, error or "error", None)
 
     def _send(self, client: bytes, request_id: int, error: str, msg: Message | None) -> None:
-        frames: list[Frame] = [client, _pack_envelope(request_id, error)]
+        frames: list[Frame] = [client, _encode_envelope((request_id, error))]
         if msg is not None:
             frames += encode(msg, seq=self._seq, stamp_ns=time.time_ns(), source=self.source,
                              limits=self.limits)
@@ -877,7 +875,7 @@ class ServiceClient:
         self._next_id += 1
         end = time.monotonic() + timeout_s
         deadline_ns = time.time_ns() + int(timeout_s * 1e9)
-        frames = [_pack_envelope(request_id, deadline_ns),
+        frames = [_encode_envelope((request_id, deadline_ns)),
                   *encode(request, seq=request_id, stamp_ns=time.time_ns(),
                           source=self.source, limits=self.limits)]
         while True:
@@ -902,7 +900,8 @@ class ServiceClient:
                         f"{timeout_s} s"
                     )
                 continue
-            reply_id, error = _unpack_envelope(reply[0], str)
+            reply_id, error = _unpack_envelope(reply[0], _REPLY_ENVELOPE,
+                                                "[request_id, error]")
             if reply_id != request_id:
                 log.debug("%s: discarded late reply %d", self.endpoint, reply_id)
                 continue

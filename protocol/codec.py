@@ -29,11 +29,13 @@ gives a writable copy). Strings are ``str``; ``tuple[str, ...]`` fields are tupl
 from __future__ import annotations
 
 import dataclasses
+import math
 import operator
+import re
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple
 
-import msgpack
+import msgspec
 import numpy as np
 
 from protocol.messages import (
@@ -153,6 +155,8 @@ def _describe(value: object) -> str:
     return f"{type(value).__name__} {text}"
 
 
+_ENCODE = msgspec.msgpack.Encoder().encode
+
 _STR, _INT, _FLOAT, _STRS, _ARRAY = range(5)
 _KINDS = {"str": _STR, "int": _INT, "float": _FLOAT, "tuple[str, ...]": _STRS, "np.ndarray": _ARRAY}
 
@@ -160,7 +164,8 @@ _KINDS = {"str": _STR, "int": _INT, "float": _FLOAT, "tuple[str, ...]": _STRS, "
 class _Field:
     """What the codec knows about one field of one message type."""
 
-    __slots__ = ("dims", "dtype", "itemsize", "kind", "label", "name", "shape_text", "symbol")
+    __slots__ = ("dims", "dtype", "itemsize", "kind", "label", "name", "shape_text", "shared",
+                 "symbol", "symbol_axes")
 
     def __init__(self, type_name: str, field: dataclasses.Field[Any]) -> None:
         self.name = field.name
@@ -182,21 +187,34 @@ class _Field:
             self.dtype, self.dims = np.dtype(spec[0]), spec[1]
         self.itemsize = self.dtype.itemsize
         self.shape_text = _shape_text(self.dims)
+        self.symbol_axes = tuple((axis, d) for axis, d in enumerate(self.dims)
+                                 if isinstance(d, str))
+        self.shared = False     # set by _Schema: a symbol of this field is in another field
+
+    def symbols(self) -> set[str]:
+        """The dimension symbols this field binds."""
+        return {self.symbol} if self.symbol else {d for _, d in self.symbol_axes}
 
 
 class _Schema:
     """Per message class: its fields in wire order and its cross-field check."""
 
-    __slots__ = ("check", "cls", "fields", "getter", "names", "post_init", "setters")
+    __slots__ = ("check", "cls", "fast", "fields", "getter", "names", "post", "post_init",
+                 "setters")
 
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
         self.fields = tuple(_Field(cls.TYPE, f) for f in dataclasses.fields(cls))
+        for field in self.fields:
+            others = set().union(*(f.symbols() for f in self.fields if f is not field))
+            field.shared = bool(field.symbols() & others)
+        self.post = tuple((i, f) for i, f in enumerate(self.fields) if f.kind in (_ARRAY, _STRS))
         self.names = tuple(f.name for f in self.fields)
         self.getter = operator.attrgetter(*self.names)
         self.setters = tuple(getattr(cls, name).__set__ for name in self.names)
         self.post_init: Callable[[Any], None] | None = getattr(cls, "__post_init__", None)
         self.check: Callable[[Any], None] | None = _CHECKS.get(cls)
+        self.fast = _FastPlan.of(self)
 
     def build(self, values: Sequence[object]) -> Any:
         """A message from checked field values, without the keyword-argument overhead of
@@ -207,6 +225,98 @@ class _Schema:
         if self.post_init is not None:
             self.post_init(msg)
         return msg
+
+
+_PYTHON_TYPES: dict[int, type[Any]] = {_STR: str, _INT: int, _FLOAT: float, _STRS: tuple,
+                                       _ARRAY: np.ndarray}
+
+
+class _FastArray(NamedTuple):
+    position: int                      # of the field in the payload
+    code: str
+    dtype: np.dtype[Any]
+    fixed: tuple[int, ...] | None     # the whole shape, when every dimension is fixed
+    trailing: tuple[int, ...]          # otherwise the fixed dimensions after the symbol
+    rank: int
+    dim_types: tuple[type[int], ...]
+    elements: int                      # of the whole array if fixed, else of one row
+    nbytes: int                        # likewise, in bytes
+
+
+class _FastPlan:
+    """`encode`'s checks folded into a few C-level comparisons, for the common, simple
+    messages (Pose, Features, Status): no str sequences, no cross-field check, arrays
+    either fixed or with one leading dimension that no other field shares.
+
+    `encode` returns None for anything unusual (a list instead of an array, another
+    dtype, a big array); `encode` then runs the field-by-field reference path, which
+    converts or raises the precise error. The unit tests hold the two paths to the same
+    bytes.
+    """
+
+    __slots__ = ("arrays", "int_index", "python_types", "str_index")
+
+    def __init__(self, schema: _Schema) -> None:
+        fields = schema.fields
+        self.python_types = tuple(_PYTHON_TYPES[f.kind] for f in fields)
+        self.str_index = tuple(i for i, f in enumerate(fields) if f.kind == _STR)
+        self.int_index = tuple(i for i, f in enumerate(fields) if f.kind == _INT)
+        arrays = []
+        for index, field in enumerate(fields):
+            if field.kind != _ARRAY:
+                continue
+            dims = field.dims
+            fixed = tuple(d for d in dims if isinstance(d, int))
+            whole = len(fixed) == len(dims)
+            elements = int(np.prod(fixed)) if fixed else 1
+            arrays.append(_FastArray(
+                index, field.dtype.str, field.dtype, fixed if whole else None,
+                () if whole else fixed, len(dims), (int,) * len(dims), elements,
+                elements * field.itemsize))
+        self.arrays = tuple(arrays)
+
+    @classmethod
+    def of(cls, schema: _Schema) -> _FastPlan | None:
+        """The plan for ``schema``, or None when it needs the reference path."""
+        if schema.check is not None or schema.post_init is not None:
+            return None
+        symbols: list[str] = []
+        for field in schema.fields:
+            if field.kind == _STRS:
+                return None
+            if field.kind == _ARRAY:
+                names = [d for d in field.dims if isinstance(d, str)]
+                if len(names) > 1 or (names and field.dims[0] != names[0]):
+                    return None
+                symbols += names
+        if len(symbols) != len(set(symbols)):
+            return None
+        return cls(schema)
+
+    def encode(self, values: tuple[Any, ...], limits: Limits) -> list[Any] | None:
+        if tuple(map(type, values)) != self.python_types:
+            return None
+        longest = limits.max_string_chars
+        for i in self.str_index:
+            if len(values[i]) > longest:
+                return None
+        for i in self.int_index:
+            if not _INT64_MIN <= values[i] <= _INT64_MAX:
+                return None
+        out = list(values)
+        most = limits.max_array_elements
+        for index, code, dtype, fixed, trailing, rank, _, elements, _ in self.arrays:
+            array = values[index]
+            shape = array.shape
+            if array.dtype != dtype or array.nbytes >= ZERO_COPY_BYTES:
+                return None
+            if fixed is not None:
+                if shape != fixed or elements > most:
+                    return None
+            elif len(shape) != rank or shape[1:] != trailing or shape[0] * elements > most:
+                return None
+            out[index] = (code, shape, array.tobytes())
+        return out
 
 
 def _check_skeleton(msg: Skeleton) -> None:
@@ -253,6 +363,9 @@ _CHECKS: dict[type[Any], Callable[[Any], None]] = {
 }
 _SCHEMAS: dict[str, _Schema] = {name: _Schema(cls) for name, cls in MESSAGE_TYPES.items()}
 _SCHEMAS_BY_CLASS: dict[type[Any], _Schema] = {s.cls: s for s in _SCHEMAS.values()}
+_SCHEMAS_BY_KEY: dict[tuple[object, ...], _Schema] = {
+    (s.cls.TYPE, s.cls.VERSION): s for s in _SCHEMAS.values()
+}
 _KNOWN_TYPES = ", ".join(_SCHEMAS)
 
 
@@ -264,23 +377,6 @@ def _frame_size(frame: object, index: int) -> int:
     except TypeError as exc:
         raise ProtocolError(f"frame {index}: expected a bytes-like object, got "
                             f"{type(frame).__name__}") from exc
-
-
-def _unpack(frame: object, what: str, limits: Limits) -> object:
-    try:
-        return msgpack.unpackb(
-            frame,
-            raw=False,
-            use_list=False,
-            strict_map_key=True,
-            max_str_len=limits.max_message_bytes,
-            max_bin_len=limits.max_message_bytes,
-            max_array_len=limits.max_sequence_length,
-            max_map_len=0,
-            max_ext_len=0,
-        )
-    except (ValueError, TypeError) as exc:
-        raise ProtocolError(f"{what}: not a valid msgpack value ({exc})") from exc
 
 
 # ----------------------------------------------------------------------------- encode
@@ -331,9 +427,30 @@ def encode(
             f"header.source: expected a str of at most {limits.max_string_chars} chars, "
             f"got {_describe(source)}"
         )
+    header: bytes = _ENCODE((cls.TYPE, cls.VERSION, seq, stamp_ns, source))
+    fast = schema.fast
+    wire = None if fast is None else fast.encode(schema.getter(msg), limits)
+    frames: list[Frame] = []
+    if wire is None:
+        wire = _encode_fields(schema, msg, frames, limits)
+    payload: bytes = _ENCODE(wire)
+    total = len(header) + len(payload)
+    for frame in frames:
+        total += memoryview(frame).nbytes
+    if total > limits.max_message_bytes:
+        raise ProtocolError(
+            f"{cls.TYPE}: message of {total} bytes exceeds the limit of "
+            f"{limits.max_message_bytes}"
+        )
+    return [header, payload, *frames]
+
+
+def _encode_fields(schema: _Schema, msg: Message, frames: list[Frame],
+                   limits: Limits) -> list[object]:
+    """The reference path of `encode`: the payload values, field by field, appending
+    big arrays to ``frames``."""
     values: list[object] = []
     converted: list[object] = []
-    frames: list[Frame] = []
     dims: dict[str, tuple[int, str]] = {}
     for field, value in zip(schema.fields, schema.getter(msg), strict=True):
         kind = field.kind
@@ -361,21 +478,13 @@ def encode(
                 frames.append(array.data.cast("B").toreadonly())
                 values.append((field.dtype.str, array.shape, len(frames) - 1))
             else:
-                values.append((field.dtype.str, array.shape, array.data))
+                values.append((field.dtype.str, array.shape, array.tobytes()))
             continue
         converted.append(value)
         values.append(value)
     if schema.check is not None:
         schema.check(schema.build(converted))
-    header = msgpack.packb((cls.TYPE, cls.VERSION, seq, stamp_ns, source))
-    payload = msgpack.packb(values)
-    total = len(header) + len(payload) + sum(memoryview(f).nbytes for f in frames)
-    if total > limits.max_message_bytes:
-        raise ProtocolError(
-            f"{cls.TYPE}: message of {total} bytes exceeds the limit of "
-            f"{limits.max_message_bytes}"
-        )
-    return [header, payload, *frames]
+    return values
 
 
 def _too_long(label: str, size: int, limit: int) -> ProtocolError:
@@ -459,6 +568,117 @@ def _as_array(field: _Field, value: object, dims: dict[str, tuple[int, str]],
 # ----------------------------------------------------------------------------- decode
 
 
+# ----------------------------------------------------------------------------- decode
+
+
+class _Decoders:
+    """msgspec decoders for one `Limits`: they check the wire types, lengths and ranges
+    in C; `decode` checks the rest (symbols, element counts, sizes, buffers) itself."""
+
+    def __init__(self, limits: Limits) -> None:
+        text: Any = Annotated[str, msgspec.Meta(max_length=limits.max_string_chars)]
+        int64: Any = Annotated[int, msgspec.Meta(ge=_INT64_MIN, le=_INT64_MAX)]
+        seq: Any = Annotated[int, msgspec.Meta(ge=0, le=_INT64_MAX)]
+        dim: Any = Annotated[int, msgspec.Meta(ge=0, le=limits.max_array_elements)]
+        strings: Any = Annotated[tuple[text, ...],
+                                 msgspec.Meta(max_length=limits.max_sequence_length)]
+        header: Any = tuple[str, int, seq, int64, text]
+        self.header = msgspec.msgpack.Decoder(header)
+        self.payloads = {
+            name: msgspec.msgpack.Decoder(_wire_struct(schema, text, int64, strings, dim))
+            for name, schema in _SCHEMAS.items()
+        }
+
+
+def _wire_struct(schema: _Schema, text: Any, int64: Any, strings: Any, dim: Any) -> Any:
+    """The msgspec Struct (array-like, no extra fields) that a payload must match."""
+    literal: Any = Literal
+    fixed_tuple: Any = tuple
+    fields: list[tuple[str, Any]] = []
+    for field in schema.fields:
+        wire: Any
+        if field.kind == _STR:
+            wire = text
+        elif field.kind == _INT:
+            wire = int64
+        elif field.kind == _FLOAT:
+            wire = float
+        elif field.kind == _STRS:
+            wire = strings
+        else:
+            shape = fixed_tuple[tuple(literal[d] if isinstance(d, int) else dim
+                                      for d in field.dims)]
+            wire = msgspec.defstruct(
+                f"{schema.cls.TYPE}_{field.name}",
+                [("dtype", literal[field.dtype.str]), ("shape", shape), ("data", bytes | int)],
+                array_like=True, forbid_unknown_fields=True,
+            )
+        fields.append((field.name, wire))
+    return msgspec.defstruct(f"{schema.cls.TYPE}Wire", fields, array_like=True,
+                             forbid_unknown_fields=True)
+
+
+_DECODERS: dict[Limits, _Decoders] = {}
+
+
+def _decoders(limits: Limits) -> _Decoders:
+    decoders = _DECODERS.get(limits)
+    if decoders is None:
+        decoders = _DECODERS[limits] = _Decoders(limits)
+    return decoders
+
+
+_DEFAULT_DECODERS = _decoders(DEFAULT_LIMITS)
+_AT = re.compile(r"^(.*?)(?: - at `\$((?:\[\d+\])*)`)?$", re.DOTALL)
+
+
+def _split(exc: msgspec.ValidationError) -> tuple[str, list[int]]:
+    """msgspec's message without its ``- at `$[i][j]``` suffix, and the path."""
+    match = _AT.match(str(exc))
+    text, path = (match.group(1), match.group(2) or "") if match else (str(exc), "")
+    text = text[:1].lower() + text[1:]
+    return text, [int(i) for i in re.findall(r"\d+", path)]
+
+
+def _peek(frame: Frame, path: Sequence[int]) -> object:
+    """The raw value at ``path`` in a payload, for an error message (None if unreachable)."""
+    try:
+        value: Any = msgspec.msgpack.decode(frame)
+        for index in path:
+            value = value[index]
+    except (msgspec.DecodeError, IndexError, KeyError, TypeError):
+        return None
+    return value
+
+
+_HEADER_FIELDS = Header._fields
+
+
+def _decode_header(frame: Frame, decoders: _Decoders) -> Header:
+    try:
+        value = decoders.header.decode(frame)
+    except msgspec.ValidationError as exc:
+        text, path = _split(exc)
+        where = f"header.{_HEADER_FIELDS[path[0]]}" if path else (
+            "header (expected [type, version, seq, stamp_ns, source])")
+        raise ProtocolError(f"{where}: {text}") from exc
+    except msgspec.DecodeError as exc:
+        raise ProtocolError(f"header: not valid msgpack ({exc})") from exc
+    schema = _SCHEMAS_BY_KEY.get(value[:2])
+    if schema is None:
+        type_name, version = value[0], value[1]
+        known = _SCHEMAS.get(type_name)
+        if known is None:
+            raise ProtocolError(f"header.type: unknown message type {type_name!r} "
+                                f"(known: {_KNOWN_TYPES})")
+        raise ProtocolError(f"header.version: unknown schema version {version} of "
+                            f"{type_name} (this build speaks version {known.cls.VERSION})")
+    return _new_header(Header, value)
+
+
+_new_header = tuple.__new__
+
+
 def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
     """The checked `Header` of a header frame (type and version must be known).
 
@@ -469,35 +689,7 @@ def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
     """
     if _frame_size(frame, 0) > limits.max_message_bytes:
         raise ProtocolError(f"header: frame exceeds the limit of {limits.max_message_bytes}")
-    return _header(_unpack(frame, "header", limits), limits)
-
-
-def _header(value: object, limits: Limits) -> Header:
-    if type(value) is not tuple or len(value) != 5:
-        raise ProtocolError(
-            f"header: expected [type, version, seq, stamp_ns, source], got {_describe(value)}"
-        )
-    type_name, version, seq, stamp_ns, source = value
-    schema = _SCHEMAS.get(type_name) if type(type_name) is str else None
-    if schema is None:
-        raise ProtocolError(
-            f"header.type: unknown message type {_describe(type_name)} (known: {_KNOWN_TYPES})"
-        )
-    if version != schema.cls.VERSION or type(version) is not int:
-        raise ProtocolError(
-            f"header.version: unknown schema version {_describe(version)} of {type_name} "
-            f"(this build speaks version {schema.cls.VERSION})"
-        )
-    if type(seq) is not int or not 0 <= seq <= _INT64_MAX:
-        raise ProtocolError(f"header.seq: expected an int in [0, 2**63), got {_describe(seq)}")
-    if type(stamp_ns) is not int or not _INT64_MIN <= stamp_ns <= _INT64_MAX:
-        raise ProtocolError(f"header.stamp_ns: expected an int64, got {_describe(stamp_ns)}")
-    if type(source) is not str or len(source) > limits.max_string_chars:
-        raise ProtocolError(
-            f"header.source: expected a str of at most {limits.max_string_chars} chars, "
-            f"got {_describe(source)}"
-        )
-    return Header(type_name, version, seq, stamp_ns, source)
+    return _decode_header(frame, _decoders(limits))
 
 
 def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple[Header, Message]:
@@ -527,85 +719,97 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         raise ProtocolError(
             f"message of {total} bytes exceeds the limit of {limits.max_message_bytes}"
         )
-    header = _header(_unpack(frames[0], "header", limits), limits)
+    decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
+    header = _decode_header(frames[0], decoders)
     schema = _SCHEMAS[header.type]
-    label = header.type
-    values = _unpack(frames[1], f"{label} payload", limits)
-    fields = schema.fields
-    if type(values) is not tuple or len(values) != len(fields):
-        got = f"{len(values)} fields" if type(values) is tuple else _describe(values)
-        raise ProtocolError(
-            f"{label}: expected {len(fields)} fields ({', '.join(schema.names)}), got {got}"
-        )
+    try:
+        wire = decoders.payloads[header.type].decode(frames[1])
+    except msgspec.ValidationError as exc:
+        raise _payload_error(schema, frames[1], exc) from exc
+    except msgspec.DecodeError as exc:
+        raise ProtocolError(f"{header.type} payload: not valid msgpack ({exc})") from exc
+    values = list(msgspec.structs.astuple(wire))
     buffers = frames[2:]
     used = 0
     dims: dict[str, tuple[int, str]] = {}
-    decoded: list[object] = []
-    for field, value in zip(fields, values, strict=True):
-        kind = field.kind
-        if kind == _STR:
-            if type(value) is not str:
-                raise ProtocolError(f"{field.label}: expected str, got {_describe(value)}")
-            if len(value) > limits.max_string_chars:
-                raise _too_long(field.label, len(value), limits.max_string_chars)
-        elif kind == _INT:
-            if type(value) is not int or not _INT64_MIN <= value <= _INT64_MAX:
-                raise ProtocolError(f"{field.label}: expected an int64, got {_describe(value)}")
-        elif kind == _FLOAT:
-            if type(value) is not float:
-                raise ProtocolError(f"{field.label}: expected float, got {_describe(value)}")
-        elif kind == _STRS:
-            _check_strings(field, value, dims, limits)
-        else:
-            value, taken = _decode_array(field, value, dims, buffers, used, limits)
-            used += taken
-        decoded.append(value)
+    for position, field in schema.post:
+        value = values[position]
+        if field.kind == _STRS:
+            if field.shared:
+                _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
+            continue
+        values[position], taken = _array(field, value.shape, value.data, dims, buffers, used,
+                                         limits)
+        used += taken
     if used != len(buffers):
         raise ProtocolError(
-            f"{label}: {len(buffers)} buffer frame(s) but {used} referenced by fields"
+            f"{header.type}: {len(buffers)} buffer frame(s) but {used} referenced by fields"
         )
-    msg = schema.build(decoded)
+    msg = schema.build(values)
     if schema.check is not None:
         schema.check(msg)
     return header, msg
 
 
-def _decode_array(field: _Field, value: object, dims: dict[str, tuple[int, str]],
-                  buffers: Sequence[Frame], used: int,
-                  limits: Limits) -> tuple[np.ndarray, int]:
-    """The array of one field and how many buffer frames it took (0 or 1); buffers are
-    referenced in order, ``used`` is the index the next one must have."""
-    if type(value) is not tuple or len(value) != 3:
-        raise ProtocolError(f"{field.label}: expected [dtype, shape, data], got "
-                            f"{_describe(value)}")
-    code, shape, data = value
-    if code != field.dtype.str:
+def _array(field: _Field, shape: tuple[int, ...], data: bytes | int,
+           dims: dict[str, tuple[int, str]], buffers: Sequence[Frame], used: int,
+           limits: Limits) -> tuple[np.ndarray, int]:
+    """The array of one decoded field and how many buffer frames it took (0 or 1);
+    buffers are referenced in order, ``used`` is the index the next one must have."""
+    if field.shared:
+        for axis, symbol in field.symbol_axes:
+            _bind(field, symbol, shape[axis], dims, _shape_text(shape))
+    count = math.prod(shape)
+    if (type(data) is bytes and count <= limits.max_array_elements
+            and len(data) == count * field.itemsize):
+        return np.ndarray(shape, field.dtype, data), 0
+    if count > limits.max_array_elements:
         raise ProtocolError(
-            f"{field.label}: expected dtype {field.dtype.str!r} ({field.dtype.name}), got "
-            f"{_describe(code)}"
+            f"{field.label}: {count} elements exceed the limit of {limits.max_array_elements}"
         )
-    if type(shape) is not tuple:
-        raise ProtocolError(f"{field.label}: expected a shape array, got {_describe(shape)}")
-    count = _check_shape(field, shape, dims, limits)
-    taken = 0
-    if type(data) is int:
-        if data != used or data >= len(buffers):
-            raise ProtocolError(
-                f"{field.label}: buffer frame {data} is not the next unused one "
-                f"({used} of {len(buffers)} sent)"
-            )
-        data = buffers[data]
-        taken = 1
-    elif type(data) is not bytes:
-        raise ProtocolError(f"{field.label}: expected bin data or a buffer index, got "
-                            f"{_describe(data)}")
-    size = memoryview(data).nbytes if taken else len(data)
+    if isinstance(data, bytes):
+        raise ProtocolError(
+            f"{field.label}: shape {_shape_text(shape)} of {field.dtype.name} needs "
+            f"{count * field.itemsize} bytes, got {len(data)}"
+        )
+    if data != used or data >= len(buffers):
+        raise ProtocolError(
+            f"{field.label}: buffer frame {data} is not the next unused one "
+            f"({used} of {len(buffers)} sent)"
+        )
+    buffer = buffers[data]
+    size = _frame_size(buffer, 2 + data)
     if size != count * field.itemsize:
         raise ProtocolError(
             f"{field.label}: shape {_shape_text(shape)} of {field.dtype.name} needs "
             f"{count * field.itemsize} bytes, got {size}"
         )
-    array: np.ndarray = np.ndarray(shape, field.dtype, data)
-    if taken:
-        array.flags.writeable = False
-    return array, taken
+    array: np.ndarray = np.ndarray(shape, field.dtype, buffer)
+    array.flags.writeable = False
+    return array, 1
+
+
+def _payload_error(schema: _Schema, payload: Frame, exc: msgspec.ValidationError) -> ProtocolError:
+    """A ProtocolError naming the field that msgspec rejected, with the offending value."""
+    text, path = _split(exc)
+    type_name = schema.cls.TYPE
+    if not path:
+        return ProtocolError(f"{type_name}: expected an array of {len(schema.fields)} fields "
+                             f"({', '.join(schema.names)}): {text}")
+    field = schema.fields[path[0]]
+    rest = path[1:]
+    if field.kind == _ARRAY and rest:
+        part = ("dtype", "shape", "data")[rest[0]] if rest[0] < 3 else ""
+        got = _peek(payload, path[:2])
+        if part == "dtype":
+            return ProtocolError(f"{field.label}: expected dtype {field.dtype.str!r} "
+                                 f"({field.dtype.name}), got {_describe(got)}")
+        if part == "shape":
+            shown = _shape_text(got) if isinstance(got, list) else _describe(got)
+            return ProtocolError(f"{field.label}: expected shape {field.shape_text}, got "
+                                 f"{shown} ({text})")
+        if part == "data":
+            return ProtocolError(f"{field.label}: data must be bin or a buffer index ({text})")
+    if field.kind == _STRS and rest:
+        return ProtocolError(f"{field.label}[{rest[0]}]: {text}")
+    return ProtocolError(f"{field.label}: {text}")
