@@ -129,17 +129,19 @@ def _listening(endpoint: str) -> bool:
         return False
 
 
-def _wait_for_bus(endpoints: BusEndpoints, supervisor: Supervisor) -> None:
-    """Wait until the proxy listens, so the nodes' first messages are not lost."""
+def _wait_for_bus(endpoints: BusEndpoints, supervisor: Supervisor) -> bool:
+    """Wait until the proxy listens, so the nodes' first messages are not lost; False if
+    it exited instead."""
     deadline = time.monotonic() + BUS_READY_TIMEOUT_S
     while time.monotonic() < deadline:
-        if all(_listening(e) for e in (endpoints.publish, endpoints.subscribe)):
-            return
         if "bus" not in supervisor.pids():
-            break
+            return False
+        if all(_listening(e) for e in (endpoints.publish, endpoints.subscribe)):
+            return True
         time.sleep(0.02)
-    logger.warning("the bus is not listening on %s yet; starting the nodes anyway",
-                   str(endpoints))
+    logger.warning("the bus is not listening on %s after %.0f s; starting the nodes anyway",
+                   endpoints, BUS_READY_TIMEOUT_S)
+    return True
 
 
 def main(args: argparse.Namespace) -> int:
@@ -183,9 +185,19 @@ def main(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if not args.no_bus:
+            taken = [e for e in (endpoints.publish, endpoints.subscribe)
+                     if _tcp_address(e) is not None and _listening(e)]
+            if taken:
+                print(f"error: something already listens on {', '.join(taken)} (another "
+                      "bus?); attach to it with --no-bus or choose endpoints with --bus",
+                      file=sys.stderr)
+                return 1
             supervisor.add(ProcessSpec(name="bus", argv=_cli("bus"), respawn=True,
                                        stop_last=True))
-            _wait_for_bus(endpoints, supervisor)
+            if not _wait_for_bus(endpoints, supervisor):
+                print(f"error: the bus did not start on {bus} (its output is above)",
+                      file=sys.stderr)
+                return 1
         for spec in _node_specs(graph) if not supervisor.stop_requested else ():
             supervisor.add(spec)
         logger.info("launched %d node(s) from %s on bus %s", len(graph.nodes), args.file, bus)
