@@ -43,10 +43,11 @@ def test_bus_option_wins_over_the_environment(capsys: pytest.CaptureFixture[str]
 def test_check_reports_every_problem_and_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["launch", REPLAY, "clp:=x", "--check"]) == 2
     err = capsys.readouterr().err.splitlines()
+    line = Path(REPLAY).read_text().splitlines().index("    name: clip")  # 1-based "- arg:"
     assert err == [
         f"error: {REPLAY}: command line: 'clp' is not an argument of {REPLAY}; it declares: "
         "clip, source, rate, speed, loop, exit_at_end, respawn",
-        f"error: {REPLAY}:10: arg 'clip': is required and has no default; give clip:=VALUE on "
+        f"error: {REPLAY}:{line}: arg 'clip': is required and has no default; give clip:=VALUE on "
         "the command line; it is the clip to replay, a .bvh or .amc file (.gz too) or an "
         ".mcap bag (source:=bag)",
     ]
