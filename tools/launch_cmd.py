@@ -5,11 +5,14 @@ line each with file, line, entity and attribute, and nothing starts (exit 2). Th
 proxy is started (unless ``--no-bus``) and every node as its own process
 (``torquematch run NODE --name ... --namespace ... --param ... --remap ...``) with
 ``TORQUEMATCH_BUS`` set, their output lines prefixed with the node name. Ctrl-C (or
-SIGTERM) stops them all within about 2 s. Exit status: 0 after a requested stop or when
-every node ended well, 1 if a node without ``respawn`` failed, 2 for a bad launch file.
+SIGTERM, or SIGHUP when the terminal closes) stops them all within about 2 s.
+
+Exit status: 0 after a requested stop or when every node ended well; 1 if a node without
+``respawn`` failed or the bus could not start; 2 for a bad launch file or arguments.
 
 The bus endpoints come from ``--bus PUB,SUB``, else ``TORQUEMATCH_BUS``, else the
-loopback default.
+loopback default. Launch arguments go before the options
+(``torquematch launch FILE clip:=x.amc --print``).
 """
 
 from __future__ import annotations
@@ -182,7 +185,8 @@ def main(args: argparse.Namespace) -> int:
     def stop(signum: int, frame: object) -> None:
         supervisor.request_stop()
 
-    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    previous = {sig: signal.signal(sig, stop) for sig in signals}
     try:
         if not args.no_bus:
             taken = [e for e in (endpoints.publish, endpoints.subscribe)

@@ -129,11 +129,19 @@ class Supervisor:
         }
 
     def _relay(self, name: str, stream: IO[bytes], sink: TextIO) -> None:
+        """Copy ``stream`` to ``sink`` line by line with the prefix; if ``sink`` breaks (a
+        closed pipe), keep draining ``stream`` so the child never blocks on a full pipe."""
+        writable = True
         for raw in iter(stream.readline, b""):
+            if not writable:
+                continue
             line = raw.decode("utf-8", errors="replace").rstrip("\n")
             with self._lock:
-                sink.write(f"[{name}] {line}\n")
-                sink.flush()
+                try:
+                    sink.write(f"[{name}] {line}\n")
+                    sink.flush()
+                except (OSError, ValueError):
+                    writable = False
         stream.close()
 
     def _start(self, child: _Child) -> None:

@@ -254,3 +254,30 @@ def test_two_processes_cannot_share_a_name() -> None:
             supervisor.add(ProcessSpec(name="p", argv=_python("pass")))
     finally:
         supervisor.stop()
+
+
+class _ClosedPipe(io.StringIO):
+    def write(self, text: str) -> int:
+        raise BrokenPipeError("the reader went away")
+
+
+def test_a_broken_output_does_not_block_the_children() -> None:
+    """With our stdout gone (``launch ... | head``), children must still be drained."""
+    supervisor = Supervisor(env=dict(os.environ), stdout=_ClosedPipe(), stderr=io.StringIO())
+    supervisor.add(ProcessSpec(name="chatty", argv=_python("""
+        for i in range(100_000):
+            print("line", i)
+    """)))
+    finished = threading.Event()
+
+    def run() -> None:
+        supervisor.run()
+        finished.set()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    try:
+        assert finished.wait(20.0), "the child blocked on a full pipe"
+    finally:
+        supervisor.request_stop()
+        thread.join(5.0)
