@@ -54,16 +54,22 @@ class Entity:
         self.type_name = type_name
         self.file = file
         self.line = line
+        self.label = type_name
         self._values: dict[str, yaml.Node] = {}
         self._key_lines: dict[str, int] = {}
         self._used: set[str] = set()
         defects: list[Problem] = []
         for key_node, value_node in node.value:
-            key = _construct_scalar(key_node) if isinstance(key_node, yaml.ScalarNode) else None
             key_line = key_node.start_mark.line + 1
+            try:
+                key = (_construct_scalar(key_node) if isinstance(key_node, yaml.ScalarNode)
+                       else None)
+            except ConstructorError:
+                key = None
             if not isinstance(key, str):
-                defects.append(self._problem(f"attribute names must be strings, got {key!r}",
-                                             line=key_line))
+                written = key_node.value if isinstance(key_node, yaml.ScalarNode) else key_node.id
+                defects.append(self._problem(
+                    f"attribute names must be plain strings, got {written!r}", line=key_line))
             elif key in self._values:
                 defects.append(self._problem("is given twice", attribute=key, line=key_line))
             else:
@@ -84,7 +90,7 @@ class Entity:
     def _problem(self, message: str, *, attribute: str = "", line: int | None = None) -> Problem:
         return Problem(
             file=self.file, line=self.line if line is None else line,
-            entity=getattr(self, "label", self.type_name), attribute=attribute, message=message,
+            entity=self.label, attribute=attribute, message=message,
         )
 
     def error(self, message: str, *, attribute: str = "") -> LaunchError:

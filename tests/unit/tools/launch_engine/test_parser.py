@@ -381,6 +381,11 @@ def test_include_of_a_missing_file_and_an_include_cycle(tmp_path: Path) -> None:
          "mappings"),
         ("launch:\n- arg: {name: 3}\n", "test.launch.yaml:2: arg '3': attribute 'name': must be "
                                         "a string, got 3"),
+        ("launch:\n- node: {exec: mocap_streamer, 3: x}\n",
+         "test.launch.yaml:2: node: attribute names must be plain strings, got '3'"),
+        ("launch:\n- node: {exec: !!python/name:os.system x}\n",
+         "test.launch.yaml:2: node 'x': attribute 'exec': cannot be read: could not determine a "
+         "constructor for the tag 'tag:yaml.org,2002:python/name:os.system'"),
     ],
 )
 def test_malformed_files(text: str, expected: str) -> None:
