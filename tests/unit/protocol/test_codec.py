@@ -1,0 +1,459 @@
+"""Round trips of every message type, edge cases, limits, and the errors the codec names."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from protocol import codec
+from protocol.codec import DEFAULT_LIMITS, Limits, ProtocolError, decode, decode_header, encode
+from protocol.messages import (
+    MESSAGE_TYPES,
+    SEMANTIC_JOINTS,
+    Features,
+    KnnReply,
+    KnnRequest,
+    Match,
+    Pose,
+    Skeleton,
+    Status,
+)
+
+PACK = msgspec.msgpack.Encoder().encode
+
+
+def skeleton(joints: int = 31, name: str = "cmu_asfamc/02/02.asf") -> Skeleton:
+    rotations = np.zeros((joints, 4))
+    rotations[:, 0] = 1.0
+    return Skeleton(
+        name=name, joint_names=tuple(f"joint{i}" for i in range(joints)),
+        parents=np.arange(-1, joints - 1, dtype=np.int32),
+        offsets=np.linspace(0, 1, joints * 3).reshape(joints, 3), rest_rotations=rotations,
+        semantic=np.arange(len(SEMANTIC_JOINTS), dtype=np.int32) % joints,
+    )
+
+
+def pose(joints: int = 31, **changes: object) -> Pose:
+    rng = np.random.default_rng(joints)
+    fields: dict[str, object] = dict(
+        skeleton="0123456789abcdef", clip="02_01", frame=12, time_ns=100_000_000,
+        root_position=rng.normal(size=3), rotations=rng.normal(size=(joints, 4)))
+    fields.update(changes)
+    return Pose(**fields)  # type: ignore[arg-type]
+
+
+def features() -> Features:
+    rng = np.random.default_rng(3)
+    return Features(skeleton="0123456789abcdef", clip="02_01", frame=3, time_ns=25_000_000,
+                    com=rng.normal(size=3), torques=rng.normal(size=(10, 3)),
+                    positions=rng.normal(size=(10, 3)), rotations=rng.normal(size=(10, 3)),
+                    contact_force=rng.normal(size=3), residual=rng.normal(size=6))
+
+
+def knn_request(rows: int = 4, feature_set: str = "T30") -> KnnRequest:
+    size = {"T30": 30, "C3": 3}[feature_set]
+    return KnnRequest(request_id=9, feature_set=feature_set, k=16,
+                      queries=np.arange(rows * size, dtype=np.float32).reshape(rows, size),
+                      deadline_ns=1_700_000_000_000_000_000)
+
+
+def knn_reply(rows: int = 4, k: int = 16) -> KnnReply:
+    distances = np.full((rows, k), np.inf, dtype=np.float32)
+    return KnnReply(request_id=9, distances=distances,
+                    rows=-np.ones((rows, k), dtype=np.int64), error="")
+
+
+def match(count: int = 3) -> Match:
+    return Match(clip="live", frame=480, time_ns=4_000_000_000,
+                 motions=tuple(f"motion{i}" for i in range(count)),
+                 labels=tuple("walking" for _ in range(count)),
+                 scores=np.linspace(0.1, 0.9, count, dtype=np.float32),
+                 spans=np.arange(count * 2, dtype=np.int32).reshape(count, 2))
+
+
+def status() -> Status:
+    return Status(node="/ns/echo", pid=1234, uptime_s=12.5, received=10, sent=9, dropped=1,
+                  malformed=2, state="running", detail="")
+
+
+EXAMPLES = {
+    "Skeleton": skeleton(), "Pose": pose(), "Features": features(),
+    "KnnRequest": knn_request(), "KnnReply": knn_reply(), "Match": match(), "Status": status(),
+}
+
+
+def assert_same(a: object, b: object) -> None:
+    """Field-by-field equality, arrays bitwise (so NaN == NaN) with dtype and shape."""
+    assert type(a) is type(b)
+    for field in dataclasses.fields(a):  # type: ignore[arg-type]
+        left, right = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(left, np.ndarray):
+            expected = np.ascontiguousarray(left, dtype=right.dtype)
+            assert right.shape == left.shape, field.name
+            assert right.tobytes() == expected.tobytes(), field.name
+        else:
+            assert left == right, field.name
+            assert type(left) is type(right), field.name
+
+
+def round_trip(msg: object, **kwargs: object) -> tuple[codec.Header, object]:
+    frames = encode(msg, seq=5, stamp_ns=123, source="/test", **kwargs)  # type: ignore[arg-type]
+    return decode([bytes(frame) for frame in frames], **kwargs)  # type: ignore[arg-type]
+
+
+def payload(msg: object) -> list[object]:
+    """The decoded-but-unchecked payload of ``msg``, to tamper with."""
+    frames = encode(msg, seq=0, stamp_ns=0, source="/t")  # type: ignore[arg-type]
+    return list(msgspec.msgpack.decode(frames[1]))
+
+
+def frames_with(msg: object, values: list[object]) -> list[bytes]:
+    frames = encode(msg, seq=0, stamp_ns=0, source="/t")  # type: ignore[arg-type]
+    return [bytes(frames[0]), PACK(values)]
+
+
+# ------------------------------------------------------------------------ round trips
+
+
+def test_every_message_type_has_an_example() -> None:
+    assert set(EXAMPLES) == set(MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_round_trip_every_type(name: str) -> None:
+    header, decoded = round_trip(EXAMPLES[name])
+    assert header == codec.Header(name, MESSAGE_TYPES[name].VERSION, 5, 123, "/test")
+    assert_same(EXAMPLES[name], decoded)
+
+
+def test_decoded_arrays_are_read_only_views() -> None:
+    _, decoded = round_trip(pose())
+    assert isinstance(decoded, Pose)
+    assert not decoded.rotations.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        decoded.rotations[0, 0] = 1.0
+    assert np.array(decoded.rotations).flags.writeable
+
+
+@pytest.mark.parametrize("joints", [0, 1, 31, 500])
+def test_pose_joint_counts(joints: int) -> None:
+    msg = pose(joints)
+    _, decoded = round_trip(msg)
+    assert_same(msg, decoded)
+
+
+def test_nan_and_infinities_survive() -> None:
+    rotations = np.array([[np.nan, np.inf, -np.inf, -0.0]])
+    _, decoded = round_trip(pose(1, rotations=rotations))
+    assert isinstance(decoded, Pose)
+    assert np.isnan(decoded.rotations[0, 0])
+    assert decoded.rotations[0, 1] == np.inf and decoded.rotations[0, 2] == -np.inf
+    assert math.copysign(1.0, decoded.rotations[0, 3]) == -1.0
+    _, again = round_trip(dataclasses.replace(status(), uptime_s=float("nan")))
+    assert isinstance(again, Status) and math.isnan(again.uptime_s)
+
+
+def test_unicode_strings() -> None:
+    clip = "Sprünge 跳跃 🕺 \u0000 tab\t"
+    _, decoded = round_trip(pose(clip=clip, skeleton="ß"))
+    assert isinstance(decoded, Pose)
+    assert decoded.clip == clip and decoded.skeleton == "ß"
+
+
+def test_empty_sequences_and_arrays() -> None:
+    msg = match(0)
+    _, decoded = round_trip(msg)
+    assert_same(msg, decoded)
+    _, reply = round_trip(knn_reply(rows=0, k=16))
+    assert isinstance(reply, KnnReply) and reply.distances.shape == (0, 16)
+
+
+def test_one_element_arrays() -> None:
+    msg = match(1)
+    _, decoded = round_trip(msg)
+    assert_same(msg, decoded)
+    assert isinstance(decoded, Match) and decoded.spans.shape == (1, 2)
+
+
+def test_big_arrays_travel_in_their_own_zero_copy_frame() -> None:
+    msg = knn_request(rows=1000)
+    frames = encode(msg, seq=0, stamp_ns=0, source="/t")
+    assert len(frames) == 3 and isinstance(frames[2], memoryview)
+    assert memoryview(frames[2]).nbytes == 1000 * 30 * 4
+    _, decoded = decode([bytes(f) for f in frames])
+    assert_same(msg, decoded)
+    assert isinstance(decoded, KnnRequest) and not decoded.queries.flags.writeable
+
+
+def test_encode_converts_safe_casts_and_lists() -> None:
+    _, decoded = round_trip(pose(2, rotations=[[1, 0, 0, 0], [1, 0, 0, 0]],
+                                 root_position=np.array([1, 2, 3], dtype=np.int64)))
+    assert isinstance(decoded, Pose)
+    assert decoded.rotations.dtype == np.float64 and decoded.rotations.shape == (2, 4)
+    _, big_endian = round_trip(pose(1, rotations=np.ones((1, 4), dtype=">f8")))
+    assert isinstance(big_endian, Pose) and big_endian.rotations.tolist() == [[1.0] * 4]
+    _, strided = round_trip(pose(3, rotations=np.arange(24.0).reshape(3, 8)[:, ::2]))
+    assert isinstance(strided, Pose)
+    assert strided.rotations.tolist() == np.arange(24.0).reshape(3, 8)[:, ::2].tolist()
+
+
+@pytest.mark.parametrize("msg", [pose(), features(), status(), pose(0), pose(5, clip="")])
+def test_fast_and_reference_encoders_agree(msg: object) -> None:
+    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
+    assert schema.fast is not None
+    fast = schema.fast.encode(schema.getter(msg), DEFAULT_LIMITS)
+    assert fast is not None
+    reference = codec._encode_fields(schema, msg, [], DEFAULT_LIMITS)  # type: ignore[arg-type]
+    assert PACK(fast) == PACK(reference)
+
+
+def test_decode_accepts_memoryviews_and_bytearrays() -> None:
+    frames = encode(pose(), seq=1, stamp_ns=2, source="/t")
+    header, decoded = decode([memoryview(bytes(frames[0])), bytearray(frames[1])])
+    assert header.seq == 1 and isinstance(decoded, Pose)
+
+
+def test_decode_header_alone() -> None:
+    frames = encode(match(), seq=77, stamp_ns=-5, source="/m")
+    assert decode_header(frames[0]) == codec.Header("Match", 1, 77, -5, "/m")
+
+
+# ------------------------------------------------------------------------------ limits
+
+
+def test_string_limit_exactly_at_and_one_over() -> None:
+    limits = Limits(max_string_chars=8)
+    _, decoded = round_trip(pose(clip="é" * 8, skeleton="s"), limits=limits)
+    assert isinstance(decoded, Pose) and decoded.clip == "é" * 8
+    with pytest.raises(ProtocolError, match=r"Pose\.clip: string of 9 chars exceeds the limit"):
+        encode(pose(clip="é" * 9, skeleton="s"), seq=0, stamp_ns=0, source="/t", limits=limits)
+    frames = encode(pose(clip="é" * 9, skeleton="s"), seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=r"Pose\.clip: .*length <= 8"):
+        decode(frames, limits=limits)
+
+
+def test_default_string_limit() -> None:
+    at = "x" * DEFAULT_LIMITS.max_string_chars
+    _, decoded = round_trip(pose(clip=at))
+    assert isinstance(decoded, Pose) and decoded.clip == at
+    with pytest.raises(ProtocolError, match=r"Pose\.clip"):
+        encode(pose(clip=at + "x"), seq=0, stamp_ns=0, source="/t")
+
+
+def test_sequence_limit_exactly_at_and_one_over() -> None:
+    limits = Limits(max_sequence_length=4)
+    _, decoded = round_trip(match(4), limits=limits)
+    assert isinstance(decoded, Match) and len(decoded.motions) == 4
+    with pytest.raises(ProtocolError, match=r"Match\.motions: 5 entries exceed the limit of 4"):
+        encode(match(5), seq=0, stamp_ns=0, source="/t", limits=limits)
+    with pytest.raises(ProtocolError, match=r"Match\.motions"):
+        decode(encode(match(5), seq=0, stamp_ns=0, source="/t"), limits=limits)
+
+
+def test_array_element_limit_exactly_at_and_one_over() -> None:
+    limits = Limits(max_array_elements=40)
+    _, decoded = round_trip(pose(10), limits=limits)
+    assert isinstance(decoded, Pose) and decoded.rotations.shape == (10, 4)
+    with pytest.raises(ProtocolError, match=r"Pose\.rotations: 44 elements exceed the limit"):
+        encode(pose(11), seq=0, stamp_ns=0, source="/t", limits=limits)
+    with pytest.raises(ProtocolError, match=r"Pose\.rotations: 44 elements exceed the limit"):
+        decode(encode(pose(11), seq=0, stamp_ns=0, source="/t"), limits=limits)
+
+
+def test_message_size_limit_exactly_at_and_one_over() -> None:
+    frames = encode(pose(), seq=0, stamp_ns=0, source="/t")
+    size = sum(len(f) for f in frames)
+    header, _ = decode(frames, limits=Limits(max_message_bytes=size))
+    assert header.type == "Pose"
+    with pytest.raises(ProtocolError, match=f"message of {size} bytes exceeds the limit"):
+        decode(frames, limits=Limits(max_message_bytes=size - 1))
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        encode(pose(), seq=0, stamp_ns=0, source="/t", limits=Limits(max_message_bytes=size - 1))
+
+
+def test_frame_count_limit() -> None:
+    frames = encode(pose(), seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match="message has 17 frame"):
+        decode([*frames, *([b""] * 15)])
+    with pytest.raises(ProtocolError, match="message has 1 frame"):
+        decode(frames[:1])
+
+
+@pytest.mark.parametrize("field", [f.name for f in dataclasses.fields(Limits)])
+def test_limits_are_validated(field: str) -> None:
+    with pytest.raises(ValueError, match=f"`{field}` must be an int >= 1"):
+        Limits(**{field: 0})
+
+
+# -------------------------------------------------------------------- errors by field
+
+
+@pytest.mark.parametrize(("change", "expected"), [
+    (dict(rotations=np.zeros((31, 3))), r"Pose\.rotations: expected shape \(J, 4\), got \(31, 3\)"),
+    (dict(root_position=np.zeros(4)), r"Pose\.root_position: expected shape \(3,\), got \(4,\)"),
+    (dict(rotations=np.zeros((31, 4, 1))), r"Pose\.rotations: expected shape \(J, 4\)"),
+    (dict(rotations=np.zeros((2, 4), dtype=complex)),
+     r"Pose\.rotations: expected dtype float64, got complex128"),
+    (dict(rotations="not an array"), r"Pose\.rotations: expected dtype float64, got str"),
+    (dict(frame="12"), r"Pose\.frame: expected int, got str '12'"),
+    (dict(frame=True), r"Pose\.frame: expected int, got bool"),
+    (dict(frame=2**63), r"Pose\.frame: 9223372036854775808 is outside the int64 range"),
+    (dict(clip=b"bytes"), r"Pose\.clip: expected str, got bytes"),
+])
+def test_encode_names_the_field(change: dict[str, object], expected: str) -> None:
+    with pytest.raises(ProtocolError, match=expected):
+        encode(pose(**change), seq=0, stamp_ns=0, source="/t")
+
+
+def test_encode_rejects_bad_header_values_and_non_messages() -> None:
+    with pytest.raises(ProtocolError, match=r"header\.seq"):
+        encode(pose(), seq=-1, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=r"header\.stamp_ns"):
+        encode(pose(), seq=0, stamp_ns=1.5, source="/t")  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match=r"header\.source"):
+        encode(pose(), seq=0, stamp_ns=0, source=None)  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match="cannot encode dict: not a message type"):
+        encode({"frame": 1}, seq=0, stamp_ns=0, source="/t")  # type: ignore[arg-type]
+
+
+def test_encode_checks_symbols_across_fields() -> None:
+    bad = dataclasses.replace(skeleton(5), offsets=np.zeros((4, 3)))
+    with pytest.raises(ProtocolError,
+                       match=r"Skeleton\.offsets: expected \(J, 3\) with J=5 \(from "
+                             r"Skeleton\.joint_names\), got \(4, 3\)"):
+        encode(bad, seq=0, stamp_ns=0, source="/t")
+    ragged = dataclasses.replace(match(2), labels=("a",))
+    with pytest.raises(ProtocolError, match=r"Match\.labels: expected M with M=2"):
+        encode(ragged, seq=0, stamp_ns=0, source="/t")
+
+
+@pytest.mark.parametrize(("change", "expected"), [
+    (dict(parents=np.array([0, 0, 1], dtype=np.int32)), "the root's parent must be -1"),
+    (dict(parents=np.array([-1, 2, 1], dtype=np.int32)), r"joint 1 has parent 2, expected"),
+    (dict(semantic=np.full(10, 3, dtype=np.int32)), r"lwrist -> 3, expected a joint index"),
+])
+def test_skeleton_indices_are_checked(change: dict[str, object], expected: str) -> None:
+    bad = dataclasses.replace(skeleton(3), **change)  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match=expected):
+        encode(bad, seq=0, stamp_ns=0, source="/t")
+    values = payload(skeleton(3))
+    field = [f.name for f in dataclasses.fields(Skeleton)].index(next(iter(change)))
+    array = np.asarray(next(iter(change.values())))
+    values[field] = [array.dtype.str, list(array.shape), array.tobytes()]
+    with pytest.raises(ProtocolError, match=expected):
+        decode(frames_with(skeleton(3), values))
+
+
+def test_knn_request_dimension_follows_the_feature_set() -> None:
+    bad = dataclasses.replace(knn_request(2, "T30"), feature_set="C3")
+    with pytest.raises(ProtocolError, match=r"KnnRequest\.queries: expected shape \(N, 3\)"):
+        encode(bad, seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=r"KnnRequest\.feature_set: unknown feature set"):
+        encode(dataclasses.replace(knn_request(), feature_set="T7"), seq=0, stamp_ns=0,
+               source="/t")
+    with pytest.raises(ProtocolError, match=r"KnnRequest\.k: must be >= 1"):
+        encode(dataclasses.replace(knn_request(), k=0), seq=0, stamp_ns=0, source="/t")
+
+
+def test_decode_unknown_type_and_version() -> None:
+    good = encode(pose(), seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Posture'"):
+        decode([PACK(("Posture", 1, 0, 0, "/t")), good[1]])
+    with pytest.raises(ProtocolError,
+                       match=r"header\.version: unknown schema version 2 of Pose "
+                             r"\(this build speaks version 1\)"):
+        decode([PACK(("Pose", 2, 0, 0, "/t")), good[1]])
+
+
+@pytest.mark.parametrize(("header", "expected"), [
+    (("Pose", 1, -1, 0, "/t"), r"header\.seq: expected `int` >= 0"),
+    (("Pose", 1, 0, 2**63, "/t"), r"header\.stamp_ns: expected `int` <= "),
+    (("Pose", 1, 0, 0, 5), r"header\.source: expected `str`, got `int`"),
+    (("Pose", 1, 0, 0), r"header \(expected \[type, version, seq, stamp_ns, source\]\)"),
+    ({"type": "Pose"}, r"header \(expected"),
+])
+def test_decode_bad_headers(header: object, expected: str) -> None:
+    good = encode(pose(), seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=expected):
+        decode([PACK(header), good[1]])
+
+
+def _field(name: str) -> int:
+    return [f.name for f in dataclasses.fields(Pose)].index(name)
+
+
+@pytest.mark.parametrize(("tamper", "expected"), [
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 3], b"\0" * 744]),
+     r"Pose\.rotations: expected shape \(J, 4\), got \(31, 3\)"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f4", [31, 4], b"\0" * 496]),
+     r"Pose\.rotations: expected dtype '<f8' \(float64\), got str '<f4'"),
+    (lambda v: v.__setitem__(_field("rotations"), ["|O", [31, 4], b"\0" * 992]),
+     r"Pose\.rotations: expected dtype '<f8'"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], b"\0" * 991]),
+     r"Pose\.rotations: shape \(31, 4\) of float64 needs 992 bytes, got 991"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [-1, 4], b""]),
+     r"Pose\.rotations: expected shape \(J, 4\), got \(-1, 4\)"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [2**40, 4], b""]),
+     r"Pose\.rotations: expected shape"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31.0, 4], b""]),
+     r"Pose\.rotations: expected shape"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], "text"]),
+     r"Pose\.rotations: data must be bin or a buffer index"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], 0]),
+     r"Pose\.rotations: buffer frame 0 is not the next unused one \(0 of 0 sent\)"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4]]),
+     r"Pose\.rotations: expected `array` of at least length 3, got 2"),
+    (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], b"", b""]),
+     r"Pose\.rotations: expected `array` of .*length 3"),
+    (lambda v: v.__setitem__(_field("frame"), "12"), r"Pose\.frame: expected `int`, got `str`"),
+    (lambda v: v.__setitem__(_field("frame"), True), r"Pose\.frame: expected `int`, got `bool`"),
+    (lambda v: v.__setitem__(_field("frame"), 2**64 - 1), r"Pose\.frame: expected `int` <= "),
+    (lambda v: v.__setitem__(_field("clip"), b"bin"), r"Pose\.clip: expected `str`, got `bytes`"),
+    (lambda v: v.__setitem__(_field("clip"), ["nested"]), r"Pose\.clip: expected `str`"),
+    (lambda v: v.append(1), r"Pose: expected an array of 6 fields \(skeleton, clip, frame, "),
+    (lambda v: v.pop(), r"Pose: expected an array of 6 fields"),
+])
+def test_decode_names_the_field(tamper: object, expected: str) -> None:
+    values = payload(pose())
+    tamper(values)  # type: ignore[operator]
+    with pytest.raises(ProtocolError, match=expected):
+        decode(frames_with(pose(), values))
+
+
+def test_decode_sequence_entries_and_symbols() -> None:
+    values = payload(match(2))
+    values[3] = ["a", 5]
+    with pytest.raises(ProtocolError, match=r"Match\.motions\[1\]: expected `str`, got `int`"):
+        decode(frames_with(match(2), values))
+    values = payload(match(2))
+    values[4] = ["only one"]
+    with pytest.raises(ProtocolError, match=r"Match\.labels: expected M with M=2 \(from "
+                                            r"Match\.motions\), got 1 entries"):
+        decode(frames_with(match(2), values))
+
+
+def test_decode_rejects_payload_of_another_type() -> None:
+    header = encode(pose(), seq=0, stamp_ns=0, source="/t")[0]
+    other = encode(status(), seq=0, stamp_ns=0, source="/t")[1]
+    with pytest.raises(ProtocolError, match=r"^Pose"):
+        decode([header, other])
+
+
+def test_decode_rejects_unreferenced_buffers_and_bad_frames() -> None:
+    frames = encode(pose(), seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=r"Pose: 1 buffer frame\(s\) but 0 referenced"):
+        decode([*frames, b"extra"])
+    big = encode(knn_request(1000), seq=0, stamp_ns=0, source="/t")
+    with pytest.raises(ProtocolError, match=r"KnnRequest\.queries: shape \(1000, 30\) of "
+                                            r"float32 needs 120000 bytes, got 119999"):
+        decode([big[0], big[1], bytes(big[2])[:-1]])
+    with pytest.raises(ProtocolError, match="frame 1: expected a bytes-like object, got int"):
+        decode([frames[0], 5])  # type: ignore[list-item]
+    with pytest.raises(ProtocolError, match="expected a list of frames"):
+        decode(b"".join(frames))  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match=r"Pose payload: not valid msgpack"):
+        decode([frames[0], frames[1][:-1]])

@@ -1,0 +1,271 @@
+"""Random and mutated frames: the decoder raises ProtocolError for every bad one, never
+anything else, and never hangs (seeded, so a failure reproduces)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterator
+
+import msgspec
+import numpy as np
+import pytest
+
+from protocol.codec import Limits, ProtocolError, decode, encode
+from tests.unit.protocol.test_codec import EXAMPLES, knn_request
+
+PACK = msgspec.msgpack.Encoder().encode
+SEED = 20240611
+PER_KIND = 1500
+LIMITS = Limits(max_message_bytes=1 << 20)
+
+Frames = list[bytes]
+
+
+def valid_encodings() -> list[Frames]:
+    """Every message type, plus a message with a zero-copy buffer frame."""
+    examples = [*EXAMPLES.values(), knn_request(rows=600)]
+    return [[bytes(f) for f in encode(msg, seq=i, stamp_ns=i, source="/fuzz")]  # type: ignore[arg-type]
+            for i, msg in enumerate(examples)]
+
+
+def random_bytes(rng: np.random.Generator, most: int = 300) -> bytes:
+    return rng.integers(0, 256, size=int(rng.integers(0, most)), dtype=np.uint8).tobytes()
+
+
+def pick(rng: np.random.Generator, items: list[Frames]) -> Frames:
+    return list(items[int(rng.integers(len(items)))])
+
+
+def pick_frame(rng: np.random.Generator, frames: Frames) -> int:
+    return int(rng.integers(len(frames)))
+
+
+# ------------------------------------------------------------- generators of bad input
+
+
+def garbage(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    return [random_bytes(rng) for _ in range(int(rng.integers(0, 5)))]
+
+
+def truncated(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    frames = pick(rng, valid)
+    index = int(rng.integers(2))
+    frames[index] = frames[index][: int(rng.integers(len(frames[index])))]
+    return frames
+
+
+def extended(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    frames = pick(rng, valid)
+    index = pick_frame(rng, frames)
+    frames[index] = frames[index] + random_bytes(rng, 16)[:1] + random_bytes(rng, 16)
+    if len(frames[index]) == len(pick(rng, valid)[0]):
+        frames.append(b"x")
+    return frames
+
+
+def dropped_or_extra_frames(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    frames = pick(rng, valid)
+    if rng.random() < 0.5 and len(frames) > 2:
+        return frames[:2]
+    if rng.random() < 0.5:
+        return frames[: int(rng.integers(0, 2))]
+    return [*frames, *(random_bytes(rng, 50) for _ in range(int(rng.integers(1, 15))))]
+
+
+def swapped(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    first, second = pick(rng, valid), pick(rng, valid)
+    while msgspec.msgpack.decode(first[0])[0] == msgspec.msgpack.decode(second[0])[0]:
+        second = pick(rng, valid)
+    return [first[0], *second[1:]]
+
+
+BAD_DTYPES: list[object] = ["<f4", ">f8", "|O", "<c16", "", "float64", "<f8\0", 5, None,
+                            b"<f8", ["<f8"], {"a": 1}, "<U8", "|V8", "<m8"]
+BAD_SHAPES: list[object] = [[-1], [2**40, 4], [2**63, 4], [2**64 - 1], [3.0], ["3"], [[3]],
+                            [], [1, 2, 3, 4, 5, 6, 7, 8, 9], None, 3, [True], [None, 4],
+                            [0, 0], [1 << 30, 1 << 30]]
+
+
+def bad_arrays(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    """A wrong dtype, shape or data size in one array field."""
+    frames = pick(rng, valid)
+    values = list(msgspec.msgpack.decode(frames[1]))
+    arrays = [i for i, v in enumerate(values)
+              if isinstance(v, list) and len(v) == 3 and isinstance(v[0], str)
+              and v[0][:1] in "<|"]
+    if not arrays:
+        return garbage(rng, valid)
+    index = arrays[int(rng.integers(len(arrays)))]
+    dtype, shape, data = values[index]
+    choice = int(rng.integers(4))
+    if choice == 0:
+        candidate = BAD_DTYPES[int(rng.integers(len(BAD_DTYPES)))]
+        dtype = candidate if candidate != dtype else "|O"
+    elif choice == 1:
+        candidate = BAD_SHAPES[int(rng.integers(len(BAD_SHAPES)))]
+        shape = candidate if candidate != shape else [-1]
+    elif choice == 2:
+        data = data + b"\0" if isinstance(data, bytes) and rng.random() < 0.5 else (
+            data[:-1] if isinstance(data, bytes) and data else b"\0" * 7)
+    else:
+        data = [-1, 1, 99, "x", None, 1.5][int(rng.integers(6))]
+    values[index] = [dtype, shape, data]
+    return [frames[0], PACK(values), *frames[2:]]
+
+
+HUGE_PREFIXES = [b"\xdd\xff\xff\xff\xff", b"\xdc\xff\xff", b"\xdb\xff\xff\xff\xff",
+                 b"\xc6\xff\xff\xff\xff", b"\xc5\xff\xff", b"\xdf\xff\xff\xff\xff",
+                 b"\xc9\xff\xff\xff\xff\x01", b"\xda\xff\xff"]
+
+
+def huge_sizes(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    """A msgpack array, map, str, bin or ext that declares gigabytes and holds little."""
+    frames = pick(rng, valid)
+    prefix = HUGE_PREFIXES[int(rng.integers(len(HUGE_PREFIXES)))]
+    index = int(rng.integers(2))
+    if rng.random() < 0.5:
+        frames[index] = prefix + random_bytes(rng, 40)
+    else:
+        values = list(msgspec.msgpack.decode(frames[1]))
+        position = int(rng.integers(len(values)))
+        packed = [PACK(v) for v in values]
+        packed[position] = prefix + random_bytes(rng, 8)
+        frames[1] = bytes([0x90 | len(values)]) + b"".join(packed)
+    return frames
+
+
+NESTINGS: list[Callable[[], object]] = [  # values of every msgpack kind
+    lambda: {"dtype": "<f8"}, lambda: [[[[[]]]]], lambda: msgspec.msgpack.Ext(1, b"x"),
+    lambda: [1, [2, [3, [4]]]], lambda: {"a": {"b": {}}}, lambda: 1.5, lambda: -7,
+    lambda: "x" * 10, lambda: b"\0" * 10, lambda: None, lambda: True, lambda: [],
+]
+
+
+def kind(value: object) -> str:
+    """The wire kind of a value, ints and floats together (a float field takes an int)."""
+    if isinstance(value, bool) or value is None:
+        return repr(value)
+    if isinstance(value, int | float):
+        return "number"
+    if isinstance(value, list | tuple):
+        return "array"
+    return type(value).__name__
+
+
+def other_kind(rng: np.random.Generator, original: object) -> object:
+    while True:
+        replacement = NESTINGS[int(rng.integers(len(NESTINGS)))]()
+        if kind(replacement) != kind(original):
+            return replacement
+
+
+def wrong_nesting(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    """A field, or an entry inside one, replaced by a value of another kind; or deep
+    nesting."""
+    frames = pick(rng, valid)
+    values = list(msgspec.msgpack.decode(frames[1]))
+    if rng.random() < 0.1:
+        depth = int(rng.integers(100, 5000))
+        return [frames[0], b"\x91" * depth + b"\x90", *frames[2:]]
+    position = int(rng.integers(len(values)))
+    original = values[position]
+    if rng.random() < 0.5 and isinstance(original, list) and original:
+        inner = list(original)
+        entry = int(rng.integers(len(inner)))
+        inner[entry] = other_kind(rng, inner[entry])
+        values[position] = inner
+    else:
+        values[position] = other_kind(rng, original)
+    return [frames[0], PACK(values), *frames[2:]]
+
+
+HEADER_BAD: list[list[object]] = [
+    [None, "Nope", 99, b"Pose", []],             # type
+    [99, -1, None, "1", 1.5],                    # version
+    [-1, 2**64 - 1, 1.5, None, "0"],             # seq
+    [2**64 - 1, 1.5, "x", None, []],             # stamp_ns
+    [None, 5, b"x", [], "x" * 5000],             # source
+]
+
+
+def header_tampering(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    frames = pick(rng, valid)
+    header = list(msgspec.msgpack.decode(frames[0]))
+    position = int(rng.integers(len(header) + 2))
+    if position == len(header):
+        header.append(0)
+    elif position > len(header):
+        header.pop()
+    else:
+        options = HEADER_BAD[position]
+        header[position] = options[int(rng.integers(len(options)))]
+    return [PACK(header), *frames[1:]]
+
+
+MUST_FAIL: dict[str, Callable[[np.random.Generator, list[Frames]], Frames]] = {
+    "garbage": garbage,
+    "truncated": truncated,
+    "extended": extended,
+    "frames": dropped_or_extra_frames,
+    "swapped": swapped,
+    "arrays": bad_arrays,
+    "huge": huge_sizes,
+    "nesting": wrong_nesting,
+    "header": header_tampering,
+}
+
+
+def bit_flips(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    """1 to 4 flipped bits anywhere: may still be a valid message (a flipped float)."""
+    frames = pick(rng, valid)
+    for _ in range(int(rng.integers(1, 5))):
+        index = pick_frame(rng, frames)
+        if not frames[index]:
+            continue
+        data = bytearray(frames[index])
+        data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+        frames[index] = bytes(data)
+    return frames
+
+
+def cases(kind: Callable[[np.random.Generator, list[Frames]], Frames],
+          seed: int) -> Iterator[Frames]:
+    rng = np.random.default_rng(seed)
+    valid = valid_encodings()
+    for _ in range(PER_KIND):
+        yield kind(rng, valid)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", sorted(MUST_FAIL))
+def test_bad_frames_raise_protocol_error(name: str) -> None:
+    seed = SEED + sorted(MUST_FAIL).index(name)
+    for number, frames in enumerate(cases(MUST_FAIL[name], seed)):
+        try:
+            decode(frames, limits=LIMITS)
+        except ProtocolError as exc:
+            assert str(exc), (name, number)
+            continue
+        pytest.fail(f"{name} case {number} (seed {seed}) decoded without error: "
+                    f"{[f[:40] for f in frames]}")
+
+
+def test_the_corpus_is_big_enough() -> None:
+    assert PER_KIND * len(MUST_FAIL) >= 10_000
+
+
+@pytest.mark.timeout(120)
+def test_bit_flips_decode_or_raise_protocol_error() -> None:
+    decoded = failed = 0
+    for frames in cases(bit_flips, SEED - 1):
+        try:
+            header, message = decode(frames, limits=LIMITS)
+        except ProtocolError:
+            failed += 1
+            continue
+        decoded += 1
+        again = encode(message, seq=header.seq, stamp_ns=header.stamp_ns, source=header.source)
+        assert type(decode(again)[1]) is type(message)
+        assert dataclasses.is_dataclass(message)
+    assert decoded + failed == PER_KIND
+    assert failed > PER_KIND // 10 and decoded > 0
