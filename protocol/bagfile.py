@@ -16,6 +16,12 @@ identical bytes. The layout, readable by standard MCAP tools:
   record. ``BagReader`` reads in file order and, where a file stops early or is damaged,
   stops there and says where in ``BagReader.damage`` instead of raising.
 
+Why a reader of our own on top of mcap's ``StreamReader``: on a cut file mcap's readers
+raise where the cut is (``EndOfFile``, or ``struct.error`` inside a record, since its
+stream returns short reads), after yielding what came before; ``make_reader`` picks the
+``SeekingReader``, whose ``get_summary`` fails outright on a file without its footer.
+``BagReader`` turns any of these into ``damage`` with the offset of the last whole record.
+
 This module knows frames only; decoding them is ``protocol.codec``'s job.
 """
 
