@@ -575,13 +575,16 @@ class BusProxy:
         """Bind both endpoints and start forwarding."""
         context = self._context = zmq.Context()
         keys = self.requested.keys
+        sockets: list[zmq.Socket[Any]] = []
         try:
             if keys is not None:
                 self._auth = keys.authenticator(context)
             xsub = _socket(context, zmq.XSUB, limits=self._limits, hwm=self._hwm,
                            receiving=True)
+            sockets.append(xsub)
             xpub = _socket(context, zmq.XPUB, limits=self._limits, hwm=self._hwm,
                            receiving=True)
+            sockets.append(xpub)
             xpub.setsockopt(zmq.MAXMSGSIZE, _CONTROL_FRAME_BYTES)
             if keys is not None:
                 keys.secure_server(xsub)
@@ -589,6 +592,8 @@ class BusProxy:
             publish = _bind(xsub, self.requested.publish, "bus publish endpoint")
             subscribe = _bind(xpub, self.requested.subscribe, "bus subscribe endpoint")
         except BaseException:
+            for sock in sockets:
+                sock.close(0)
             self._shutdown()
             raise
         self.endpoints = BusEndpoints(publish, subscribe, keys)

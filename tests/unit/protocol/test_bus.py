@@ -1,0 +1,346 @@
+"""Bus helpers on real loopback sockets in this process: endpoints, pub/sub through the
+proxy, malformed input, services with deadlines, CURVE."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+import zmq
+
+from protocol.bus import (
+    DEFAULT_BUS,
+    BusEndpoints,
+    BusError,
+    BusProxy,
+    KeyDirectory,
+    MalformedMessage,
+    Publisher,
+    Received,
+    ServiceClient,
+    ServiceError,
+    ServiceRequest,
+    ServiceServer,
+    ServiceTimeout,
+    Subscriber,
+    is_local_endpoint,
+)
+from protocol.codec import ProtocolError, encode
+from protocol.messages import KnnReply, KnnRequest, Message, Pose
+
+EPHEMERAL = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
+
+
+def pose(frame: int = 0) -> Pose:
+    return Pose(skeleton="s", clip="c", frame=frame, time_ns=0, root_position=np.zeros(3),
+                rotations=np.ones((2, 4)))
+
+
+def request(k: int = 2, rows: int = 3) -> KnnRequest:
+    return KnnRequest(request_id=1, feature_set="C3", k=k,
+                      queries=np.ones((rows, 3), np.float32), deadline_ns=0)
+
+
+def first_message(sub: Subscriber, send: Callable[[], object], timeout_s: float = 5.0) -> Received:
+    """Send until ``sub`` gets something (subscriptions take a moment to propagate)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        send()
+        got = sub.receive(0.05)
+        if got is not None:
+            return got
+    pytest.fail("no message arrived")
+
+
+@pytest.fixture
+def proxy() -> Iterator[BusProxy]:
+    with BusProxy(EPHEMERAL) as running:
+        yield running
+
+
+# ---------------------------------------------------------------------- endpoints
+
+
+@pytest.mark.parametrize(("endpoint", "local"), [
+    ("tcp://127.0.0.1:7511", True), ("tcp://127.3.2.1:1", True), ("tcp://localhost:1", True),
+    ("tcp://[::1]:1", True), ("ipc:///tmp/bus", True), ("inproc://bus", True),
+    ("tcp://10.0.0.2:7511", False), ("tcp://*:7511", False), ("tcp://0.0.0.0:1", False),
+    ("tcp://eth0:7511", False), ("tcp://example.org:1", False),
+    ("tcp://127.0.0.1:5;10.0.0.2:7511", False), ("pgm://eth0;239.1.1.1:5555", False),
+])
+def test_is_local_endpoint(endpoint: str, local: bool) -> None:
+    assert is_local_endpoint(endpoint) is local
+
+
+def test_parse_and_format() -> None:
+    endpoints = BusEndpoints.parse("tcp://127.0.0.1:1, tcp://127.0.0.1:2")
+    assert (endpoints.publish, endpoints.subscribe, endpoints.keys) == (
+        "tcp://127.0.0.1:1", "tcp://127.0.0.1:2", None)
+    assert str(endpoints) == "tcp://127.0.0.1:1,tcp://127.0.0.1:2"
+    curve = BusEndpoints.parse("tcp://10.0.0.2:1,tcp://10.0.0.2:2,curve=/etc/keys")
+    assert curve.keys == KeyDirectory(Path("/etc/keys"))
+    assert BusEndpoints.parse(str(curve)) == curve
+
+
+@pytest.mark.parametrize(("text", "expected"), [
+    ("tcp://127.0.0.1:1", "expected 'PUB,SUB'"),
+    ("a,b,c,d", "expected 'PUB,SUB'"),
+    ("tcp://127.0.0.1:1,tcp://127.0.0.1:2,keys=/x", "third part must be curve=DIR"),
+    ("udp://127.0.0.1:1,tcp://127.0.0.1:2", "unsupported transport 'udp'"),
+    ("127.0.0.1:1,tcp://127.0.0.1:2", "expected an endpoint like"),
+    ("tcp://127.0.0.1:1,tcp://127.0.0.1:1", "endpoints must differ"),
+    ("tcp://192.168.1.5:1,tcp://192.168.1.5:2", "crossing hosts requires CURVE keys"),
+    ("tcp://*:1,tcp://127.0.0.1:2", "tcp://\\*:1 is not a loopback or ipc endpoint"),
+])
+def test_parse_errors(text: str, expected: str) -> None:
+    with pytest.raises(ValueError, match=expected):
+        BusEndpoints.parse(text)
+
+
+def test_from_environment() -> None:
+    assert str(BusEndpoints.from_environment({})) == DEFAULT_BUS
+    assert str(BusEndpoints.from_environment({"TORQUEMATCH_BUS": " "})) == DEFAULT_BUS
+    custom = BusEndpoints.from_environment({"TORQUEMATCH_BUS": "ipc:///tmp/a,ipc:///tmp/b"})
+    assert custom.publish == "ipc:///tmp/a"
+    with pytest.raises(ValueError, match="TORQUEMATCH_BUS: bus spec 'x'"):
+        BusEndpoints.from_environment({"TORQUEMATCH_BUS": "x"})
+
+
+def test_services_refuse_off_host_endpoints_without_keys() -> None:
+    with pytest.raises(ValueError, match="requires CURVE keys"):
+        ServiceServer("tcp://*:5555", source="/s")
+    with pytest.raises(ValueError, match="requires CURVE keys"):
+        ServiceClient("tcp://10.1.1.1:5555", source="/c")
+
+
+# ------------------------------------------------------------------------- pub/sub
+
+
+def test_publish_subscribe_through_the_proxy(proxy: BusProxy) -> None:
+    with Subscriber(proxy.endpoints, ["/mocap/pose"]) as sub, \
+            Publisher(proxy.endpoints, source="/pub") as pub:
+        got = first_message(sub, lambda: pub.publish("/mocap/pose", pose(3)))
+        assert got.topic == "/mocap/pose" and got.header.source == "/pub"
+        assert isinstance(got.message, Pose) and got.message.frame == 3
+        assert pub.publish("/mocap/pose", pose(4)) == got.header.seq + 1
+        assert pub.publish("/features", pose(5)) == 0
+
+
+def test_topics_match_exactly(proxy: BusProxy) -> None:
+    with Subscriber(proxy.endpoints, ["/a"]) as sub, \
+            Publisher(proxy.endpoints, source="/pub") as pub:
+        first_message(sub, lambda: pub.publish("/a", pose()))
+        pub.publish("/ab", pose(1))
+        pub.publish("/a", pose(2))
+        got = sub.receive(2.0)
+        assert got is not None and got.topic == "/a" and got.message.frame == 2  # type: ignore[union-attr]
+        assert sub.topics == ("/a",)
+
+
+def test_receive_times_out(proxy: BusProxy) -> None:
+    with Subscriber(proxy.endpoints, ["/quiet"]) as sub:
+        start = time.monotonic()
+        assert sub.receive(0.2) is None
+        assert 0.15 < time.monotonic() - start < 2.0
+        assert sub.receive(0) is None
+
+
+def test_malformed_messages_raise_and_do_not_desynchronise(proxy: BusProxy) -> None:
+    raw = zmq.Context.instance().socket(zmq.PUB)
+    raw.linger = 0
+    raw.connect(proxy.endpoints.publish)
+    good = [bytes(f) for f in encode(pose(9), seq=12, stamp_ns=0, source="/raw")]
+    try:
+        with Subscriber(proxy.endpoints, ["/t"]) as sub:
+            first_message(sub, lambda: raw.send_multipart([b"/t", *good]))
+            raw.send_multipart([b"/t"])
+            raw.send_multipart([b"/t", good[0], b"\xc1"])
+            raw.send_multipart([b"/t", *([b"x"] * 30)])
+            raw.send_multipart([b"/t", *good])
+            errors = []
+            for _ in range(3):
+                with pytest.raises(MalformedMessage) as info:
+                    sub.receive(2.0)
+                errors.append(info.value)
+            assert all(e.topic == "/t" for e in errors)
+            assert errors[1].header is not None and errors[1].header.seq == 12
+            assert "seq 12 from '/raw'" in str(errors[1])
+            assert "more than 16 frames" in str(errors[2])
+            got = sub.receive(2.0)
+            assert got is not None and got.message.frame == 9  # type: ignore[union-attr]
+    finally:
+        raw.close()
+
+
+def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
+    with Subscriber(proxy.endpoints, all_topics=True) as sub, \
+            Publisher(proxy.endpoints, source="/pub") as pub:
+        first_message(sub, lambda: pub.publish("/x", pose()))
+        frames = encode(pose(5), seq=99, stamp_ns=1, source="/bag")
+        pub.publish_frames("/y", frames)
+        raw = sub.receive_raw(2.0)
+        assert raw == [b"/y", *(bytes(f) for f in frames)]
+        with pytest.raises(ProtocolError, match="expected a header and a payload"):
+            pub.publish_frames("/y", frames[:1])
+        with pytest.raises(ValueError, match="topics are absolute"):
+            pub.publish("relative", pose())
+
+
+def test_proxy_bind_conflict_is_a_bus_error(proxy: BusProxy) -> None:
+    taken = BusEndpoints(proxy.endpoints.publish, "tcp://127.0.0.1:*")
+    with pytest.raises(BusError, match="cannot bind"):
+        BusProxy(taken).start()
+
+
+# ------------------------------------------------------------------------- services
+
+
+class EchoService:
+    """A tiny kNN stand-in on a thread: replies with zeros; k=99 answers late, k=98 errors."""
+
+    def __init__(self, keys: KeyDirectory | None = None) -> None:
+        self.server = ServiceServer("tcp://127.0.0.1:*", source="/echo", keys=keys)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def handle(self, req: ServiceRequest) -> Message:
+        msg = req.message
+        assert isinstance(msg, KnnRequest)
+        if msg.k == 99:
+            time.sleep(0.3)
+        if msg.k == 98:
+            raise ValueError("k = 98 is not served")
+        rows = len(msg.queries)
+        return KnnReply(request_id=req.request_id, distances=np.zeros((rows, msg.k), np.float32),
+                        rows=np.arange(rows * msg.k, dtype=np.int64).reshape(rows, msg.k),
+                        error="")
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.server.serve(self.handle, timeout_s=0.05)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.server.close()
+
+
+@pytest.fixture
+def echo() -> Iterator[EchoService]:
+    service = EchoService()
+    yield service
+    service.close()
+
+
+def test_service_call(echo: EchoService) -> None:
+    with ServiceClient(echo.server.endpoint, source="/client") as client:
+        header, reply = client.call(request(k=4, rows=2), timeout_s=5)
+        assert header.type == "KnnReply" and header.source == "/echo"
+        assert isinstance(reply, KnnReply) and reply.rows.shape == (2, 4)
+
+
+def test_service_timeout_then_late_reply_is_discarded(echo: EchoService) -> None:
+    with ServiceClient(echo.server.endpoint, source="/client") as client:
+        client.call(request(), timeout_s=5)
+        start = time.monotonic()
+        with pytest.raises(ServiceTimeout, match=r"no reply to request 2 within 0\.1 s"):
+            client.call(request(k=99), timeout_s=0.1)
+        assert time.monotonic() - start < 1.0
+        _, reply = client.call(request(k=3), timeout_s=5)
+        assert isinstance(reply, KnnReply) and reply.rows.shape == (3, 3)
+
+
+def test_service_error_reply(echo: EchoService) -> None:
+    with ServiceClient(echo.server.endpoint, source="/client") as client, \
+            pytest.raises(ServiceError, match="k = 98 is not served"):
+        client.call(request(k=98), timeout_s=5)
+
+
+def test_malformed_requests_get_an_error_and_are_counted(echo: EchoService) -> None:
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.linger = 0
+    sock.connect(echo.server.endpoint)
+    try:
+        envelope = encode(pose(), seq=0, stamp_ns=0, source="/x")[0]
+        deadline = time.time_ns() + 5 * 10**9
+        sock.send_multipart([msgspec.msgpack.encode((7, deadline)), envelope,
+                             b"\xc1"])
+        assert sock.poll(5000)
+        reply = sock.recv_multipart()
+        assert "malformed request" in reply[0].decode(errors="replace")
+        sock.send_multipart([b"not an envelope"])
+        end = time.monotonic() + 5
+        while echo.server.malformed < 2 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert echo.server.malformed == 2
+    finally:
+        sock.close()
+
+
+def test_no_server_times_out_without_wedging() -> None:
+    with ServiceClient("tcp://127.0.0.1:9", source="/client") as client:
+        start = time.monotonic()
+        with pytest.raises(ServiceTimeout, match=r"no service connected within 0\.2 s"):
+            client.call(request(), timeout_s=0.2)
+        assert time.monotonic() - start < 1.5
+
+
+# ---------------------------------------------------------------------------- CURVE
+
+
+@pytest.fixture
+def keys(tmp_path: Path) -> KeyDirectory:
+    return KeyDirectory.generate(tmp_path / "keys")
+
+
+def test_generate_keys_layout(keys: KeyDirectory) -> None:
+    for name in ("server.key", "server.key_secret", "client.key", "client.key_secret",
+                 "authorized_clients/client.key"):
+        assert (keys.path / name).is_file(), name
+    assert (keys.path / "server.key_secret").stat().st_mode & 0o077 == 0
+    with pytest.raises(BusError, match="not overwriting keys"):
+        KeyDirectory.generate(keys.path)
+
+
+def test_curve_bus_accepts_authorised_clients_only(keys: KeyDirectory, tmp_path: Path) -> None:
+    secure = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", keys)
+    with BusProxy(secure) as proxy, Subscriber(proxy.endpoints, ["/secret"]) as sub, \
+                Publisher(proxy.endpoints, source="/pub") as pub:
+        got = first_message(sub, lambda: pub.publish("/secret", pose(1)))
+        assert got.message.frame == 1  # type: ignore[union-attr]
+        stranger_dir = tmp_path / "stranger"
+        stranger = KeyDirectory.generate(stranger_dir)
+        shutil.copy(keys.path / "server.key", stranger_dir / "server.key")
+        intruder = BusEndpoints(proxy.endpoints.publish, proxy.endpoints.subscribe, stranger)
+        with Subscriber(intruder, ["/secret"]) as eavesdropper:
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                pub.publish("/secret", pose(2))
+                assert eavesdropper.receive(0.05) is None
+            assert sub.receive(1.0) is not None
+
+
+def test_curve_service(keys: KeyDirectory) -> None:
+    service = EchoService(keys=keys)
+    try:
+        with ServiceClient(service.server.endpoint, source="/c", keys=keys) as client:
+            _, reply = client.call(request(k=2), timeout_s=5)
+            assert isinstance(reply, KnnReply)
+        with ServiceClient(service.server.endpoint, source="/c") as plain, \
+                pytest.raises(ServiceTimeout):
+            plain.call(request(), timeout_s=0.5)
+    finally:
+        service.close()
+
+
+def test_missing_key_files_are_named(tmp_path: Path) -> None:
+    empty = KeyDirectory(tmp_path)
+    with pytest.raises(BusError, match=r"server\.key: cannot read CURVE certificate"):
+        Publisher(BusEndpoints("tcp://127.0.0.1:1", "tcp://127.0.0.1:2", empty), source="/p")

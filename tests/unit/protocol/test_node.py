@@ -1,0 +1,269 @@
+"""The Node base on a FakeBus: dispatch, counters, heartbeat, timers, names, parameters."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.codec import Header, encode
+from protocol.messages import Pose, Status
+from protocol.node import (
+    HEARTBEAT_S,
+    ConfigError,
+    FakeBus,
+    Node,
+    build_config,
+    main,
+    parse_param,
+    parse_remap,
+    qualified_name,
+)
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class EchoConfig:
+    scale: float = 1.0
+    clip: str = "default"
+    loop: bool = False
+    frames: tuple[int, ...] = ()
+    names: tuple[str, ...] = ()
+    folder: Path | None = None
+    count: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.scale > 0:
+            raise ValueError(f"`scale` must be > 0, got {self.scale}")
+
+
+class EchoNode(Node):
+    """Republishes poses on ``out`` (relative); rejects negative frames; counts ticks."""
+
+    NAME = "echo"
+    Config = EchoConfig
+
+    def setup(self) -> None:
+        self.ticks: list[int] = []
+        self.headers: list[Header] = []
+        self.torn_down = False
+        self.subscribe("/mocap/pose", self.on_pose, message_type=Pose)
+        self.timer = self.create_timer(0.1, lambda: self.ticks.append(self.now_ns()))
+
+    def on_pose(self, pose: Pose, header: Header) -> None:
+        if pose.frame < 0:
+            raise ValueError("negative frame")
+        if pose.frame == 666:
+            raise RuntimeError("a bug")
+        self.headers.append(header)
+        self.publish("out", pose)
+
+    def teardown(self) -> None:
+        self.torn_down = True
+
+
+def pose(frame: int = 1) -> Pose:
+    return Pose(skeleton="s", clip="c", frame=frame, time_ns=frame * 1000,
+                root_position=np.zeros(3), rotations=np.ones((3, 4)))
+
+
+@pytest.fixture
+def bus() -> FakeBus:
+    return FakeBus()
+
+
+@pytest.fixture
+def node(bus: FakeBus) -> EchoNode:
+    started = EchoNode(port=bus)
+    started.start()
+    return started
+
+
+def statuses(bus: FakeBus) -> list[Status]:
+    return [m for m in bus.messages("/status") if isinstance(m, Status)]
+
+
+def test_messages_reach_the_callback_and_are_counted(bus: FakeBus, node: EchoNode) -> None:
+    bus.inject("/mocap/pose", pose(1))
+    bus.inject("/mocap/pose", pose(2))
+    node.spin_once(0)
+    assert [m.frame for m in bus.messages("/out")] == [1, 2]  # type: ignore[union-attr]
+    assert [h.seq for h in node.headers] == [0, 1]
+    assert node.counters.received == 2 and node.counters.sent == 2
+    assert node.counters.malformed == 0 and node.counters.dropped == 0
+
+
+def test_garbage_is_counted_and_skipped(bus: FakeBus, node: EchoNode) -> None:
+    bus.inject_frames("/mocap/pose", [b"\xc1garbage"])
+    bus.inject_frames("/mocap/pose", [])
+    bus.inject_frames("/mocap/pose", [b"x"] * 40)
+    bus.inject("/mocap/pose", pose(7))
+    node.spin_once(0)
+    assert node.counters.malformed == 3
+    assert [m.frame for m in bus.messages("/out")] == [7]  # type: ignore[union-attr]
+    assert "malformed message on /mocap/pose" in node.detail
+
+
+def test_malformed_payload_is_logged_with_topic_and_seq(bus: FakeBus, node: EchoNode,
+                                                         caplog: pytest.LogCaptureFixture) -> None:
+    good = [bytes(f) for f in encode(pose(), seq=41, stamp_ns=0, source="/sender")]
+    bus.inject_frames("/mocap/pose", [good[0], good[1][:-3]])
+    node.spin_once(0)
+    assert node.counters.malformed == 1
+    assert "/mocap/pose seq 41 from /sender" in caplog.text
+
+
+def test_wrong_type_and_rejected_messages_count_as_malformed(bus: FakeBus,
+                                                             node: EchoNode) -> None:
+    bus.inject("/mocap/pose", Status(node="/x", pid=1, uptime_s=0.0, received=0, sent=0,
+                                     dropped=0, malformed=0, state="running", detail=""))
+    bus.inject("/mocap/pose", pose(-1))
+    node.spin_once(0)
+    assert node.counters.malformed == 2 and node.counters.received == 0
+    assert "rejected by EchoNode.on_pose: negative frame" in node.detail
+
+
+def test_a_bug_in_a_callback_is_not_swallowed(bus: FakeBus, node: EchoNode) -> None:
+    bus.inject("/mocap/pose", pose(666))
+    with pytest.raises(RuntimeError, match="a bug"):
+        node.spin_once(0)
+
+
+def test_sequence_gaps_count_as_dropped_per_sender(bus: FakeBus, node: EchoNode) -> None:
+    bus.inject("/mocap/pose", pose(), seq=0)
+    bus.inject("/mocap/pose", pose(), seq=4)
+    bus.inject("/mocap/pose", pose(), seq=0, source="/other")
+    bus.inject("/mocap/pose", pose(), seq=1, source="/other")
+    bus.inject("/mocap/pose", pose(), seq=0)
+    node.spin_once(0)
+    assert node.counters.dropped == 3 and node.counters.received == 5
+
+
+def test_unsubscribed_topics_are_not_delivered(bus: FakeBus, node: EchoNode) -> None:
+    bus.inject("/mocap/pose2", pose())
+    node.spin_once(0)
+    assert node.counters.received == 0 and bus.messages("/out") == []
+
+
+def test_heartbeat_every_second_with_counters(bus: FakeBus, node: EchoNode) -> None:
+    assert [s.state for s in statuses(bus)] == ["starting", "running"]
+    bus.inject("/mocap/pose", pose())
+    bus.inject_frames("/mocap/pose", [b"junk"])
+    assert node.spin_until(node.now_ns() + int(3.05 * HEARTBEAT_S * 1e9))
+    beats = statuses(bus)
+    assert len(beats) == 5
+    last = beats[-1]
+    assert (last.node, last.received, last.sent, last.malformed, last.dropped) == (
+        "/echo", 1, 1, 1, 0)
+    assert last.uptime_s == pytest.approx(3.0)
+    node.shutdown()
+    assert statuses(bus)[-1].state == "stopping" and node.torn_down and bus.closed
+
+
+def test_timers_fire_on_their_period_and_skip_missed_ticks(bus: FakeBus,
+                                                           node: EchoNode) -> None:
+    start = node.now_ns()
+    node.spin_until(start + 550_000_000)
+    assert [round((t - start) / 1e6) for t in node.ticks] == [100, 200, 300, 400, 500]
+    bus.advance(0.35)
+    node.spin_once(0)
+    assert node.timer.missed == 3
+    assert round((node.ticks[-1] - start) / 1e6) == 900
+    node.spin_until(start + 1_000_000_000)
+    assert round((node.ticks[-1] - start) / 1e6) == 1000
+    node.timer.cancel()
+    count = len(node.ticks)
+    node.spin_until(start + 2_000_000_000)
+    assert len(node.ticks) == count
+
+
+def test_spin_until_returns_false_once_stopped(bus: FakeBus, node: EchoNode) -> None:
+    node.request_stop()
+    assert node.stopping
+    assert node.spin_until(node.now_ns() + 10**9) is False
+
+
+def test_create_timer_rejects_non_positive_periods(node: EchoNode) -> None:
+    with pytest.raises(ValueError, match="`period_s` must be > 0, got 0"):
+        node.create_timer(0, lambda: None)
+
+
+def test_names_namespaces_and_remaps() -> None:
+    bus = FakeBus()
+    node = EchoNode(port=bus, name="first", namespace="/robot/",
+                    remaps={"out": "/poses", "/status": "/robot/status"})
+    node.start()
+    assert node.name == "/robot/first"
+    assert node.resolve("out") == "/poses"
+    assert node.resolve("other") == "/robot/other"
+    assert node.resolve("/mocap/pose") == "/mocap/pose"
+    assert bus.published[0].topic == "/robot/status"
+    assert qualified_name("x") == "/x" and qualified_name("x", "a/b") == "/a/b/x"
+    with pytest.raises(ValueError, match="node name 'a b'"):
+        qualified_name("a b")
+    with pytest.raises(ValueError, match="namespace 'a/-'"):
+        qualified_name("x", "a/-")
+
+
+def test_config_type_is_enforced() -> None:
+    with pytest.raises(TypeError, match="config must be a EchoConfig"):
+        EchoNode(config=object(), port=FakeBus())
+
+
+# -------------------------------------------------------------------------- parameters
+
+
+def test_build_config_converts_yaml_scalars_to_field_types() -> None:
+    config = build_config(EchoConfig, {
+        "scale": "1e-3", "clip": "02_01", "loop": "yes", "frames": "[1, 2, 3]",
+        "names": "solo", "folder": "/data/x", "count": "7"})
+    assert config == EchoConfig(scale=0.001, clip="02_01", loop=True, frames=(1, 2, 3),
+                                names=("solo",), folder=Path("/data/x"), count=7)
+    assert build_config(EchoConfig, {"clip": "'007'", "folder": "null"}).clip == "007"
+    assert build_config(EchoConfig, {"folder": ""}).folder is None
+    assert build_config(EchoConfig, {"clip": "true"}).clip == "true"
+    assert build_config(EchoConfig, {"scale": 2, "loop": False}).scale == 2.0
+
+
+@pytest.mark.parametrize(("params", "expected"), [
+    ({"bogus": "1"}, "unknown parameter 'bogus' for echo; known: clip, count, folder, "
+                     "frames, loop, names, scale"),
+    ({"scale": "-2"}, "echo: `scale` must be > 0, got -2.0"),
+    ({"scale": "fast"}, "parameter `scale` expects a number, got 'fast'"),
+    ({"loop": "2"}, "parameter `loop` expects a bool (true/false), got '2'"),
+    ({"count": "2.5"}, "parameter `count` expects an int, got '2.5'"),
+    ({"count": "true"}, "parameter `count` expects an int, got 'true'"),
+    ({"frames": "[1, x]"}, "parameter `frames[1]` expects an int, got 'x'"),
+])
+def test_build_config_errors(params: dict[str, str], expected: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        build_config(EchoConfig, params, node="echo")
+    assert str(info.value) == expected
+
+
+def test_parse_param_and_remap() -> None:
+    assert parse_param("rate=2.5") == ("rate", "2.5")
+    assert parse_param("path=a=b") == ("path", "a=b")
+    assert parse_remap("/a:=/b") == ("/a", "/b")
+    with pytest.raises(ConfigError, match="expected name=value"):
+        parse_param("rate")
+    with pytest.raises(ConfigError, match="expected /from:=/to"):
+        parse_remap("/a=/b")
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["--param", "bogus=1"], "unknown parameter 'bogus'"),
+    (["--param", "scale=0"], "`scale` must be > 0"),
+    (["--param", "scale"], "--param 'scale': expected name=value"),
+    (["--remap", "/a"], "--remap '/a': expected /from:=/to"),
+    (["--bus", "tcp://10.0.0.7:1,tcp://10.0.0.7:2"], "requires CURVE keys"),
+    (["--bus", "nonsense"], "expected 'PUB,SUB'"),
+    (["--name", "bad name"], "node name 'bad name'"),
+])
+def test_main_rejects_bad_startup_with_exit_2(argv: list[str], expected: str,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(EchoNode, argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("torquematch run echo: error: ")
+    assert expected in err[0]
