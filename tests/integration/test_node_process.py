@@ -1,0 +1,211 @@
+"""A node as a real process on a real bus: garbage on its topic is counted in its /status
+heartbeat and it keeps working; SIGINT/SIGTERM stop it within 2 s; bad start-ups exit
+with one line. The node class is defined here, in a script in the test's tmp dir."""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zmq
+
+import nodes
+from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.messages import Pose, Status
+
+NODE_SCRIPT = textwrap.dedent('''
+    import dataclasses
+    import sys
+
+    from protocol.node import Node, main
+    from protocol.messages import Pose
+
+
+    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+    class EchoConfig:
+        offset: int = 0
+
+        def __post_init__(self) -> None:
+            if self.offset < 0:
+                raise ValueError(f"`offset` must be >= 0, got {self.offset}")
+
+
+    class EchoNode(Node):
+        NAME = "echo"
+        Config = EchoConfig
+
+        def setup(self) -> None:
+            self.subscribe("/mocap/pose", self.on_pose, message_type=Pose)
+
+        def on_pose(self, pose, header) -> None:
+            self.publish("/echo", dataclasses.replace(pose, frame=pose.frame + self.config.offset))
+
+
+    if __name__ == "__main__":
+        sys.exit(main(EchoNode, sys.argv[1:]))
+''')
+
+
+class Child:
+    """A child process whose output lines are collected by threads; killed at close."""
+
+    def __init__(self, args: list[str]) -> None:
+        self.process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                        text=True)
+        self.stdout: queue.Queue[str] = queue.Queue()
+        self.stderr: list[str] = []
+        threading.Thread(target=self._pump, args=(self.process.stdout, self.stdout.put),
+                         daemon=True).start()
+        threading.Thread(target=self._pump, args=(self.process.stderr, self.stderr.append),
+                         daemon=True).start()
+
+    @staticmethod
+    def _pump(stream: object, sink: object) -> None:
+        for line in stream:  # type: ignore[attr-defined]
+            sink(line)  # type: ignore[operator]
+
+    def line(self, timeout_s: float) -> str:
+        try:
+            return self.stdout.get(timeout=timeout_s)
+        except queue.Empty:
+            pytest.fail(f"no output within {timeout_s} s; stderr: {''.join(self.stderr)}")
+
+    def wait(self, timeout_s: float) -> int:
+        return self.process.wait(timeout_s)
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait(5)
+
+
+@pytest.fixture
+def children() -> Iterator[list[Child]]:
+    started: list[Child] = []
+    yield started
+    for child in started:
+        child.close()
+
+
+@pytest.fixture
+def bus(children: list[Child]) -> str:
+    child = Child([sys.executable, "-m", "tools.cli", "bus", "--bus",
+                   "tcp://127.0.0.1:*,tcp://127.0.0.1:*"])
+    children.append(child)
+    ready = json.loads(child.line(20))
+    return f"{ready['publish']},{ready['subscribe']}"
+
+
+@pytest.fixture
+def script(tmp_path: Path) -> Path:
+    path = tmp_path / "echo_node.py"
+    path.write_text(NODE_SCRIPT)
+    return path
+
+
+def start_node(children: list[Child], script: Path, *args: str) -> Child:
+    child = Child([sys.executable, str(script), *args])
+    children.append(child)
+    return child
+
+
+def heartbeat(sub: Subscriber, node: str, timeout_s: float,
+              until: object = lambda status: True) -> Status:
+    """The first /status of ``node`` that satisfies ``until``."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        got = sub.receive(0.2)
+        if got is not None and isinstance(got.message, Status) and got.message.node == node \
+                and until(got.message):  # type: ignore[operator]
+            return got.message
+    pytest.fail(f"no matching heartbeat from {node} within {timeout_s} s")
+
+
+def pose(frame: int) -> Pose:
+    return Pose(skeleton="s", clip="c", frame=frame, time_ns=0, root_position=np.zeros(3),
+                rotations=np.ones((31, 4)))
+
+
+def test_garbage_on_its_topic_is_counted_and_the_node_keeps_working(
+        bus: str, script: Path, children: list[Child]) -> None:
+    node = start_node(children, script, "--bus", bus, "--param", "offset=100",
+                      "--name", "echo1")
+    endpoints = BusEndpoints.parse(bus)
+    raw = zmq.Context.instance().socket(zmq.PUB)
+    raw.linger = 0
+    raw.connect(endpoints.publish)
+    try:
+        with Subscriber(endpoints, ["/status", "/echo"]) as sub, \
+                Publisher(endpoints, source="/feeder") as pub:
+            heartbeat(sub, "/echo1", 20, lambda s: s.state == "running")
+            garbage = [[b"/mocap/pose", b"\xc1\xc1"], [b"/mocap/pose"],
+                       [b"/mocap/pose", b"\x95\xa4Pose\x01\x00\x00\xa1x", b"\x96"],
+                       [b"/mocap/pose", *([b"z"] * 40)]]
+            for frames in garbage * 5:
+                raw.send_multipart(frames)
+            echoed = None
+            end = time.monotonic() + 10
+            while echoed is None and time.monotonic() < end:
+                pub.publish("/mocap/pose", pose(7))
+                got = sub.receive(0.2)
+                if got is not None and got.topic == "/echo":
+                    echoed = got.message
+            assert isinstance(echoed, Pose) and echoed.frame == 107
+            status = heartbeat(sub, "/echo1", 10, lambda s: s.malformed >= 20)
+            assert status.malformed == 20 and status.received >= 1 and status.state == "running"
+            assert node.process.poll() is None
+    finally:
+        raw.close()
+    node.process.send_signal(signal.SIGTERM)
+    assert node.wait(10) == 0
+    log = "".join(node.stderr)
+    assert "malformed message on /mocap/pose" in log
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_signals_stop_the_node_within_two_seconds(
+        bus: str, script: Path, children: list[Child], signum: signal.Signals) -> None:
+    node = start_node(children, script, "--bus", bus)
+    endpoints = BusEndpoints.parse(bus)
+    with Subscriber(endpoints, ["/status"]) as sub:
+        heartbeat(sub, "/echo", 20, lambda s: s.state == "running")
+        start = time.monotonic()
+        node.process.send_signal(signum)
+        code = node.wait(10)
+        elapsed = time.monotonic() - start
+        last = heartbeat(sub, "/echo", 5, lambda s: s.state == "stopping")
+    assert code == 0
+    assert elapsed < 2.0, f"stopping took {elapsed:.2f} s"
+    assert last.state == "stopping"
+
+
+def test_bad_parameters_exit_2_with_one_line(script: Path, children: list[Child]) -> None:
+    for args, expected in [(["--param", "offset=-1"], "`offset` must be >= 0, got -1"),
+                           (["--param", "offest=1"], "unknown parameter 'offest'")]:
+        node = start_node(children, script, *args)
+        assert node.wait(20) == 2
+        time.sleep(0.1)
+        lines = "".join(node.stderr).strip().splitlines()
+        assert len(lines) == 1 and expected in lines[0], lines
+
+
+def test_run_names_the_available_nodes(children: list[Child]) -> None:
+    run = Child([sys.executable, "-m", "tools.cli", "run", "no_such_node"])
+    children.append(run)
+    assert run.wait(20) == 2
+    time.sleep(0.1)
+    line = "".join(run.stderr).strip()
+    assert line.startswith("torquematch run: error: unknown node 'no_such_node'; available: ")
+    available = line.rpartition("available: ")[2].split(", ")
+    root = Path(nodes.__file__).parent
+    assert all((root / name / "node.py").is_file() for name in available)
