@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 
 BENCHES: dict[str, tuple[str, str]] = {
     "bus": ("tools.bench_bus", "pose throughput and latency through the bus, beside raw pyzmq"),
@@ -15,7 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     benches = parser.add_subparsers(dest="bench", metavar="WHAT", required=True)
     for name, (module_name, summary) in BENCHES.items():
         sub = benches.add_parser(name, help=summary, description=summary)
-        importlib.import_module(module_name).add_arguments(sub)
+        if importlib.util.find_spec(module_name) is not None:
+            importlib.import_module(module_name).add_arguments(sub)
 
 
 def main(args: argparse.Namespace) -> int:
