@@ -33,12 +33,11 @@ descendants of the head joint (eyes, the skull's end site) are *rigid*: they bec
 their parent's body, their rotations are ignored and their mass is their segment's. Every
 other joint with children gets a body with a ball joint; end sites are sites.
 
-Geometry that needs a posture uses the skeleton's zero pose (all local rotations identity)
-only where it is pose-invariant or nearly so: bone lengths and directions along a chain, and
-pelvis/shoulder offsets. Some sources have no anatomical zero pose (Bandai and MHAD lay every
-bone along one local axis); `Anatomy.standing` says whether the zero pose stands upright
-(knees below hips, ankles below knees, neck above pelvis), which the foot's heel and sole
-points need.
+Geometry uses each bone in its own joint frame (pose-invariant), and the skeleton's zero
+pose (all local rotations identity) only for the trunk and pelvis, whose zero pose is upright
+or straight in every source. Limbs and feet never rely on the zero pose: Bandai and MHAD lay
+every bone along one local axis, some MHAD bones even point back along their parent, and no
+source's zero pose has the feet flat the way they stand on the floor.
 """
 
 from __future__ import annotations
@@ -136,7 +135,6 @@ class Anatomy:
     chest: int                   # the semantic chest joint
     cervicale: int               # first joint of the neck
     spine: tuple[int, ...]       # root ... the wrists' common ancestor (trunk carriers)
-    standing: bool               # the zero pose stands upright (see module docstring)
 
 
 def children_of(parents: np.ndarray) -> list[list[int]]:
@@ -287,30 +285,18 @@ def analyse(skeleton: Skeleton) -> Anatomy:
         if not children[j]:
             segment[j] = ""
 
-    positions, _ = zero_pose(skeleton)
-    z = positions[:, 2]
-    knees = (index["lknee"], index["rknee"])
-    ankles = (index["lankle"], index["rankle"])
-    standing = bool(
-        all(
-            z[h] > z[k] + 0.1 and z[k] > z[a] + 0.1
-            for h, k, a in zip(hips, knees, ankles, strict=True)
-        )
-        and z[cervicale] > 0.5 * (z[hips[0]] + z[hips[1]]) + 0.1
-    )
     spine = tuple(ancestors(parents, arms_top)[::-1])
     return Anatomy(
         segment=tuple(segment),
         moving=moving,
         hip=(hips[0], hips[1]),
         shoulder=(shoulders[0], shoulders[1]),
-        knee=knees,
-        ankle=ankles,
+        knee=(index["lknee"], index["rknee"]),
+        ankle=(index["lankle"], index["rankle"]),
         elbow=(index["lelbow"], index["relbow"]),
         wrist=(index["lwrist"], index["rwrist"]),
         head=head,
         chest=index["chest"],
         cervicale=cervicale,
         spine=spine,
-        standing=standing,
     )

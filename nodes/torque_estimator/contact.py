@@ -51,8 +51,8 @@ class ContactRule:
 
     still_speed: float = 0.25   # m/s, full weight at or below
     moving_speed: float = 0.6   # m/s, no weight at or above
-    low_height: float = 0.06    # m, full weight at or below this height over the support
-    fade_height: float = 0.15   # m, no weight at or above
+    low_height: float = 0.04    # m, full weight at or below this height over the support
+    fade_height: float = 0.08   # m, no weight at or above
     near_radius: float = 0.5    # m, horizontal radius of "nearby"
     friction: float = 0.8       # friction coefficient of the pyramid
     regularisation: float = 1e-3  # rho of a foot point at full weight, body-weight units

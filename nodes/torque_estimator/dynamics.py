@@ -12,8 +12,10 @@ runs them one frame at a time and gets the same numbers):
    numbers or time stamps.
 2. **Low-pass filter** (`Smoother`): Butterworth of `EstimatorConfig.order` at
    `EstimatorConfig.cutoff_hz` on the root position and the quaternion components (made
-   sign-continuous first, renormalised after): zero-phase (forward-backward) offline, causal
-   for live streams, started at the segment's first frame in steady state (no transient).
+   sign-continuous first, renormalised after). Offline zero-phase (forward-backward), the
+   segment extended at both ends by `PAD_S` of the quadratic fitted to its first and last
+   `FIT_S` (mirror padding would flip the acceleration there); live causal, started at the
+   segment's first frame in steady state (no transient).
 3. **Differences** (`differences`): ``d_i = mj_differentiatePos(q_i, q_{i+1}) / dt``;
    velocity ``(d_{i-1} + d_i) / 2`` and acceleration ``(d_i - d_{i-1}) / dt`` (central
    differences, so the live node lags one input frame); a segment's first and last frames
@@ -123,6 +125,26 @@ def continuous_signs(quats: np.ndarray, previous: np.ndarray | None = None) -> n
     return quats * np.cumprod(flips, axis=0)[:, :, None]
 
 
+PAD_S = 0.5
+"""Seconds of extrapolated signal added at each end of a segment for zero-phase filtering."""
+
+FIT_S = 0.1
+"""Seconds at each end of a segment the extrapolation's quadratic is fitted to."""
+
+
+def _extrapolate(tail: np.ndarray, count: int) -> np.ndarray:
+    """``count`` frames continuing ``tail (n, D)`` (last row = the edge) by a least-squares
+    quadratic (a line for two frames, a constant for one), so that filtering keeps the
+    segment's velocity and acceleration at its edges."""
+    frames = len(tail)
+    degree = min(2, frames - 1)
+    t = np.arange(frames, dtype=np.float64) - (frames - 1)
+    basis = np.vander(t, degree + 1)
+    coefficients = np.linalg.lstsq(basis, tail, rcond=None)[0]
+    ahead = np.vander(np.arange(1, count + 1, dtype=np.float64), degree + 1)
+    return ahead @ coefficients
+
+
 class Smoother:
     """The low-pass filter of one rate (see the module docstring)."""
 
@@ -131,6 +153,8 @@ class Smoother:
         self.causal = config.causal
         nyquist = 0.5 * rate_hz
         self.sos: np.ndarray | None = None
+        self.pad = max(round(PAD_S * rate_hz), 3 * (2 * config.order + 1))
+        self.fit = max(3, round(FIT_S * rate_hz))
         if config.cutoff_hz < 0.95 * nyquist:
             self.sos = signal.butter(config.order, config.cutoff_hz, fs=rate_hz, output="sos")
             self.steady = signal.sosfilt_zi(self.sos)
@@ -150,10 +174,12 @@ class Smoother:
         if self.causal:
             state = self.steady[:, :, None] * qpos[0][None, None, :]
             filtered = signal.sosfilt(self.sos, qpos, axis=0, zi=state)[0]
-        else:
-            padlen = min(3 * (2 * len(self.sos) + 1), len(qpos) - 1)
-            filtered = signal.sosfiltfilt(self.sos, qpos, axis=0, padlen=padlen)
-        return self._normalise(filtered)
+            return self._normalise(filtered)
+        before = _extrapolate(qpos[: self.fit][::-1], self.pad)[::-1]
+        after = _extrapolate(qpos[-self.fit :], self.pad)
+        extended = np.concatenate([before, qpos, after])
+        filtered = signal.sosfiltfilt(self.sos, extended, axis=0, padlen=0)
+        return self._normalise(filtered[self.pad : self.pad + len(qpos)])
 
     def start(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Causal filter: the first frame ``(nq,)`` of a segment and the filter state."""
@@ -229,8 +255,9 @@ class InverseDynamics:
         self.weight = body.mass_kg * GRAVITY
         self.edges = friction_edges(config.contact.friction)
         self.in_subtree = body.contact_in_subtree.astype(np.float64)
-        dofs = body.ball_dof[:, None] + np.arange(3)
-        self.ball_columns = dofs
+        self.ball_columns = body.ball_dof[:, None] + np.arange(3)
+        self.leaders = np.unique(body.contact_leader)
+        self.follow = np.searchsorted(self.leaders, body.contact_leader)
 
     def run(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray) -> FrameDynamics:
         """Inverse dynamics of ``T`` frames: ``qpos (T, nq)``, ``qvel``/``qacc (T, nv)``."""
@@ -260,10 +287,12 @@ class InverseDynamics:
         velocity = spin[:, :, 3:] + np.cross(spin[:, :, :3], points - com[:, None, :])
         count = len(body.contacts)
         if self.config.ground and count:
+            lead = self.leaders
             weights = contact_weights(
-                points[:, :, 2] - body.contact_surface, np.linalg.norm(velocity, axis=2),
-                points[:, :, :2], com[:, 2], self.config.contact,
-            )
+                points[:, lead, 2] - body.contact_surface[lead],
+                np.linalg.norm(velocity[:, lead], axis=2), points[:, lead, :2], com[:, 2],
+                self.config.contact,
+            )[:, self.follow]
         else:
             weights = np.zeros((frames, count))
         columns = wrench_columns(points, root_position, root_rotation,

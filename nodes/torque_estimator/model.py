@@ -26,10 +26,12 @@ Two bodies (`BodyConfig.body`):
   scaled by the ratio of canonical to actor leg length (thigh + shank), so that a stance foot
   stays still.
 
-Contact points are sites: per foot the heel, the medial and lateral ball and the toe tip on
-the sole when the skeleton's zero pose stands upright, otherwise the ankle, ball and toe
-joints; per side the palm, knee, elbow and shoulder; the pelvis (mid-hip), the chest and the
-head. Each has a surface offset (how far the skin facing the ground is below the point) and a
+Contact points are sites: per foot the heel (behind the ankle on the line of the foot's
+first bone, at anthropometric proportions: the ankle sits `FOOT_REACH` of the foot length
+from the toe tip), the ball (the toe joint) and the toe tip; per side the palm, knee, elbow
+and shoulder; the pelvis (mid-hip), the chest and the head. They lie on the bones, because no
+source's rest pose says how a foot sits flat on the floor, so each has a surface offset (how
+far the skin facing the ground is below the point, e.g. 7 cm under the heel point) and a
 prior weight (feet are the usual support; other points carry load only when the feet cannot
 explain the motion).
 """
@@ -69,6 +71,12 @@ SHARE = 0.1
 GRAVITY = 9.81
 """Standard gravity of the model, m/s² (along -Z)."""
 
+FOOT_HALF_WIDTH = 0.16
+"""Radius of the ball of the foot's contact patch, fraction of the foot length."""
+
+FOOT_REACH = 0.78
+"""Fraction of the heel-to-toe length in front of the ankle (anthropometric proportion)."""
+
 _MIN_RADIUS = 0.01
 """Isotropic inertia floor, metres of radius of gyration, so that no moving body is singular."""
 
@@ -99,6 +107,7 @@ class ContactPoint:
     position: np.ndarray        # (3,) float64, metres, in that body's frame
     surface: float              # metres from the point down to the skin facing the ground
     prior: float                # regularisation weight (1 for feet, larger elsewhere)
+    leader: str                 # the point whose contact weight it shares ("" for itself)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -126,6 +135,7 @@ class BodyModel:
     contact_body: np.ndarray    # (C,) int64, body id of each contact point
     contact_surface: np.ndarray  # (C,) float64, metres
     contact_prior: np.ndarray   # (C,) float64
+    contact_leader: np.ndarray  # (C,) int64, point whose contact weight each point takes
     contact_in_subtree: np.ndarray  # (K, C) bool, contact point is on ball joint k's subtree
     heading_axes: np.ndarray    # (3, 3) float64, columns: forward, left, up in the root frame
     segment_mass: dict[str, float]  # kg per segment instance ("l_thigh", "upper_trunk", ...)
@@ -250,6 +260,21 @@ class _Geometry:
         tip = max(leaves, key=lambda j: self.chain[j])
         on_path = [j for j in ancestors(self.parents, tip) if j in below and self.children[j]]
         return tip, (on_path[-1] if on_path else tip)
+
+    def foot_line(self, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The foot along its first bone, in the ankle's frame: unit axis, heel point, ball
+        point, and heel-to-toe length (the ankle-to-toe-tip bones are `FOOT_REACH` of it)."""
+        ankle = self.anatomy.ankle[side]
+        tip, ball = self.foot(side)
+        path = self.path(ankle, tip) if tip != ankle else [ankle]
+        first = path[1] if len(path) > 1 else tip
+        axis = _unit(self.offsets[first], self.incoming(ankle))
+        reach = max(self.length(ankle, tip), 0.05)
+        length = reach / FOOT_REACH
+        ball_point = (
+            0.7 * reach * axis if ball == tip else self.local(ankle, self.positions[ball])
+        )
+        return axis, -(1.0 - FOOT_REACH) * length * axis, ball_point, length
 
 
 def _chain_lengths(parents: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -398,24 +423,12 @@ def _segment_items(
 
         params = table["foot"]
         ankle = anatomy.ankle[side]
-        tip, ball = geo.foot(side)
-        if anatomy.standing:
-            heel, toe = _sole_points(geo, side)
-            heel_local, toe_local = geo.local(ankle, heel), geo.local(ankle, toe)
-        else:
-            first = ball if ball != ankle else tip
-            direction = geo.offsets[geo.path(ankle, first)[1]] if len(geo.path(ankle, first)) > 1 \
-                else geo.offsets[first]
-            axis = _unit(direction, geo.incoming(ankle))
-            reach = geo.length(ankle, tip) / 0.78
-            heel_local, toe_local = -0.22 * reach * axis, 0.78 * reach * axis
-        axis = _unit(toe_local - heel_local, geo.incoming(ankle))
-        span = float(np.linalg.norm(toe_local - heel_local))
+        axis, heel, _, span = geo.foot_line(side)
         length = params.length_m if canonical else span
         mass = params.mass * scale
         masses[f"{prefix}_foot"] = mass
         _place_at(geo, items, ankle, members(f"{prefix}_foot"), mass,
-                  heel_local + params.com * span * axis, _limb_inertia(params, mass, length, axis))
+                  heel + params.com * span * axis, _limb_inertia(params, mass, length, axis))
 
     fractions = np.cumsum([0.0] + [table[k].length_m for k in TRUNK_SEGMENTS])
     fractions /= trunk_length(config.sex)
@@ -473,21 +486,6 @@ def _segment_items(
     return items, masses, points
 
 
-def _sole_points(geo: _Geometry, side: int) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-pose heel and toe-tip points on the sole of a standing skeleton's foot."""
-    ankle = geo.anatomy.ankle[side]
-    tip, ball = geo.foot(side)
-    p = geo.positions
-    sole = float(min(p[ball, 2], p[tip, 2]))
-    flat = np.array([p[tip, 0] - p[ankle, 0], p[tip, 1] - p[ankle, 1], 0.0])
-    reach = float(np.linalg.norm(flat)) / 0.78
-    heel = p[ankle] - 0.22 * reach * _unit(flat, geo.forward)
-    heel[2] = sole
-    toe = p[tip].copy()
-    toe[2] = sole
-    return heel, toe
-
-
 def _bone_distance(geo: _Geometry, joint: int, point: np.ndarray) -> float:
     """Distance from a zero-pose point to the nearest bone of a body."""
     a = geo.positions[joint]
@@ -504,58 +502,50 @@ OTHER_PRIOR = 30.0
 """Regularisation weight of non-foot contact points relative to foot points."""
 
 _CONTACT_SURFACE = {
-    "ankle": 0.07, "ball": 0.02, "tip": 0.02, "heel": 0.0, "ball_medial": 0.0,
-    "ball_lateral": 0.0, "sole_tip": 0.0, "palm": 0.03, "knee": 0.05, "elbow": 0.04,
+    "heel": 0.07, "ball": 0.02, "toe": 0.02, "palm": 0.03, "knee": 0.05, "elbow": 0.04,
     "shoulder": 0.06, "pelvis": 0.10, "chest": 0.10, "head": 0.09,
 }
 """Metres from each kind of contact point down to the skin that touches the ground."""
 
-_FOOT_KINDS = frozenset({"heel", "ball_medial", "ball_lateral", "sole_tip", "ankle", "ball", "tip"})
+_FOOT_KINDS = frozenset({"heel", "ball", "toe"})
 
 
 def _contact_points(
     geo: _Geometry, points: dict[str, np.ndarray]
-) -> list[tuple[str, int, np.ndarray, str]]:
-    """(name, body joint, point in that body's frame, kind) of every contact point."""
+) -> list[tuple[str, int, np.ndarray, str, str]]:
+    """(name, body joint, point in that body's frame, kind, leader) of every contact point."""
     anatomy = geo.anatomy
-    result: list[tuple[str, int, np.ndarray, str]] = []
+    result: list[tuple[str, int, np.ndarray, str, str]] = []
     for side, prefix in enumerate("lr"):
         ankle = anatomy.ankle[side]
-        tip, ball = geo.foot(side)
-        tip_body = geo.carrier(tip)
-        if anatomy.standing:
-            heel, toe = _sole_points(geo, side)
-            p = geo.positions
-            length = float(np.linalg.norm(toe - heel))
-            at_ball = p[ball].copy() if ball != tip else p[ankle] + 0.7 * (p[tip] - p[ankle])
-            at_ball[2] = heel[2]
-            medial = (-geo.left if prefix == "l" else geo.left) * 0.18 * length
-            result += [
-                (f"{prefix}_heel", ankle, geo.local(ankle, heel), "heel"),
-                (f"{prefix}_ball_medial", ankle, geo.local(ankle, at_ball + medial), "ball_medial"),
-                (f"{prefix}_ball_lateral", ankle, geo.local(ankle, at_ball - medial),
-                 "ball_lateral"),
-                (f"{prefix}_toe", tip_body, geo.local(tip_body, toe), "sole_tip"),
-            ]
-        else:
-            result.append((f"{prefix}_ankle", ankle, np.zeros(3), "ankle"))
-            if ball != tip:
-                result.append((f"{prefix}_ball", ankle, geo.local(ankle, geo.positions[ball]),
-                               "ball"))
-            result.append((f"{prefix}_toe", tip_body, geo.local(tip_body, geo.positions[tip]),
-                           "tip"))
+        tip, _ = geo.foot(side)
+        axis, heel, ball, length = geo.foot_line(side)
+        result += [
+            (f"{prefix}_heel", ankle, heel, "heel", ""),
+            (f"{prefix}_ball", ankle, ball, "ball", ""),
+        ]
+        for k, direction in enumerate(_perpendicular(axis)):
+            for sign in (1.0, -1.0):
+                where = ball + sign * FOOT_HALF_WIDTH * length * direction
+                result.append((f"{prefix}_ball_{'ab'[k]}{'+-'[sign < 0]}", ankle, where, "ball",
+                               f"{prefix}_ball"))
+        if tip != ankle:
+            tip_body = geo.carrier(tip)
+            result.append(
+                (f"{prefix}_toe", tip_body, geo.local(tip_body, geo.positions[tip]), "toe", "")
+            )
         wrist = geo.carrier(anatomy.wrist[side])
         result += [
-            (f"{prefix}_palm", wrist, points[f"{prefix}_palm"], "palm"),
-            (f"{prefix}_knee", anatomy.knee[side], np.zeros(3), "knee"),
-            (f"{prefix}_elbow", anatomy.elbow[side], np.zeros(3), "elbow"),
-            (f"{prefix}_shoulder", anatomy.shoulder[side], np.zeros(3), "shoulder"),
+            (f"{prefix}_palm", wrist, points[f"{prefix}_palm"], "palm", ""),
+            (f"{prefix}_knee", anatomy.knee[side], np.zeros(3), "knee", ""),
+            (f"{prefix}_elbow", anatomy.elbow[side], np.zeros(3), "elbow", ""),
+            (f"{prefix}_shoulder", anatomy.shoulder[side], np.zeros(3), "shoulder", ""),
         ]
+    chest = geo.carrier(anatomy.chest)
     result += [
-        ("pelvis", 0, geo.local(0, geo.midhip), "pelvis"),
-        ("chest", geo.carrier(anatomy.chest), geo.local(geo.carrier(anatomy.chest),
-                                                        geo.positions[anatomy.chest]), "chest"),
-        ("head", geo.carrier(anatomy.head), points["head"], "head"),
+        ("pelvis", 0, geo.local(0, geo.midhip), "pelvis", ""),
+        ("chest", chest, geo.local(chest, geo.positions[anatomy.chest]), "chest", ""),
+        ("head", geo.carrier(anatomy.head), points["head"], "head", ""),
     ]
     return result
 
@@ -651,11 +641,12 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
             (f"semantic_{name}", geo.local(carrier, geo.positions[j]))
         )
     contacts = []
-    for name, joint, where, kind in _contact_points(geo, points):
+    for name, joint, where, kind, leader in _contact_points(geo, points):
         sites.setdefault(joint, []).append((f"contact_{name}", where))
         prior = 1.0 if kind in _FOOT_KINDS else OTHER_PRIOR
-        contacts.append(ContactPoint(name, joint, where, _CONTACT_SURFACE[kind], prior))
+        contacts.append(ContactPoint(name, joint, where, _CONTACT_SURFACE[kind], prior, leader))
 
+    names_of_contacts = [c.name for c in contacts]
     xml = _write_mjcf(geo, inertials, sites)
     try:
         model = mujoco.MjModel.from_xml_string(xml)
@@ -715,6 +706,9 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
         contact_body=contact_body,
         contact_surface=np.array([c.surface for c in contacts]),
         contact_prior=np.array([c.prior for c in contacts]),
+        contact_leader=np.array(
+            [names_of_contacts.index(c.leader or c.name) for c in contacts], dtype=np.int64
+        ),
         contact_in_subtree=in_subtree,
         heading_axes=root_rotation.T @ np.column_stack([geo.forward, geo.left, geo.up]),
         segment_mass=masses,
