@@ -314,6 +314,14 @@ def _wait_readable(sock: zmq.Socket[Any], timeout_s: float | None) -> bool:
     return bool(sock.poll(timeout_ms, zmq.POLLIN))
 
 
+_NOBLOCK = int(zmq.NOBLOCK)
+_MORE = int(zmq.SNDMORE | zmq.NOBLOCK)
+_BASE_SEND = zmq.backend.Socket.send
+_BASE_RECV = zmq.backend.Socket.recv
+"""pyzmq's Cython send/recv without the Python ``zmq.Socket`` wrapper (which only adds
+draft routing_id/group options): half the cost of a send, a fifth less for a recv."""
+
+
 def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None:
     """One whole multipart message, or None if nothing is waiting.
 
@@ -322,12 +330,12 @@ def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None
     ``limit + 1`` frames instead of desynchronising the stream.
     """
     try:
-        frame = sock.recv(zmq.NOBLOCK, copy=False)
+        frame = _BASE_RECV(sock, _NOBLOCK, False)
     except zmq.Again:
         return None
     frames = [frame]
     while frame.more:
-        frame = sock.recv(copy=False)
+        frame = _BASE_RECV(sock, 0, False)
         if len(frames) <= limit:
             frames.append(frame)
     return frames
@@ -392,16 +400,15 @@ class Publisher:
             if not topic.startswith("/"):
                 raise ValueError(f"topic {topic!r}: topics are absolute names like /mocap/pose")
             name = self._topics[topic] = topic.encode()
-        send = self._socket.send
-        more = zmq.SNDMORE | zmq.NOBLOCK
-        send(name, more)
+        sock = self._socket
+        _BASE_SEND(sock, name, _MORE)
         last = len(frames) - 1
         for index, frame in enumerate(frames):
-            flags = zmq.NOBLOCK if index == last else more
+            flags = _NOBLOCK if index == last else _MORE
             if type(frame) is bytes:
-                send(frame, flags)
+                _BASE_SEND(sock, frame, flags)
             else:
-                send(frame, flags, copy=False)
+                _BASE_SEND(sock, frame, flags, False)
 
     def close(self) -> None:
         """Close the socket, delivering queued messages for up to `PUBLISHER_LINGER_MS`."""
@@ -432,6 +439,7 @@ class Subscriber:
             endpoints.keys.secure_client(self._socket)
         _connect(self._socket, endpoints.subscribe, "subscriber")
         self._all = all_topics
+        self._frame_limit = limits.max_frames + 1
         self._topics: dict[bytes, str] = {}
         if all_topics:
             self._socket.subscribe(b"")
@@ -499,6 +507,12 @@ class Subscriber:
             The next message does not decode (it is consumed; the next call goes on with
             the message after it).
         """
+        frames = _receive_frames(self._socket, self._frame_limit)
+        while frames is not None:
+            topic = self._topics.get(frames[0].bytes) or self._wanted(frames[0].bytes)
+            if topic is not None:
+                return self.decode_frames(topic, frames[1:])
+            frames = _receive_frames(self._socket, self._frame_limit)
         got = self.receive_frames(timeout_s)
         if got is None:
             return None
@@ -506,8 +520,6 @@ class Subscriber:
 
     def decode_frames(self, topic: str, frames: Sequence[Frame | zmq.Frame]) -> Received:
         """Decode the frames after the topic, raising `MalformedMessage` naming ``topic``."""
-        if len(frames) > self.limits.max_frames:
-            raise MalformedMessage(topic, None, f"more than {self.limits.max_frames} frames")
         try:
             header, message = decode(frames, limits=self.limits)  # type: ignore[arg-type]
         except ProtocolError as exc:
@@ -519,7 +531,7 @@ class Subscriber:
         return Received(topic, header, message)
 
     def _next(self, deadline: float | None) -> list[zmq.Frame] | None:
-        limit = self.limits.max_frames + 1
+        limit = self._frame_limit
         frames = _receive_frames(self._socket, limit)
         while frames is None:
             remaining = None if deadline is None else deadline - time.monotonic()

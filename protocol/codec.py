@@ -629,6 +629,9 @@ def _decoders(limits: Limits) -> _Decoders:
 
 
 _DEFAULT_DECODERS = _decoders(DEFAULT_LIMITS)
+_astuple = msgspec.structs.astuple
+_prod = math.prod
+_ndarray = np.ndarray
 _AT = re.compile(r"^(.*?)(?: - at `\$((?:\[\d+\])*)`)?$", re.DOTALL)
 
 
@@ -714,36 +717,45 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         )
     total = 0
     for index, frame in enumerate(frames):
-        total += _frame_size(frame, index)
+        total += len(frame) if type(frame) is bytes else _frame_size(frame, index)
     if total > limits.max_message_bytes:
         raise ProtocolError(
             f"message of {total} bytes exceeds the limit of {limits.max_message_bytes}"
         )
     decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
     header = _decode_header(frames[0], decoders)
-    schema = _SCHEMAS[header.type]
+    type_name = header[0]
+    schema = _SCHEMAS[type_name]
     try:
-        wire = decoders.payloads[header.type].decode(frames[1])
+        wire = decoders.payloads[type_name].decode(frames[1])
     except msgspec.ValidationError as exc:
         raise _payload_error(schema, frames[1], exc) from exc
     except msgspec.DecodeError as exc:
-        raise ProtocolError(f"{header.type} payload: not valid msgpack ({exc})") from exc
-    values = list(msgspec.structs.astuple(wire))
+        raise ProtocolError(f"{type_name} payload: not valid msgpack ({exc})") from exc
+    values = list(_astuple(wire))
     buffers = frames[2:]
     used = 0
     dims: dict[str, tuple[int, str]] = {}
+    most = limits.max_array_elements
     for position, field in schema.post:
         value = values[position]
         if field.kind == _STRS:
             if field.shared:
                 _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
             continue
+        if not field.shared:
+            shape, data = value.shape, value.data
+            if type(data) is bytes:
+                count = _prod(shape)
+                if count <= most and len(data) == count * field.itemsize:
+                    values[position] = _ndarray(shape, field.dtype, data)
+                    continue
         values[position], taken = _array(field, value.shape, value.data, dims, buffers, used,
                                          limits)
         used += taken
     if used != len(buffers):
         raise ProtocolError(
-            f"{header.type}: {len(buffers)} buffer frame(s) but {used} referenced by fields"
+            f"{type_name}: {len(buffers)} buffer frame(s) but {used} referenced by fields"
         )
     msg = schema.build(values)
     if schema.check is not None:

@@ -171,7 +171,7 @@ def test_malformed_messages_raise_and_do_not_desynchronise(proxy: BusProxy) -> N
             assert all(e.topic == "/t" for e in errors)
             assert errors[1].header is not None and errors[1].header.seq == 12
             assert "seq 12 from '/raw'" in str(errors[1])
-            assert "more than 16 frames" in str(errors[2])
+            assert "message has 17 frame(s)" in str(errors[2])
             got = sub.receive(2.0)
             assert got is not None and got.message.frame == 9  # type: ignore[union-attr]
     finally:
