@@ -290,11 +290,12 @@ class ZmqPort:
         return self._subscriber.receive_frames(0.0)
 
     def wait(self, timeout_ns: int) -> None:
-        """Poll with whole milliseconds, then sleep the sub-millisecond rest (no spinning)."""
+        """Poll the sockets for all but the last millisecond or so (poll timeouts are whole
+        milliseconds and overshoot), then sleep the rest precisely (no spinning)."""
         if timeout_ns <= 0:
             return
         end = time.monotonic_ns() + timeout_ns
-        whole_ms = timeout_ns // 1_000_000
+        whole_ms = timeout_ns // 1_000_000 - 1
         if whole_ms > 0:
             events = self._poller.poll(whole_ms)
             if events:
