@@ -18,9 +18,17 @@ field of one message (``Skeleton.joint_names`` has ``J`` entries, ``Skeleton.off
 ``(J, 3)``). `encode` converts arrays to the field's dtype where that is a safe cast and
 checks the shapes, so a bad message fails at the sender. `decode` trusts nothing: frame
 count and sizes, header, msgpack structure, Python types, string and sequence lengths,
-dtypes, shapes, buffer sizes, extra or missing fields and the few cross-field rules
-(indices of a skeleton, the dimension of a kNN query); anything wrong raises
-`ProtocolError` naming the message type and field. There is no pickle anywhere.
+dtypes, shapes, element counts, buffer sizes, extra or missing fields and the few
+cross-field rules (indices of a skeleton, the dimension of a kNN query); anything wrong
+raises `ProtocolError` naming the message type and field, e.g. ``Pose.rotations:
+expected shape (J, 4), got (31, 3)``. There is no pickle anywhere.
+
+Speed: the structure, types, lengths, dtypes and fixed dimensions are checked in C by
+msgspec decoders generated from the message classes (array-like Structs, extra elements
+forbidden; one set per `Limits`); Python then checks symbols, element counts and sizes
+and wraps the bytes with ``np.ndarray`` (no copy). Float fields accept msgpack ints.
+Encoding has a fast path for the common messages and a field-by-field reference path
+(conversions, precise errors) that produces the same bytes.
 
 Decoded arrays are **read-only views** of the received buffers (no copy; ``np.array(x)``
 gives a writable copy). Strings are ``str``; ``tuple[str, ...]`` fields are tuples.
