@@ -27,7 +27,9 @@ non-negative least squares::
 ``rho`` keeps the split between simultaneous contacts well defined (least force), makes
 points that are about to lift off or land take load smoothly, and the prior (`model`)
 makes non-foot points carry load only when the feet cannot explain the motion. The kernel is
-a Lawson-Hanson active-set solver on the normal equations, compiled with numba;
+a Lawson-Hanson active-set solver, compiled with numba, whose subproblems are solved through
+a 6 x 6 system (the push-through identity ``(rho + AᵀA)^-1 Aᵀ = rho^-1 Aᵀ (I + A rho^-1
+Aᵀ)^-1``), so an iteration costs O(36 N) whatever the number of contacts;
 `solve_contacts_reference` (scipy's NNLS on the stacked system) is the slow reference the
 tests compare it with.
 """
@@ -148,85 +150,107 @@ def wrench_columns(
 
 
 @numba.njit(cache=True)
-def _cholesky_solve(
-    hessian: np.ndarray, rhs: np.ndarray, index: np.ndarray, size: int, work: np.ndarray,
-    z: np.ndarray,
+def _solve_passive(
+    a: np.ndarray, target: np.ndarray, rho: np.ndarray, passive: np.ndarray, z: np.ndarray,
+    s: np.ndarray, y: np.ndarray,
 ) -> None:
-    """z[:size] = H[index, index]^-1 rhs[index] by Cholesky, in the work buffer (size, size)."""
-    for r in range(size):
+    """z = (rho_P + A_Pᵀ A_P)^-1 A_Pᵀ b on the passive set, through the 6x6 system
+    (I + A_P rho_P^-1 A_Pᵀ) y = b, z_i = a_iᵀ y / rho_i (push-through identity)."""
+    rows, n = a.shape
+    for r in range(rows):
+        for c in range(rows):
+            s[r, c] = 1.0 if r == c else 0.0
+    for i in range(n):
+        if passive[i]:
+            inverse = 1.0 / rho[i]
+            for r in range(rows):
+                scaled = a[r, i] * inverse
+                for c in range(r + 1):
+                    s[r, c] += scaled * a[c, i]
+    for r in range(rows):
         for c in range(r + 1):
-            total = hessian[index[r], index[c]]
+            total = s[r, c]
             for k in range(c):
-                total -= work[r, k] * work[c, k]
+                total -= s[r, k] * s[c, k]
             if r == c:
-                work[r, r] = math.sqrt(max(total, 1e-300))
+                s[r, r] = math.sqrt(total)
             else:
-                work[r, c] = total / work[c, c]
-    for r in range(size):
-        total = rhs[index[r]]
+                s[r, c] = total / s[c, c]
+    for r in range(rows):
+        total = target[r]
         for k in range(r):
-            total -= work[r, k] * z[k]
-        z[r] = total / work[r, r]
-    for r in range(size - 1, -1, -1):
-        total = z[r]
-        for k in range(r + 1, size):
-            total -= work[k, r] * z[k]
-        z[r] = total / work[r, r]
+            total -= s[r, k] * y[k]
+        y[r] = total / s[r, r]
+    for r in range(rows - 1, -1, -1):
+        total = y[r]
+        for k in range(r + 1, rows):
+            total -= s[k, r] * y[k]
+        y[r] = total / s[r, r]
+    for i in range(n):
+        if passive[i]:
+            total = 0.0
+            for r in range(rows):
+                total += a[r, i] * y[r]
+            z[i] = total / rho[i]
+        else:
+            z[i] = 0.0
 
 
 @numba.njit(cache=True)
-def _nnls_normal(hessian: np.ndarray, gradient: np.ndarray, x: np.ndarray) -> None:
-    """Lawson-Hanson NNLS on the normal equations: min ½xᵀHx - gᵀx, x >= 0 (H SPD)."""
-    n = gradient.shape[0]
+def _nnls(a: np.ndarray, target: np.ndarray, rho: np.ndarray, x: np.ndarray) -> None:
+    """Lawson-Hanson active set for min |Ax - b|² + Σ rho x², x >= 0 (A is 6 x n)."""
+    rows, n = a.shape
     passive = np.zeros(n, dtype=np.bool_)
-    index = np.zeros(n, dtype=np.int64)
-    work = np.zeros((n, n))
     z = np.zeros(n)
-    residual = np.zeros(n)
+    s = np.zeros((rows, rows))
+    y = np.zeros(rows)
+    misfit = np.zeros(rows)
     x[:] = 0.0
-    tolerance = 1e-12 * (1.0 + np.abs(gradient).max())
+    scale = 0.0
+    for r in range(rows):
+        scale = max(scale, abs(target[r]))
+    tolerance = 1e-12 * (1.0 + scale)
     for _ in range(3 * n + 3):
-        for i in range(n):
-            total = gradient[i]
-            for k in range(n):
-                if x[k] != 0.0:
-                    total -= hessian[i, k] * x[k]
-            residual[i] = total
+        for r in range(rows):
+            total = target[r]
+            for i in range(n):
+                if x[i] != 0.0:
+                    total -= a[r, i] * x[i]
+            misfit[r] = total
         best = tolerance
         entering = -1
         for i in range(n):
-            if not passive[i] and residual[i] > best:
-                best = residual[i]
+            if passive[i]:
+                continue
+            gradient = -rho[i] * x[i]
+            for r in range(rows):
+                gradient += a[r, i] * misfit[r]
+            if gradient > best:
+                best = gradient
                 entering = i
         if entering < 0:
             return
         passive[entering] = True
         for _ in range(3 * n + 3):
-            size = 0
-            for i in range(n):
-                if passive[i]:
-                    index[size] = i
-                    size += 1
-            _cholesky_solve(hessian, gradient, index, size, work, z)
+            _solve_passive(a, target, rho, passive, z, s, y)
             feasible = True
-            for k in range(size):
-                if z[k] <= 0.0:
+            for i in range(n):
+                if passive[i] and z[i] <= 0.0:
                     feasible = False
             if feasible:
-                for k in range(size):
-                    x[index[k]] = z[k]
+                for i in range(n):
+                    x[i] = z[i]
                 break
             alpha = 1.0
-            for k in range(size):
-                if z[k] <= 0.0:
-                    current = x[index[k]]
-                    alpha = min(alpha, current / (current - z[k]))
-            for k in range(size):
-                i = index[k]
-                x[i] = x[i] + alpha * (z[k] - x[i])
-                if x[i] <= 1e-15:
-                    x[i] = 0.0
-                    passive[i] = False
+            for i in range(n):
+                if passive[i] and z[i] <= 0.0:
+                    alpha = min(alpha, x[i] / (x[i] - z[i]))
+            for i in range(n):
+                if passive[i]:
+                    x[i] = x[i] + alpha * (z[i] - x[i])
+                    if x[i] <= 1e-15:
+                        x[i] = 0.0
+                        passive[i] = False
 
 
 @numba.njit(cache=True)
@@ -242,22 +266,14 @@ def _solve_batch(columns: np.ndarray, target: np.ndarray, rho: np.ndarray, out: 
                 count += 1
         if count == 0:
             continue
-        hessian = np.zeros((count, count))
-        gradient = np.zeros(count)
-        for r in range(count):
-            for c in range(r + 1):
-                total = 0.0
-                for k in range(rows):
-                    total += columns[t, k, used[r]] * columns[t, k, used[c]]
-                hessian[r, c] = total
-                hessian[c, r] = total
-            hessian[r, r] += rho[t, used[r]]
-            total = 0.0
-            for k in range(rows):
-                total += columns[t, k, used[r]] * target[t, k]
-            gradient[r] = total
+        a = np.empty((rows, count))
+        weights = np.empty(count)
+        for k in range(count):
+            weights[k] = rho[t, used[k]]
+            for r in range(rows):
+                a[r, k] = columns[t, r, used[k]]
         x = np.zeros(count)
-        _nnls_normal(hessian, gradient, x)
+        _nnls(a, target[t], weights, x)
         for k in range(count):
             out[t, used[k]] = x[k]
 

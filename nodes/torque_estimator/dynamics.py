@@ -31,6 +31,7 @@ runs them one frame at a time and gets the same numbers):
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import mujoco
@@ -46,6 +47,24 @@ from .contact import (
     wrench_columns,
 )
 from .model import GRAVITY, BodyModel
+
+
+class Stopwatch:
+    """Seconds spent per stage, accumulated over calls (``torquematch bench features``)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def start(self) -> None:
+        """Start timing the next stage now."""
+        self._last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        """Charge the time since the last lap (or `start`) to ``stage``."""
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - self._last
+        self._last = now
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -259,7 +278,8 @@ class InverseDynamics:
         self.leaders = np.unique(body.contact_leader)
         self.follow = np.searchsorted(self.leaders, body.contact_leader)
 
-    def run(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray) -> FrameDynamics:
+    def run(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray, *,
+            timer: Stopwatch | None = None) -> FrameDynamics:
         """Inverse dynamics of ``T`` frames: ``qpos (T, nq)``, ``qvel``/``qacc (T, nv)``."""
         model, data, body = self.model, self.data, self.body
         frames = len(qpos)
@@ -280,6 +300,8 @@ class InverseDynamics:
             sites[t] = data.site_xpos
             cvel[t] = data.cvel
             com[t] = data.subtree_com[1]
+        if timer is not None:
+            timer.lap("mj_inverse")
         root_position = xpos[:, 1]
         root_rotation = xmat[:, 1].reshape(frames, 3, 3)
         points = sites[:, body.contact_site]
@@ -303,7 +325,11 @@ class InverseDynamics:
                 self.config.contact.regularisation * body.contact_prior / np.square(weights),
                 np.inf,
             )
+        if timer is not None:
+            timer.lap("contact_rule")
         edges = solve_contacts(columns, qfrc[:, :6] / self.weight, np.repeat(rho, EDGES, axis=1))
+        if timer is not None:
+            timer.lap("contact_solve")
         forces = self.weight * np.einsum(
             "tce,ej->tcj", edges.reshape(frames, count, EDGES), self.edges
         )
@@ -316,6 +342,8 @@ class InverseDynamics:
         totals = np.einsum("kc,tcx->tkx", self.in_subtree, forces)
         world = moments - np.cross(ball_position, totals)
         torques = qfrc[:, self.ball_columns] - np.einsum("tkji,tkj->tki", ball_rotation, world)
+        if timer is not None:
+            timer.lap("torques")
         return FrameDynamics(
             qfrc=qfrc,
             root_position=root_position,

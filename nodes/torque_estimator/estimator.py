@@ -26,16 +26,19 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from protocol.messages import FEATURE_SETS, SEMANTIC_JOINTS
+
 from .dynamics import (
     EstimatorConfig,
     InverseDynamics,
     Smoother,
+    Stopwatch,
     differences,
     jump_starts,
     quaternion_columns,
     segment_bounds,
 )
-from .features import FrameFeatures, frame_features, output_selection
+from .features import FrameFeatures, feature_matrix, frame_features, output_selection
 from .model import BodyModel, qpos_from_poses
 
 CHUNK = 4096
@@ -107,6 +110,7 @@ def concatenate(parts: list[FrameFeatures], contacts: int) -> FrameFeatures:
 def estimate(
     body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray, rate_hz: float, *,
     config: EstimatorConfig | None = None, output_rate_hz: float = 30.0,
+    timer: Stopwatch | None = None,
 ) -> FeatureTrack:
     """Features of a whole clip (see the module docstring).
 
@@ -124,6 +128,8 @@ def estimate(
         Zero-phase filtering by default; ``causal=True`` gives the live node's numbers.
     output_rate_hz : float
         Rate of the output frames.
+    timer : Stopwatch, optional
+        Accumulates the seconds spent per stage.
 
     Raises
     ------
@@ -131,6 +137,8 @@ def estimate(
         If the shapes do not match the skeleton or a rate is not positive.
     """
     config = EstimatorConfig() if config is None else config
+    if timer is not None:
+        timer.start()
     root_positions, rotations = _check_inputs(body, root_positions, rotations, rate_hz)
     if not (math.isfinite(output_rate_hz) and output_rate_hz > 0):
         raise ValueError(f"`output_rate_hz` must be > 0, got {output_rate_hz}")
@@ -146,17 +154,26 @@ def estimate(
     qvel = np.empty((len(qpos), body.model.nv))
     qacc = np.empty_like(qvel)
     bounds = segment_bounds(starts)
+    if timer is not None:
+        timer.lap("qpos_segments")
     for begin, end in bounds:
         filtered[begin:end] = smoother.segment(qpos[begin:end])
+    if timer is not None:
+        timer.lap("filter")
+    for begin, end in bounds:
         qvel[begin:end], qacc[begin:end] = differences(body.model, filtered[begin:end], rate_hz)
     selected, ticks = output_selection(times, output_rate_hz, rate_hz)
     rows = np.flatnonzero(selected)
     dynamics = InverseDynamics(body, config)
+    if timer is not None:
+        timer.lap("differences")
     parts = []
     for first in range(0, len(rows), CHUNK):
         chunk = rows[first : first + CHUNK]
-        dyn = dynamics.run(filtered[chunk], qvel[chunk], qacc[chunk])
+        dyn = dynamics.run(filtered[chunk], qvel[chunk], qacc[chunk], timer=timer)
         parts.append(frame_features(body, filtered[chunk], dyn))
+        if timer is not None:
+            timer.lap("features")
     return FeatureTrack(
         frame=ticks[rows],
         time_ns=times[rows],
@@ -295,3 +312,25 @@ class StreamEstimator:
             frame=int(ticks[0]), time_ns=pending.time_ns, input_index=pending.index,
             features=features,
         )]
+
+
+def track_arrays(track: FeatureTrack, body: BodyModel) -> dict[str, np.ndarray]:
+    """A clip's features as named arrays (the ``torquematch features`` npz layout).
+
+    One ``(N, D)`` float64 array per feature set (``C3``, ``T5`` ... ``J30``, layout of
+    `features`), ``contact_force (N, 3)`` and ``residual (N, 6)`` (heading frame, per kg),
+    ``frame``/``time_ns``/``input_frame (N,)`` int64, ``torques_heading (N, 10, 3)``,
+    ``point_forces (N, C, 3)`` (N/kg, heading frame) and ``contact_weights (N, C)`` per
+    contact point, ``yaw (N,)``, and the names ``contact_points (C,)`` and
+    ``semantic_joints (10,)``.
+    """
+    f = track.features
+    arrays = {name: feature_matrix(f, name) for name in FEATURE_SETS}
+    arrays.update(
+        contact_force=f.contact_force, residual=f.residual, frame=track.frame,
+        time_ns=track.time_ns, input_frame=track.input_frame, torques_heading=f.torques_heading,
+        point_forces=f.point_forces, contact_weights=f.weights, yaw=f.yaw,
+        contact_points=np.array([c.name for c in body.contacts]),
+        semantic_joints=np.array(SEMANTIC_JOINTS),
+    )
+    return arrays

@@ -38,6 +38,7 @@ explain the motion).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from xml.sax.saxutils import quoteattr
@@ -621,6 +622,13 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
         or MuJoCo rejects the model.
     """
     config = BodyConfig() if config is None else config
+    skeleton = dataclasses.replace(
+        skeleton,
+        parents=np.array(skeleton.parents, dtype=np.int32),
+        offsets=np.array(skeleton.offsets, dtype=np.float64),
+        rest_rotations=np.array(skeleton.rest_rotations, dtype=np.float64),
+        semantic=np.array(skeleton.semantic, dtype=np.int32),
+    )
     anatomy = analyse(skeleton)
     if config.body == "canonical":
         offsets, root_scale = _canonical_offsets(skeleton, anatomy, config.sex)

@@ -1,0 +1,104 @@
+"""``torquematch features CLIP -o OUT.npz``: physics-based features of one mocap clip.
+
+Reads the clip (BVH or ASF/AMC, ``.gz`` too) with the mocap streamer's readers, builds the
+body model of its skeleton and runs the torque estimator's offline pipeline (zero-phase
+filter by default, ``--causal`` for the live node's numbers). ``OUT.npz`` holds one array per
+feature set plus contact forces, residuals and frame times (`estimator.track_arrays` lists
+them), and the settings used (``skeleton``, ``clip``, ``rate_hz``, ``input_rate_hz``,
+``mass_kg``, ``body``, ``sex``, ``filter``, ``cutoff_hz``, ``segments``, ``skipped``); load it
+with ``np.load(OUT, allow_pickle=False)``. ``--dump-model M.xml`` writes the MJCF of the body.
+A one-line summary goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("clip", type=Path, metavar="CLIP", help="a .bvh or .amc clip (.gz too)")
+    parser.add_argument("-o", "--output", type=Path, metavar="OUT.npz",
+                        help="where to write the features")
+    parser.add_argument("--rate", type=_positive, default=30.0,
+                        help="output frame rate in Hz (default 30)")
+    parser.add_argument("--mass", type=_positive, default=70.0,
+                        help="total body mass in kg (default 70)")
+    parser.add_argument("--body", choices=("canonical", "actor"), default="canonical",
+                        help="the same body for every actor (default) or the actor's bones")
+    parser.add_argument("--sex", choices=("male", "female"), default="male",
+                        help="de Leva table (default male)")
+    parser.add_argument("--cutoff", type=_positive, default=6.0,
+                        help="low-pass cut-off in Hz (default 6)")
+    parser.add_argument("--causal", action="store_true",
+                        help="causal filter, as the live node (default zero-phase)")
+    parser.add_argument("--no-ground", action="store_true",
+                        help="no ground contact: the whole root wrench is residual")
+    parser.add_argument("--dump-model", type=Path, metavar="M.xml",
+                        help="write the MJCF of the body model")
+    parser.add_argument("--units", help="clip units (m cm mm in cmu, or metres per unit)")
+    parser.add_argument("--joint-map", metavar="MAP",
+                        help="semantic joints for unknown skeletons, e.g. lwrist=LeftHand,...")
+
+
+def main(args: argparse.Namespace) -> int:
+    from nodes.mocap_streamer import MocapFormatError, load_clip
+    from nodes.mocap_streamer.semantic import parse_joint_map
+    from nodes.torque_estimator import BodyConfig, EstimatorConfig, build_body, estimate
+    from nodes.torque_estimator.estimator import track_arrays
+
+    if args.output is None and args.dump_model is None:
+        logger.error("nothing to do: give -o OUT.npz and/or --dump-model M.xml")
+        return 2
+    try:
+        joint_map = parse_joint_map(args.joint_map) if args.joint_map else None
+        motion = load_clip(args.clip, units=args.units, joint_map=joint_map)
+    except (OSError, MocapFormatError, ValueError) as error:
+        logger.error("%s", error)
+        return 1
+    try:
+        body = build_body(motion.skeleton, BodyConfig(mass_kg=args.mass, sex=args.sex,
+                                                      body=args.body))
+    except ValueError as error:
+        logger.error("%s: %s", args.clip, error)
+        return 1
+    if args.dump_model is not None:
+        args.dump_model.write_text(body.xml, encoding="utf-8")
+    if args.output is None:
+        return 0
+    config = EstimatorConfig(cutoff_hz=args.cutoff, causal=args.causal, ground=not args.no_ground)
+    track = estimate(body, motion.root_positions, motion.rotations, motion.rate_hz,
+                     config=config, output_rate_hz=args.rate)
+    arrays = track_arrays(track, body)
+    arrays.update(
+        skeleton=np.array(motion.skeleton.fingerprint()), clip=np.array(motion.name),
+        rate_hz=np.array(args.rate), input_rate_hz=np.array(motion.rate_hz),
+        mass_kg=np.array(args.mass), body=np.array(args.body), sex=np.array(args.sex),
+        filter=np.array("causal" if args.causal else "zero-phase"),
+        cutoff_hz=np.array(args.cutoff), segments=np.array(track.segments),
+        skipped=np.array(track.skipped),
+    )
+    with open(args.output, "wb") as handle:
+        np.savez(handle, **arrays)
+    logger.info(
+        "%s: %d input frames at %g Hz -> %d output frames at %g Hz (%d segments, %d skipped) "
+        "-> %s", motion.name, track.input_frames, motion.rate_hz, len(track.frame), args.rate,
+        track.segments, track.skipped, args.output,
+    )
+    return 0
