@@ -330,10 +330,16 @@ def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None
     ``limit + 1`` frames instead of desynchronising the stream.
     """
     try:
-        frame = _BASE_RECV(sock, _NOBLOCK, False)
+        first = _BASE_RECV(sock, _NOBLOCK, False)
     except zmq.Again:
         return None
-    frames = [frame]
+    if not first.more:
+        return [first]
+    header = _BASE_RECV(sock, 0, False)
+    if not header.more:
+        return [first, header]
+    frame = _BASE_RECV(sock, 0, False)
+    frames = [first, header, frame]
     while frame.more:
         frame = _BASE_RECV(sock, 0, False)
         if len(frames) <= limit:
@@ -480,6 +486,12 @@ class Subscriber:
         A message with more frames than a message may have comes back with
         ``max_frames + 1`` frames, for `decode_frames` to reject.
         """
+        frames = _receive_frames(self._socket, self._frame_limit)
+        while frames is not None:
+            topic = self._topics.get(frames[0].bytes) or self._wanted(frames[0].bytes)
+            if topic is not None:
+                return topic, frames[1:]
+            frames = _receive_frames(self._socket, self._frame_limit)
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             frames = self._next(deadline)
@@ -507,12 +519,6 @@ class Subscriber:
             The next message does not decode (it is consumed; the next call goes on with
             the message after it).
         """
-        frames = _receive_frames(self._socket, self._frame_limit)
-        while frames is not None:
-            topic = self._topics.get(frames[0].bytes) or self._wanted(frames[0].bytes)
-            if topic is not None:
-                return self.decode_frames(topic, frames[1:])
-            frames = _receive_frames(self._socket, self._frame_limit)
         got = self.receive_frames(timeout_s)
         if got is None:
             return None

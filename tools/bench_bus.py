@@ -7,9 +7,9 @@ receives and decodes each (the `Publisher`/`Subscriber` helpers, the full codec)
 a plain pyzmq PUB socket sends frames of the same sizes straight to a SUB socket
 (``send_multipart``/``recv_multipart``, no proxy, no codec).
 
-Each variant runs two phases: throughput (the publisher sends as fast as it can for
-``--seconds``, each pose its own message; the rate is what the subscriber received per
-second between its first and last message) and latency (``--count`` messages paced at
+Each round runs both variants, two phases each: throughput (the publisher sends as fast
+as it can for ``--seconds``, each pose its own message; the rate is what the subscriber
+received per second between its first and last message) and latency (``--count`` messages paced at
 ``--rate`` per second; one-way latency from before encoding to after decoding, on the
 host-wide monotonic clock). Prints one JSON object on stdout.
 """
@@ -55,16 +55,19 @@ def _positive_float(text: str) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seconds", type=_positive_float, default=3.0,
-                        help="length of each throughput phase (default 3)")
-    parser.add_argument("--count", type=_positive_int, default=4000,
-                        help="latency samples per variant (default 4000)")
-    parser.add_argument("--rate", type=_positive_float, default=4000.0,
-                        help="messages per second in the latency phase (default 4000)")
+    parser.add_argument("--seconds", type=_positive_float, default=2.0,
+                        help="length of each throughput phase (default 2)")
+    parser.add_argument("--count", type=_positive_int, default=2000,
+                        help="latency samples per round (default 2000)")
+    parser.add_argument("--rate", type=_positive_float, default=2000.0,
+                        help="messages per second in the latency phase (default 2000)")
     parser.add_argument("--joints", type=_positive_int, default=31,
                         help="joints of the skeleton whose poses are sent (default 31)")
     parser.add_argument("--hwm", type=_positive_int, default=100_000,
-                        help="high-water mark of every socket (default 100000)")
+                        help="high-water mark of the benchmark's own sockets (default "
+                             "100000; the bus process keeps its default)")
+    parser.add_argument("--rounds", type=_positive_int, default=2,
+                        help="alternating bus/raw rounds; medians are reported (default 2)")
 
 
 def _poses(joints: int, count: int = 64) -> list[Pose]:
@@ -239,7 +242,9 @@ def _raw_publisher(endpoint: str, sizes: list[int], seconds: float, count: int, 
 
 
 def _run_pair(ctx: Any, sub_target: Any, sub_args: tuple[Any, ...], pub_target: Any,
-              pub_args: tuple[Any, ...], *, wait_endpoint: bool, timeout_s: float) -> dict[str, Any]:
+              pub_args: tuple[Any, ...], *, wait_endpoint: bool,
+              timeout_s: float) -> dict[str, Any]:
+    """Start a subscriber and a publisher process, run both phases, collect figures."""
     ready, go, drained = ctx.Event(), ctx.Event(), ctx.Event()
     sub_out, sub_in = ctx.Pipe(duplex=False)
     pub_out, pub_in = ctx.Pipe(duplex=False)
@@ -251,7 +256,8 @@ def _run_pair(ctx: Any, sub_target: Any, sub_args: tuple[Any, ...], pub_target: 
             if not sub_out.poll(20):
                 raise RuntimeError("raw subscriber did not start")
             pub_args = (sub_out.recv(), *pub_args)
-        pub = ctx.Process(target=pub_target, args=(*pub_args, ready, go, drained, pub_in), daemon=True)
+        pub = ctx.Process(target=pub_target, args=(*pub_args, ready, go, drained, pub_in),
+                          daemon=True)
         pub.start()
         processes.append(pub)
         if not ready.wait(20):
@@ -271,18 +277,15 @@ def _run_pair(ctx: Any, sub_target: Any, sub_args: tuple[Any, ...], pub_target: 
 
 
 def _figures(result: dict[str, Any]) -> dict[str, Any]:
+    """Poses per second, counts and latency percentiles of one round."""
     span = result["span_ns"] / 1e9
     rate = result["received"] / span if span > 0 else 0.0
     return {"poses_per_s": round(rate), "sent": result["sent"], "received": result["received"],
             "latency_us": _summary(result["latencies"])}
 
 
-def main(args: argparse.Namespace) -> int:
-    ctx = mp.get_context("spawn")
-    frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(),
-                    source="/bench_publisher")
-    sizes = [len(THROUGHPUT_TOPIC), *(len(frame) for frame in frames)]
-    timeout_s = args.seconds + args.count / args.rate + 30
+def _through_bus(ctx: Any, args: argparse.Namespace, timeout_s: float) -> dict[str, Any]:
+    """One bus round: a fresh ``torquematch bus`` process, publisher and subscriber."""
     bus = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "bus", "--bus",
          "tcp://127.0.0.1:*,tcp://127.0.0.1:*"],
@@ -291,11 +294,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         line = bus.stdout.readline() if bus.stdout is not None else ""
         if not line:
-            print("torquematch bench bus: error: the bus process did not start", file=sys.stderr)
-            return 1
+            raise RuntimeError("the bus process did not start")
         bound = json.loads(line)
         spec = f"{bound['publish']},{bound['subscribe']}"
-        through_bus = _run_pair(
+        return _run_pair(
             ctx, _bus_subscriber, (spec, args.hwm), _bus_publisher,
             (spec, args.joints, args.seconds, args.count, args.rate, args.hwm),
             wait_endpoint=False, timeout_s=timeout_s)
@@ -306,11 +308,44 @@ def main(args: argparse.Namespace) -> int:
         except subprocess.TimeoutExpired:
             bus.kill()
             bus.wait(5)
-    raw = _run_pair(
-        ctx, _raw_subscriber, ("tcp://127.0.0.1:*", args.hwm), _raw_publisher,
-        (sizes, args.seconds, args.count, args.rate, args.hwm),
-        wait_endpoint=True, timeout_s=timeout_s)
-    bus_figures, raw_figures = _figures(through_bus), _figures(raw)
+
+
+def _median(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """The median over rounds of each figure (rounds alternate bus and raw, so a change
+    of load on a shared machine hits both)."""
+    def middle(values: list[float]) -> float:
+        return round(float(np.median(values)), 1)
+
+    latencies = [r["latency_us"] for r in rounds if r["latency_us"]["samples"]]
+    return {
+        "poses_per_s": round(middle([r["poses_per_s"] for r in rounds])),
+        "sent": sum(r["sent"] for r in rounds),
+        "received": sum(r["received"] for r in rounds),
+        "latency_us": {key: middle([lat[key] for lat in latencies])
+                       for key in ("p50", "p99", "max")} if latencies else {},
+        "rounds": rounds,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = mp.get_context("spawn")
+    frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(),
+                    source="/bench_publisher")
+    sizes = [len(THROUGHPUT_TOPIC), *(len(frame) for frame in frames)]
+    timeout_s = args.seconds + args.count / args.rate + 30
+    bus_rounds: list[dict[str, Any]] = []
+    raw_rounds: list[dict[str, Any]] = []
+    try:
+        for _ in range(args.rounds):
+            bus_rounds.append(_figures(_through_bus(ctx, args, timeout_s)))
+            raw_rounds.append(_figures(_run_pair(
+                ctx, _raw_subscriber, ("tcp://127.0.0.1:*", args.hwm), _raw_publisher,
+                (sizes, args.seconds, args.count, args.rate, args.hwm),
+                wait_endpoint=True, timeout_s=timeout_s)))
+    except RuntimeError as exc:
+        print(f"torquematch bench bus: error: {exc}", file=sys.stderr)
+        return 1
+    bus_figures, raw_figures = _median(bus_rounds), _median(raw_rounds)
     bus_p50 = bus_figures["latency_us"].get("p50")
     raw_p50 = raw_figures["latency_us"].get("p50")
     p50_ratio = round(bus_p50 / raw_p50, 2) if bus_p50 and raw_p50 else None
@@ -318,6 +353,17 @@ def main(args: argparse.Namespace) -> int:
         "joints": args.joints,
         "frame_bytes": sizes,
         "transport": "tcp loopback",
+        "method": {
+            "bus": "Publisher.publish (encode) -> torquematch bus process -> "
+                   "Subscriber.receive (decode), one process each",
+            "raw_pyzmq": "PUB.send_multipart -> SUB.recv_multipart, same frame sizes, "
+                         "no proxy, no codec",
+            "throughput": f"publisher flat out for {args.seconds} s; subscriber's "
+                          "received messages / (last - first arrival)",
+            "latency": f"{args.count} messages at {args.rate:g}/s, monotonic clock from "
+                       "before encode to after decode",
+            "rounds": f"{args.rounds}, alternating bus and raw; figures are medians",
+        },
         "bus": bus_figures,
         "raw_pyzmq": raw_figures,
         "throughput_ratio": round(bus_figures["poses_per_s"] / raw_figures["poses_per_s"], 2)
