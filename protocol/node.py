@@ -711,8 +711,25 @@ def _package_name(node_class: type[Node]) -> str:
     return parts[1] if len(parts) >= 3 and parts[0] == "nodes" else node_class.NAME
 
 
-def _parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description="Run one torquematch node.")
+def _parameters_help(config_class: type[Any]) -> str:
+    """One line per parameter: name, type and default, for ``--help``."""
+    hints = typing.get_type_hints(config_class)
+    lines = []
+    for field in dataclasses.fields(config_class):
+        if not field.init:
+            continue
+        default = (repr(field.default) if field.default is not dataclasses.MISSING
+                   else "required")
+        hint = hints[field.name]
+        name = str(hint) if typing.get_origin(hint) is not None else hint.__name__
+        lines.append(f"  {field.name} ({name}, default {default})")
+    return "parameters (--param NAME=VALUE):\n" + ("\n".join(lines) or "  none")
+
+
+def _parser(prog: str, config_class: type[Any]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description="Run one torquematch node.",
+                                     epilog=_parameters_help(config_class),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--name", help="node name (default: the node's own)")
     parser.add_argument("--namespace", default="", help="namespace for relative topics")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -737,7 +754,7 @@ def main(node_class: type[Node], argv: Sequence[str] | None = None) -> int:
     `OSError`, the bus failing) or dies of an unexpected exception (logged).
     """
     prog = f"torquematch run {_package_name(node_class)}"
-    parser = _parser(prog)
+    parser = _parser(prog, node_class.Config)
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, stream=sys.stderr,

@@ -267,3 +267,12 @@ def test_main_rejects_bad_startup_with_exit_2(argv: list[str], expected: str,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("torquematch run echo: error: ")
     assert expected in err[0]
+
+
+def test_help_lists_the_parameters(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(EchoNode, ["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: torquematch run echo" in out
+    assert "scale (float, default 1.0)" in out and "frames (tuple[int, ...], default ())" in out
