@@ -1,0 +1,26 @@
+"""``torquematch bench bus`` runs its processes and prints the figures as JSON (a smoke
+test with tiny phases; the figures themselves are for people to read, not asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def test_bench_bus_prints_json_figures() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "bench", "bus", "--seconds", "0.2", "--count",
+         "50", "--rate", "500", "--rounds", "1", "--joints", "5"],
+        capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    assert report["joints"] == 5 and report["rounds"] == 1
+    for path in ("bus", "raw_pyzmq"):
+        figures = report[path]
+        assert figures["poses_per_s"] > 0 and figures["received"] > 0
+        assert figures["received"] <= figures["sent"]
+        assert figures["latency_us"]["samples"] == 50
+        assert 0 < figures["latency_us"]["p50"] <= figures["latency_us"]["p99"]
+    assert set(report["targets"]) == {"poses_per_s", "p50_latency_ratio_max",
+                                      "throughput_met", "latency_met"}
