@@ -24,11 +24,11 @@ raises `ProtocolError` naming the message type and field, e.g. ``Pose.rotations:
 expected shape (J, 4), got (31, 3)``. There is no pickle anywhere.
 
 Speed: the structure, types, lengths, dtypes and fixed dimensions are checked in C by
-msgspec decoders generated from the message classes (array-like Structs, extra elements
-forbidden; one set per `Limits`); Python then checks symbols, element counts and sizes
-and wraps the bytes with ``np.ndarray`` (no copy). Float fields accept msgpack ints.
-Encoding has a fast path for the common messages and a field-by-field reference path
-(conversions, precise errors) that produces the same bytes.
+msgspec decoders generated from the message classes (fixed-length typed tuples, so extra
+or missing elements are errors; one set per `Limits`); Python then checks symbols,
+element counts and sizes and wraps the bytes with ``np.ndarray`` (no copy). Float fields
+accept msgpack ints. Encoding has a fast path for the common messages and a
+field-by-field reference path (conversions, precise errors) that produces the same bytes.
 
 Decoded arrays are **read-only views** of the received buffers (no copy; ``np.array(x)``
 gives a writable copy). Strings are ``str``; ``tuple[str, ...]`` fields are tuples.
@@ -593,37 +593,31 @@ class _Decoders:
         header: Any = tuple[str, int, seq, int64, text]
         self.header = msgspec.msgpack.Decoder(header)
         self.payloads = {
-            name: msgspec.msgpack.Decoder(_wire_struct(schema, text, int64, strings, dim))
+            name: msgspec.msgpack.Decoder(_wire_type(schema, text, int64, strings, dim))
             for name, schema in _SCHEMAS.items()
         }
 
 
-def _wire_struct(schema: _Schema, text: Any, int64: Any, strings: Any, dim: Any) -> Any:
-    """The msgspec Struct (array-like, no extra fields) that a payload must match."""
+def _wire_type(schema: _Schema, text: Any, int64: Any, strings: Any, dim: Any) -> Any:
+    """The fixed-length msgpack array type that a payload must match (typed tuples decode
+    faster than msgspec Structs and reject extra elements the same way)."""
     literal: Any = Literal
     fixed_tuple: Any = tuple
-    fields: list[tuple[str, Any]] = []
+    fields: list[Any] = []
     for field in schema.fields:
-        wire: Any
         if field.kind == _STR:
-            wire = text
+            fields.append(text)
         elif field.kind == _INT:
-            wire = int64
+            fields.append(int64)
         elif field.kind == _FLOAT:
-            wire = float
+            fields.append(float)
         elif field.kind == _STRS:
-            wire = strings
+            fields.append(strings)
         else:
             shape = fixed_tuple[tuple(literal[d] if isinstance(d, int) else dim
                                       for d in field.dims)]
-            wire = msgspec.defstruct(
-                f"{schema.cls.TYPE}_{field.name}",
-                [("dtype", literal[field.dtype.str]), ("shape", shape), ("data", bytes | int)],
-                array_like=True, forbid_unknown_fields=True,
-            )
-        fields.append((field.name, wire))
-    return msgspec.defstruct(f"{schema.cls.TYPE}Wire", fields, array_like=True,
-                             forbid_unknown_fields=True)
+            fields.append(fixed_tuple[literal[field.dtype.str], shape, bytes | int])
+    return fixed_tuple[tuple(fields)]
 
 
 _DECODERS: dict[Limits, _Decoders] = {}
@@ -637,7 +631,6 @@ def _decoders(limits: Limits) -> _Decoders:
 
 
 _DEFAULT_DECODERS = _decoders(DEFAULT_LIMITS)
-_astuple = msgspec.structs.astuple
 _prod = math.prod
 _ndarray = np.ndarray
 _AT = re.compile(r"^(.*?)(?: - at `\$((?:\[\d+\])*)`)?$", re.DOTALL)
@@ -740,7 +733,7 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         raise _payload_error(schema, frames[1], exc) from exc
     except msgspec.DecodeError as exc:
         raise ProtocolError(f"{type_name} payload: not valid msgpack ({exc})") from exc
-    values = list(_astuple(wire))
+    values = list(wire)
     buffers = frames[2:]
     used = 0
     dims: dict[str, tuple[int, str]] = {}
@@ -751,15 +744,13 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
             if field.shared:
                 _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
             continue
-        if not field.shared:
-            shape, data = value.shape, value.data
-            if type(data) is bytes:
-                count = _prod(shape)
-                if count <= most and len(data) == count * field.itemsize:
-                    values[position] = _ndarray(shape, field.dtype, data)
-                    continue
-        values[position], taken = _array(field, value.shape, value.data, dims, buffers, used,
-                                         limits)
+        shape, data = value[1], value[2]
+        if not field.shared and type(data) is bytes:
+            count = _prod(shape)
+            if count <= most and len(data) == count * field.itemsize:
+                values[position] = _ndarray(shape, field.dtype, data)
+                continue
+        values[position], taken = _array(field, shape, data, dims, buffers, used, limits)
         used += taken
     if used != len(buffers):
         raise ProtocolError(

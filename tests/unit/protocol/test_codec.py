@@ -406,7 +406,7 @@ def _field(name: str) -> int:
     (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], 0]),
      r"Pose\.rotations: buffer frame 0 is not the next unused one \(0 of 0 sent\)"),
     (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4]]),
-     r"Pose\.rotations: expected `array` of at least length 3, got 2"),
+     r"Pose\.rotations: expected `array` of length 3, got 2"),
     (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], b"", b""]),
      r"Pose\.rotations: expected `array` of .*length 3"),
     (lambda v: v.__setitem__(_field("frame"), "12"), r"Pose\.frame: expected `int`, got `str`"),
