@@ -75,11 +75,22 @@ class ContactRule:
             )
 
 
-def friction_edges(friction: float) -> np.ndarray:
-    """``(4, 3)`` edges ``n ± mu t`` of the friction pyramid, ``n = +Z``."""
-    return np.array([
+def friction_edges(friction: float, yaw: np.ndarray | None = None) -> np.ndarray:
+    """Edges ``n ± mu t`` of the friction pyramid, ``n = +Z``: ``(4, 3)``, or ``(T, 4, 3)``
+    with the tangents ``t`` turned by each frame's ``yaw`` (the body's heading, so that the
+    pyramid, which is not round, turns with the body and the forces do not depend on which
+    way the motion faces)."""
+    edges = np.array([
         [friction, 0.0, 1.0], [-friction, 0.0, 1.0], [0.0, friction, 1.0], [0.0, -friction, 1.0],
     ])
+    if yaw is None:
+        return edges
+    cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    turned = np.empty((len(yaw), EDGES, 3))
+    turned[:, :, 0] = cos * edges[:, 0] - sin * edges[:, 1]
+    turned[:, :, 1] = sin * edges[:, 0] + cos * edges[:, 1]
+    turned[:, :, 2] = 1.0
+    return turned
 
 
 def contact_weights(
@@ -120,7 +131,8 @@ def contact_weights(
 
 
 def wrench_columns(
-    points: np.ndarray, root_position: np.ndarray, root_rotation: np.ndarray, friction: float
+    points: np.ndarray, root_position: np.ndarray, root_rotation: np.ndarray,
+    edges: np.ndarray,
 ) -> np.ndarray:
     """Root wrench of a unit force along each pyramid edge at each point.
 
@@ -132,19 +144,21 @@ def wrench_columns(
         World position of the root body's origin, m.
     root_rotation : (T, 3, 3) array_like
         Root body orientation (body to world).
+    edges : (T, 4, 3) array_like
+        Friction pyramid edges of each frame (`friction_edges`).
 
     Returns
     -------
     (T, 6, C * 4) ndarray
         Columns ``[d; R^T ((p - x_root) x d)]``, point-major then edge.
     """
-    edges = friction_edges(friction)
     frames, count = points.shape[:2]
     arm = points - root_position[:, None, :]
-    moment = np.cross(arm[:, :, None, :], edges[None, None, :, :])
+    moment = np.cross(arm[:, :, None, :], edges[:, None, :, :])
     local = np.einsum("tji,tcej->tcei", root_rotation, moment)
     columns = np.empty((frames, 6, count, EDGES))
-    columns[:, 0:3] = np.broadcast_to(edges.T[None, :, None, :], (frames, 3, count, EDGES))
+    columns[:, 0:3] = np.broadcast_to(edges.transpose(0, 2, 1)[:, :, None, :],
+                                      (frames, 3, count, EDGES))
     columns[:, 3:6] = local.transpose(0, 3, 1, 2)
     return columns.reshape(frames, 6, count * EDGES)
 

@@ -88,6 +88,22 @@ class EstimatorConfig:
             raise ValueError(f"`order` must be in [1, 8], got {self.order}")
 
 
+def heading_yaw(root_rotation: np.ndarray, heading_axes: np.ndarray) -> np.ndarray:
+    """Yaw of the body frame about world Z, radians (see `features` for the definition).
+
+    Parameters
+    ----------
+    root_rotation : (T, 3, 3) array_like
+        Root body orientations.
+    heading_axes : (3, 3) array_like
+        Columns forward, left, up of the body frame in the root frame.
+    """
+    frame = np.einsum("tij,jk->tik", root_rotation, heading_axes)
+    x = frame[:, 0, 0] + frame[:, 1, 1]
+    y = frame[:, 1, 0] - frame[:, 0, 1]
+    return np.arctan2(y, x)
+
+
 def quaternion_columns(body: BodyModel) -> np.ndarray:
     """``(Q, 4)`` qpos columns of every quaternion (root first, then ball joints)."""
     starts = np.concatenate([[3], body.ball_qpos])
@@ -272,7 +288,6 @@ class InverseDynamics:
         self.model = body.model
         self.data = mujoco.MjData(body.model)
         self.weight = body.mass_kg * GRAVITY
-        self.edges = friction_edges(config.contact.friction)
         self.in_subtree = body.contact_in_subtree.astype(np.float64)
         self.ball_columns = body.ball_dof[:, None] + np.arange(3)
         self.leaders = np.unique(body.contact_leader)
@@ -317,8 +332,9 @@ class InverseDynamics:
             )[:, self.follow]
         else:
             weights = np.zeros((frames, count))
-        columns = wrench_columns(points, root_position, root_rotation,
-                                 self.config.contact.friction)
+        edges_of = friction_edges(self.config.contact.friction,
+                                  heading_yaw(root_rotation, body.heading_axes))
+        columns = wrench_columns(points, root_position, root_rotation, edges_of)
         with np.errstate(divide="ignore"):
             rho = np.where(
                 weights > 0.0,
@@ -331,7 +347,7 @@ class InverseDynamics:
         if timer is not None:
             timer.lap("contact_solve")
         forces = self.weight * np.einsum(
-            "tce,ej->tcj", edges.reshape(frames, count, EDGES), self.edges
+            "tce,tej->tcj", edges.reshape(frames, count, EDGES), edges_of
         )
         explained = self.weight * np.einsum("tkn,tn->tk", columns, edges)
         residual = qfrc[:, :6] - explained

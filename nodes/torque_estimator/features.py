@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from protocol.messages import END_EFFECTORS, FEATURE_SETS
 
-from .dynamics import FrameDynamics
+from .dynamics import FrameDynamics, heading_yaw
 from .model import BodyModel
 
 
@@ -60,22 +60,6 @@ class FrameFeatures:
     point_forces: np.ndarray    # (T, C, 3) N/kg, per contact point, heading frame
     weights: np.ndarray         # (T, C) contact weights
     yaw: np.ndarray             # (T,) rad, heading removed
-
-
-def heading_yaw(root_rotation: np.ndarray, heading_axes: np.ndarray) -> np.ndarray:
-    """Yaw of the body frame about world Z, radians (see the module docstring).
-
-    Parameters
-    ----------
-    root_rotation : (T, 3, 3) array_like
-        Root body orientations.
-    heading_axes : (3, 3) array_like
-        Columns forward, left, up of the body frame in the root frame.
-    """
-    frame = np.einsum("tij,jk->tik", root_rotation, heading_axes)
-    x = frame[:, 0, 0] + frame[:, 1, 1]
-    y = frame[:, 1, 0] - frame[:, 0, 1]
-    return np.arctan2(y, x)
 
 
 def _unyaw(yaw: np.ndarray, vectors: np.ndarray) -> np.ndarray:

@@ -1,0 +1,139 @@
+"""The contact rule (a table of cases) and the NNLS kernel against scipy's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from nodes.torque_estimator.contact import (
+    ContactRule,
+    contact_weights,
+    friction_edges,
+    solve_contacts,
+    solve_contacts_reference,
+    wrench_columns,
+)
+
+RULE = ContactRule()
+
+
+def weights(heights, speeds, xy, com=1.0) -> np.ndarray:
+    heights = np.atleast_2d(np.asarray(heights, dtype=float))
+    speeds = np.atleast_2d(np.asarray(speeds, dtype=float))
+    xy = np.asarray(xy, dtype=float).reshape(1, -1, 2)
+    return contact_weights(heights, speeds, xy, np.array([com]), RULE)[0]
+
+
+@pytest.mark.parametrize(("heights", "speeds", "xy", "expected"), [
+    # one still point on the floor
+    ([0.0], [0.0], [[0, 0]], [1.0]),
+    # moving: none; half way between still and moving: half
+    ([0.0], [1.0], [[0, 0]], [0.0]),
+    ([0.0], [0.425], [[0, 0]], [0.5]),
+    # a still point 12 cm above a still neighbour is not a support, 6 cm above is half one
+    ([0.0, 0.12], [0.0, 0.0], [[0, 0], [0.2, 0]], [1.0, 0.0]),
+    ([0.0, 0.06], [0.0, 0.0], [[0, 0], [0.2, 0]], [1.0, 0.5]),
+    # uneven terrain: a still foot on a 30 cm step with no still point lower nearby
+    ([0.0, 0.3], [0.0, 0.0], [[0, 0], [0.8, 0]], [1.0, 1.0]),
+    # ... while a swinging foot below it does not steal its support
+    ([0.3, 0.1], [0.0, 2.0], [[0, 0], [0.1, 0]], [1.0, 0.0]),
+    # a still hand held up above the centre of mass is not a support
+    ([0.0, 1.2], [0.0, 0.0], [[0, 0], [2.0, 0]], [1.0, 0.0]),
+])
+def test_contact_rule(heights, speeds, xy, expected) -> None:
+    np.testing.assert_allclose(weights(heights, speeds, xy), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"still_speed": 0.0}, "`still_speed` must be > 0, got 0.0"),
+    ({"moving_speed": 0.1}, r"`moving_speed` must be > `still_speed` \(0.25\), got 0.1"),
+    ({"fade_height": 0.01}, r"`fade_height` must be > `low_height` \(0.04\), got 0.01"),
+    ({"friction": float("nan")}, "`friction` must be > 0, got nan"),
+])
+def test_rule_validation(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        ContactRule(**kwargs)
+
+
+def random_problems(frames: int, unknowns: int, seed: int) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    columns = rng.normal(size=(frames, 6, unknowns))
+    target = rng.normal(size=(frames, 6))
+    rho = 10.0 ** rng.uniform(-4, 1, size=(frames, unknowns))
+    rho[rng.uniform(size=rho.shape) < 0.4] = np.inf
+    rho[0] = np.inf                       # a frame without contacts
+    return columns, target, rho
+
+
+@pytest.mark.parametrize(("unknowns", "seed"), [(1, 0), (4, 1), (28, 2), (100, 3)])
+def test_kernel_matches_scipy(unknowns: int, seed: int) -> None:
+    columns, target, rho = random_problems(60, unknowns, seed)
+    fast = solve_contacts(columns, target, rho)
+    slow = solve_contacts_reference(columns, target, rho)
+    np.testing.assert_allclose(fast, slow, atol=1e-9)
+    assert (fast >= 0).all()
+    assert (fast[~np.isfinite(rho)] == 0).all()
+    assert (fast[0] == 0).all()
+
+
+def test_kernel_batched_equals_one_frame_at_a_time() -> None:
+    columns, target, rho = random_problems(20, 16, 4)
+    batched = solve_contacts(columns, target, rho)
+    for t in range(20):
+        single = solve_contacts(columns[t:t + 1], target[t:t + 1], rho[t:t + 1])
+        np.testing.assert_array_equal(single[0], batched[t])
+
+
+def test_zero_target_gives_zero_forces() -> None:
+    columns, _, rho = random_problems(5, 12, 5)
+    assert (solve_contacts(columns, np.zeros((5, 6)), rho) == 0).all()
+
+
+@pytest.mark.parametrize(("shapes", "message"), [
+    (((2, 5, 4), (2, 6), (2, 4)), r"`columns` must have shape \(T, 6, N\), got \(2, 5, 4\)"),
+    (((2, 6, 4), (3, 6), (2, 4)), r"`target` must have shape \(2, 6\), got \(3, 6\)"),
+    (((2, 6, 4), (2, 6), (2, 5)), r"`rho` must have shape \(2, 4\), got \(2, 5\)"),
+])
+def test_kernel_shape_errors(shapes, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        solve_contacts(*(np.ones(s) for s in shapes))
+
+
+def test_rho_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="`rho` must be > 0"):
+        solve_contacts(np.ones((1, 6, 2)), np.ones((1, 6)), np.array([[1.0, 0.0]]))
+
+
+def test_a_standing_body_is_held_by_its_feet() -> None:
+    """Weight over two feet: the solution supports it, splits it evenly, no pulling."""
+    feet = np.array([[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]]])
+    columns = wrench_columns(feet, np.array([[0.0, 0.0, 1.0]]), np.eye(3)[None],
+                             friction_edges(0.8)[None])
+    target = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+    rho = np.full((1, 8), 1e-3)
+    edges = solve_contacts(columns, target, rho).reshape(2, 4)
+    forces = edges @ friction_edges(0.8)
+    np.testing.assert_allclose(forces.sum(axis=0), [0.0, 0.0, 1.0], atol=1e-2)
+    assert forces[0, 2] == pytest.approx(forces[1, 2], rel=1e-9)
+    assert (forces[:, 2] > 0).all()
+
+
+def test_pyramid_turns_with_the_heading() -> None:
+    edges = friction_edges(0.8, np.array([np.pi / 2]))[0]
+    expected = [[0.0, 0.8, 1.0], [0.0, -0.8, 1.0], [-0.8, 0.0, 1.0], [0.8, 0.0, 1.0]]
+    np.testing.assert_allclose(edges, expected, atol=1e-12)
+
+
+def test_wrench_columns_are_root_wrenches() -> None:
+    rng = np.random.default_rng(6)
+    points = rng.normal(size=(3, 2, 3))
+    root = rng.normal(size=(3, 3))
+    rotation = Rotation.random(3, random_state=7).as_matrix()
+    edges = friction_edges(0.5, np.array([0.0, 0.7, -2.0]))
+    columns = wrench_columns(points, root, rotation, edges).reshape(3, 6, 2, 4)
+    edge = edges[1, 2]
+    np.testing.assert_allclose(np.linalg.norm(edge[:2]), 0.5)
+    np.testing.assert_allclose(columns[1, :3, 1, 2], edge)
+    np.testing.assert_allclose(columns[1, 3:, 1, 2],
+                               rotation[1].T @ np.cross(points[1, 1] - root[1], edge))

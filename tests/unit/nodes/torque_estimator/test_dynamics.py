@@ -1,0 +1,192 @@
+"""Segments, filters, differences and inverse dynamics with contact, against references."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from nodes.torque_estimator.dynamics import (
+    EstimatorConfig,
+    InverseDynamics,
+    Smoother,
+    central,
+    continuous_signs,
+    differences,
+    jump_starts,
+    segment_bounds,
+)
+from nodes.torque_estimator.model import GRAVITY, BodyConfig, build_body, qpos_from_poses
+from protocol.messages import Skeleton
+
+from .conftest import make_motion
+
+
+@pytest.fixture(scope="module")
+def body(humanoid: Skeleton):
+    return build_body(humanoid, BodyConfig(body="actor"))
+
+
+@pytest.fixture(scope="module")
+def motion(body, humanoid: Skeleton):
+    root, rotations = make_motion(humanoid, frames=240)
+    return qpos_from_poses(body, root, rotations)
+
+
+def test_smooth_motion_is_one_segment(body, motion) -> None:
+    starts = jump_starts(motion, body, 120.0, EstimatorConfig())
+    assert starts.tolist() == [True] + [False] * (len(motion) - 1)
+    assert segment_bounds(starts) == [(0, len(motion))]
+
+
+def test_glitches_start_segments(body, motion) -> None:
+    glitched = motion.copy()
+    glitched[100:, 0] += 0.5                      # the root jumps 0.5 m in one frame
+    k = 3                                         # a joint snaps by 90 degrees and back
+    adr = body.ball_qpos[k]
+    snap = Rotation.from_quat(motion[150:160, adr:adr + 4], scalar_first=True)
+    glitched[150:160, adr:adr + 4] = (snap * Rotation.from_euler("x", 90, degrees=True)).as_quat(
+        scalar_first=True)
+    starts = jump_starts(glitched, body, 120.0, EstimatorConfig())
+    assert np.flatnonzero(starts).tolist() == [0, 100, 150, 160]
+    assert segment_bounds(starts) == [(0, 100), (100, 150), (150, 160), (160, 240)]
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="`cutoff_hz` must be > 0, got -1"):
+        EstimatorConfig(cutoff_hz=-1)
+    with pytest.raises(ValueError, match=r"`order` must be in \[1, 8\], got 0"):
+        EstimatorConfig(order=0)
+
+
+def test_continuous_signs() -> None:
+    angles = np.outer(np.linspace(0.0, 1.0, 5), [0.0, 0.0, 1.0])
+    q = Rotation.from_rotvec(angles).as_quat(scalar_first=True)[:, None, :]
+    flipped = q.copy()
+    flipped[2:] *= -1
+    flipped[4] *= -1
+    fixed = continuous_signs(flipped)
+    np.testing.assert_allclose(fixed, q)
+    np.testing.assert_allclose(continuous_signs(flipped[3:], previous=q[2]), q[3:])
+
+
+def test_causal_filter_step_by_step_equals_the_batch(body, motion) -> None:
+    smoother = Smoother(body, 120.0, EstimatorConfig(causal=True))
+    batch = smoother.segment(motion)
+    filtered, state = smoother.start(motion[0])
+    rows = [filtered]
+    raw = motion[0]
+    for frame in motion[1:]:
+        filtered, raw, state = smoother.step(frame, raw, state)
+        rows.append(filtered)
+    np.testing.assert_allclose(np.array(rows), batch, rtol=1e-12, atol=1e-14)
+
+
+def test_zero_phase_filter_keeps_a_parabola_to_its_edges(body, motion) -> None:
+    t = np.arange(120) / 120.0
+    qpos = np.repeat(motion[:1], 120, axis=0)
+    qpos[:, 2] = 1.0 + 0.3 * t - 0.5 * GRAVITY * t**2     # free fall of the root
+    filtered = Smoother(body, 120.0, EstimatorConfig()).segment(qpos)
+    np.testing.assert_allclose(filtered[:, 2], qpos[:, 2], atol=1e-6)
+    _, qacc = differences(body.model, filtered, 120.0)
+    np.testing.assert_allclose(qacc[1:-1, 2], -GRAVITY, rtol=1e-3)
+
+
+def test_filter_removes_jitter(body, motion) -> None:
+    rng = np.random.default_rng(1)
+    noisy = motion.copy()
+    noisy[:, :3] += rng.normal(scale=0.005, size=(len(motion), 3))
+    filtered = Smoother(body, 120.0, EstimatorConfig()).segment(noisy)
+    assert np.abs(filtered[:, :3] - motion[:, :3]).std() < 0.4 * 0.005
+
+
+def test_differences_of_a_constant_spin(body, motion) -> None:
+    """A ball joint turning at 2 rad/s: mj_differentiatePos central differences recover it."""
+    k = 5
+    adr, dof = body.ball_qpos[k], body.ball_dof[k]
+    qpos = np.repeat(motion[:1], 30, axis=0)
+    spin = Rotation.from_rotvec(np.outer(np.arange(30) / 120.0, [0.0, 2.0, 0.0]))
+    qpos[:, adr:adr + 4] = spin.as_quat(scalar_first=True)
+    qvel, qacc = differences(body.model, qpos, 120.0)
+    np.testing.assert_allclose(qvel[:, dof:dof + 3], np.tile([0.0, 2.0, 0.0], (30, 1)),
+                               atol=1e-9)
+    np.testing.assert_allclose(qacc[:, dof:dof + 3], 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("frames", [0, 1, 2, 3])
+def test_central_differences_at_segment_edges(frames: int) -> None:
+    steps = np.arange(max(frames - 1, 0) * 2, dtype=float).reshape(-1, 2) + 1.0
+    qvel, qacc = central(steps, frames, 10.0)
+    assert qvel.shape == qacc.shape == (frames, 2)
+    if frames >= 2:
+        np.testing.assert_array_equal(qvel[0], steps[0])
+        np.testing.assert_array_equal(qvel[-1], steps[-1])
+        assert (qacc[[0, -1]] == 0).all()
+    if frames == 3:
+        np.testing.assert_allclose(qvel[1], 0.5 * (steps[0] + steps[1]))
+        np.testing.assert_allclose(qacc[1], (steps[1] - steps[0]) * 10.0)
+
+
+def standing(body) -> np.ndarray:
+    """A frame standing still with both feet flat on the floor (z = 0 under the heels)."""
+    qpos = qpos_from_poses(body, np.array([[0.0, 0.0, 0.97]]),
+                           np.tile([1.0, 0.0, 0.0, 0.0], (1, len(body.skeleton.joint_names), 1)))
+    return qpos
+
+
+def test_standing_still_is_held_by_the_feet(body) -> None:
+    qpos = standing(body)
+    zeros = np.zeros((1, body.model.nv))
+    dyn = InverseDynamics(body, EstimatorConfig()).run(qpos, zeros, zeros)
+    names = [c.name for c in body.contacts]
+    feet = [i for i, n in enumerate(names) if n[2:].split("_")[0] in ("heel", "ball", "toe")]
+    assert (dyn.weights[0, feet] > 0).all()
+    assert dyn.forces[0].sum(axis=0)[2] == pytest.approx(70.0 * GRAVITY, rel=1e-3)
+    assert np.abs(dyn.residual[0, :3]).max() < 0.01 * 70.0 * GRAVITY
+    assert dyn.forces[0, :, 2].min() >= 0.0
+    others = [i for i in range(len(names)) if i not in feet]
+    assert np.abs(dyn.forces[0, others]).max() == 0.0
+
+
+def test_without_ground_the_whole_wrench_is_residual(body) -> None:
+    qpos = standing(body)
+    zeros = np.zeros((1, body.model.nv))
+    dyn = InverseDynamics(body, EstimatorConfig(ground=False)).run(qpos, zeros, zeros)
+    assert (dyn.forces == 0).all()
+    np.testing.assert_allclose(dyn.residual[0, :3], dyn.qfrc[0, :3])
+    assert dyn.residual[0, 2] == pytest.approx(70.0 * GRAVITY, rel=1e-9)
+
+
+def test_torques_match_the_mj_jac_reference(body, motion) -> None:
+    """qfrc_inverse - sum_i J_i^T f_i, with MuJoCo's Jacobians, on the batched result."""
+    qvel, qacc = differences(body.model, Smoother(body, 120.0, EstimatorConfig()).segment(
+        motion), 120.0)
+    frames = [10, 50, 200]
+    dyn = InverseDynamics(body, EstimatorConfig()).run(motion[frames], qvel[frames],
+                                                      qacc[frames])
+    data = mujoco.MjData(body.model)
+    jac = np.zeros((3, body.model.nv))
+    for row, t in enumerate(frames):
+        data.qpos[:] = motion[t]
+        mujoco.mj_kinematics(body.model, data)
+        mujoco.mj_comPos(body.model, data)
+        total = np.zeros(body.model.nv)
+        for c in range(len(body.contacts)):
+            mujoco.mj_jac(body.model, data, jac, None, dyn.points[row, c],
+                          int(body.contact_body[c]))
+            total += jac.T @ dyn.forces[row, c]
+        expected = (dyn.qfrc[row] - total)[body.ball_dof[:, None] + np.arange(3)]
+        np.testing.assert_allclose(dyn.torques[row], expected, atol=1e-8)
+        np.testing.assert_allclose(dyn.qfrc[row, :3] - total[:3], dyn.residual[row, :3],
+                                   atol=1e-8)
+
+
+def test_inverse_dynamics_batched_equals_one_frame_at_a_time(body, motion) -> None:
+    qvel, qacc = differences(body.model, motion, 120.0)
+    dynamics = InverseDynamics(body, EstimatorConfig())
+    batch = dynamics.run(motion[:6], qvel[:6], qacc[:6])
+    for t in range(6):
+        single = dynamics.run(motion[t:t + 1], qvel[t:t + 1], qacc[t:t + 1])
+        np.testing.assert_allclose(single.torques[0], batch.torques[t], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(single.forces[0], batch.forces[t], rtol=1e-12, atol=1e-12)
