@@ -3,18 +3,19 @@ raw pyzmq measured in the same run.
 
 Bus path: real `Pose` messages (``--joints`` joints) encoded and sent by
 `Publisher.publish` in a publisher process, forwarded by a ``torquematch bus`` proxy
-process, received and decoded by `Subscriber.receive` in a subscriber process. Raw path:
-the same two processes also hold a plain pyzmq PUB socket connected straight to a SUB
-socket (``send_multipart``/``recv_multipart``, frames of the same sizes, no proxy, no
-codec).
+process, received and decoded by `Subscriber.receive` in a subscriber process. Raw path
+(``raw_pyzmq``): the same two processes also hold a plain pyzmq PUB socket connected
+straight to a SUB socket (``send_multipart``/``recv_multipart``, frames of the same
+sizes, no proxy, no codec). ``raw_pyzmq_via_bus`` is the same plain pyzmq traffic through
+the same proxy, which separates the cost of the proxy hop from the cost of the codec.
 
 Each of ``--rounds`` rounds measures throughput on each path in turn (the publisher sends
 flat out for ``--seconds``, each pose its own message; the rate is the subscriber's
 received messages over the span between its first and last arrival), then latency on
-both paths interleaved (``--count`` messages per path at ``--rate`` per second overall,
-alternating bus and raw, so that both see the same load on a shared machine; one-way
-latency on the host-wide monotonic clock from before encoding to after decoding).
-Figures are medians over rounds. Prints one JSON object on stdout.
+all paths interleaved (``--count`` messages per path at ``--rate`` per second overall,
+in turn, so that all see the same load on a shared machine; one-way latency on the
+host-wide monotonic clock from before encoding to after decoding). Figures are medians
+over rounds. Prints one JSON object on stdout.
 """
 
 from __future__ import annotations
@@ -40,9 +41,8 @@ from protocol.messages import Pose
 BUS_POSE = "/bench/pose"
 BUS_LATENCY = "/bench/latency"
 BUS_END = "/bench/end"
-RAW_POSE = b"/raw/pose"
-RAW_LATENCY = b"/raw/latency"
-RAW_END = b"/raw/end"
+RAW_PATHS = ("raw", "raw_via_bus")
+"""Plain pyzmq paths: straight PUB -> SUB, and PUB -> the same proxy -> SUB."""
 STOP = -1
 TARGET_POSES_PER_S = 100_000
 TARGET_P50_RATIO = 2.0
@@ -104,16 +104,20 @@ def _subscriber(spec: str, hwm: int, ready: Event, done: Synchronized[int],
     """Receives both paths; counts throughput per phase, records latencies per path."""
     sub = Subscriber(BusEndpoints.parse(spec), [BUS_POSE, BUS_LATENCY, BUS_END], hwm=hwm)
     context = zmq.Context()
-    raw = context.socket(zmq.SUB)
-    raw.rcvhwm = hwm
-    raw.subscribe(b"/raw/")
-    raw.bind("tcp://127.0.0.1:*")
-    out.send(raw.last_endpoint.decode())
+    raws: dict[str, zmq.Socket[Any]] = {}
+    for path in RAW_PATHS:
+        raws[path] = sock = context.socket(zmq.SUB)
+        sock.rcvhwm = hwm
+        sock.subscribe(f"/{path}/".encode())
+    raws["raw"].bind("tcp://127.0.0.1:*")
+    raws["raw_via_bus"].connect(BusEndpoints.parse(spec).subscribe)
+    out.send(raws["raw"].last_endpoint.decode())
     poller = zmq.Poller()
     poller.register(sub.socket, zmq.POLLIN)
-    poller.register(raw, zmq.POLLIN)
+    for sock in raws.values():
+        poller.register(sock, zmq.POLLIN)
     spans: dict[int, list[int]] = {}
-    latencies: dict[str, list[int]] = {"bus": [], "raw": []}
+    latencies: dict[str, list[int]] = {path: [] for path in ("bus", *RAW_PATHS)}
     seen: set[str] = set()
 
     def arrival(phase: int, now: int) -> None:
@@ -140,26 +144,29 @@ def _subscriber(spec: str, hwm: int, ready: Event, done: Synchronized[int],
                     latencies["bus"].append(now - message.time_ns)
             else:
                 stopping = end(message.frame) or stopping
-        while True:
-            try:
-                frames = raw.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            now = time.monotonic_ns()
-            if frames[0] == RAW_POSE:
-                arrival(_raw_number(frames), now)
-            elif frames[0] == RAW_LATENCY:
-                seen.add("raw")
-                stamp = _raw_number(frames)
-                if stamp:
-                    latencies["raw"].append(now - stamp)
-            else:
-                stopping = end(_raw_number(frames)) or stopping
-        if len(seen) == 2:
+        for path, sock in raws.items():
+            while True:
+                try:
+                    frames = sock.recv_multipart(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                now = time.monotonic_ns()
+                kind = frames[0].rpartition(b"/")[2]
+                if kind == b"pose":
+                    arrival(_raw_number(frames), now)
+                elif kind == b"latency":
+                    seen.add(path)
+                    stamp = _raw_number(frames)
+                    if stamp:
+                        latencies[path].append(now - stamp)
+                else:
+                    stopping = end(_raw_number(frames)) or stopping
+        if len(seen) == 1 + len(RAW_PATHS):
             ready.set()
     out.send({"spans": spans, "latencies": latencies})
     sub.close()
-    raw.close(0)
+    for sock in raws.values():
+        sock.close(0)
     context.term()
 
 
@@ -169,26 +176,38 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
     """Drives the phases: per round, throughput on each path, then interleaved latency."""
     pub = Publisher(BusEndpoints.parse(spec), source="/bench_publisher", hwm=hwm)
     context = zmq.Context()
-    raw = context.socket(zmq.PUB)
-    raw.sndhwm = hwm
-    raw.connect(raw_endpoint)
+    raws: dict[str, zmq.Socket[Any]] = {}
+    for path, endpoint in zip(RAW_PATHS, (raw_endpoint, BusEndpoints.parse(spec).publish),
+                              strict=True):
+        raws[path] = sock = context.socket(zmq.PUB)
+        sock.sndhwm = hwm
+        sock.connect(endpoint)
     poses = _poses(joints)
     sample = encode(poses[0], seq=1, stamp_ns=time.time_ns(), source="/bench_publisher")
     header, payload = b"h" * len(sample[0]), len(sample[1])
 
-    def raw_frames(topic: bytes, number: int) -> list[bytes]:
-        return [topic, header, number.to_bytes(8, "little", signed=True) + b"\0" * (payload - 8)]
+    def raw_frames(path: str, kind: str, number: int) -> list[bytes]:
+        return [f"/{path}/{kind}".encode(), header,
+                number.to_bytes(8, "little", signed=True) + b"\0" * (payload - 8)]
 
+    def send_latency(path: str, stamp: int) -> None:
+        if path == "bus":
+            pub.publish(BUS_LATENCY, _with(poses[stamp % len(poses)], frame=0, time_ns=stamp))
+        else:
+            raws[path].send_multipart(raw_frames(path, "latency", stamp))
+
+    paths_all = ("bus", *RAW_PATHS)
     while not ready.is_set():
-        pub.publish(BUS_LATENCY, poses[0])
-        raw.send_multipart(raw_frames(RAW_LATENCY, 0))
+        for path in paths_all:
+            send_latency(path, 0)
         ready.wait(0.01)
 
     def finish(phase: int) -> None:
         end = time.monotonic() + 60
         while done.value != phase and time.monotonic() < end:
             pub.publish(BUS_END, _with(poses[0], frame=phase, time_ns=0))
-            raw.send_multipart(raw_frames(RAW_END, phase))
+            for path, sock in raws.items():
+                sock.send_multipart(raw_frames(path, "end", phase))
             time.sleep(0.05)
 
     sent: dict[int, int] = {}
@@ -196,7 +215,8 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
     phase = 0
     period = 1.0 / rate
     for number in range(rounds):
-        for path in ("bus", "raw") if number % 2 == 0 else ("raw", "bus"):
+        order = paths_all[number % 3:] + paths_all[:number % 3]
+        for path in order:
             time.sleep(0.2)
             total = 0
             stop = time.monotonic() + seconds
@@ -208,8 +228,8 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
                         publish(BUS_POSE, pose)
                     total += len(batch)
             else:
-                frames = raw_frames(RAW_POSE, phase)
-                send = raw.send_multipart
+                frames = raw_frames(path, "pose", phase)
+                send = raws[path].send_multipart
                 while time.monotonic() < stop:
                     for _ in range(64):
                         send(frames)
@@ -218,22 +238,18 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
             finish(phase)
             phase += 1
         start = time.monotonic()
-        for i in range(2 * count):
+        for i in range(len(order) * count):
             pause = start + i * period - time.monotonic()
             if pause > 0:
                 time.sleep(pause)
-            if i % 2 == 0:
-                pub.publish(BUS_LATENCY, _with(poses[i % len(poses)], frame=i,
-                                               time_ns=time.monotonic_ns()))
-            else:
-                stamp = time.monotonic_ns()
-                raw.send_multipart(raw_frames(RAW_LATENCY, stamp))
+            send_latency(order[i % len(order)], time.monotonic_ns())
         finish(phase)
         phase += 1
     finish(STOP)
     out.send({"sent": sent, "paths": paths})
     pub.close()
-    raw.close()
+    for sock in raws.values():
+        sock.close()
     context.term()
 
 
@@ -274,7 +290,7 @@ def _measure(args: argparse.Namespace, spec: str) -> tuple[dict[str, Any], dict[
             args.hwm, ready, done, pub_in), daemon=True)
         pub.start()
         processes.append(pub)
-        budget = args.rounds * (2 * args.seconds + 2 * args.count / args.rate + 10) + 30
+        budget = args.rounds * (3 * args.seconds + 3 * args.count / args.rate + 10) + 30
         if not pub_out.poll(budget) or not sub_out.poll(30):
             raise RuntimeError("a benchmark process did not finish in time")
         return sub_out.recv(), pub_out.recv()
@@ -330,6 +346,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     through_bus = _path_figures("bus", received, sent)
     raw = _path_figures("raw", received, sent)
+    via_bus = _path_figures("raw_via_bus", received, sent)
     bus_p50 = through_bus["latency_us"].get("p50")
     raw_p50 = raw["latency_us"].get("p50")
     p50_ratio = round(bus_p50 / raw_p50, 2) if bus_p50 and raw_p50 else None
@@ -340,6 +357,7 @@ def main(args: argparse.Namespace) -> int:
         "rounds": args.rounds,
         "bus": through_bus,
         "raw_pyzmq": raw,
+        "raw_pyzmq_via_bus": via_bus,
         "throughput_ratio": round(through_bus["poses_per_s"] / raw["poses_per_s"], 2)
         if raw["poses_per_s"] else None,
         "p50_latency_ratio": p50_ratio,

@@ -16,7 +16,7 @@ def test_bench_bus_prints_json_figures() -> None:
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     assert report["joints"] == 5 and report["rounds"] == 1
-    for path in ("bus", "raw_pyzmq"):
+    for path in ("bus", "raw_pyzmq", "raw_pyzmq_via_bus"):
         figures = report[path]
         assert figures["poses_per_s"] > 0 and figures["received"] > 0
         assert figures["received"] <= figures["sent"]
