@@ -548,13 +548,21 @@ class Subscriber:
         return frames
 
     def _wanted(self, name: bytes) -> str | None:
-        """The topic ``name`` as str if it is one we asked for (exact match), else None."""
+        """The topic ``name`` as str if it is one we asked for (exact match), else None.
+
+        With ``all_topics``, any UTF-8 name starting with ``/`` up to the string limit;
+        other names cannot be topics and are dropped (logged at debug level).
+        """
         topic = self._topics.get(name)
         if topic is None and self._all:
             try:
                 topic = name.decode()
             except UnicodeDecodeError:
-                return f"<undecodable topic {name[:40]!r}>"
+                topic = None
+            if (topic is None or not topic.startswith("/")
+                    or len(topic) > self.limits.max_string_chars):
+                log.debug("dropped a message on the non-topic %r", name[:80])
+                return None
         return topic
 
     def close(self) -> None:

@@ -344,3 +344,22 @@ def test_missing_key_files_are_named(tmp_path: Path) -> None:
     empty = KeyDirectory(tmp_path)
     with pytest.raises(BusError, match=r"server\.key: cannot read CURVE certificate"):
         Publisher(BusEndpoints("tcp://127.0.0.1:1", "tcp://127.0.0.1:2", empty), source="/p")
+
+
+def test_all_topics_drops_names_that_cannot_be_topics(proxy: BusProxy) -> None:
+    raw = zmq.Context.instance().socket(zmq.PUB)
+    raw.linger = 0
+    raw.connect(proxy.endpoints.publish)
+    good = [bytes(f) for f in encode(pose(4), seq=0, stamp_ns=0, source="/raw")]
+    try:
+        with Subscriber(proxy.endpoints, all_topics=True) as sub:
+            first_message(sub, lambda: raw.send_multipart([b"/warm", *good]))
+            for name in (b"\xff\xfe", b"no-slash", b"/" + b"x" * 5000):
+                raw.send_multipart([name, *good])
+            raw.send_multipart([b"/fine", *good])
+            got = sub.receive_raw(2.0)
+            while got is not None and got[0] == b"/warm":
+                got = sub.receive_raw(2.0)
+            assert got is not None and got[0] == b"/fine"
+    finally:
+        raw.close()
