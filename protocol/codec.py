@@ -246,9 +246,7 @@ class _FastArray(NamedTuple):
     fixed: tuple[int, ...] | None     # the whole shape, when every dimension is fixed
     trailing: tuple[int, ...]          # otherwise the fixed dimensions after the symbol
     rank: int
-    dim_types: tuple[type[int], ...]
     elements: int                      # of the whole array if fixed, else of one row
-    nbytes: int                        # likewise, in bytes
 
 
 class _FastPlan:
@@ -256,10 +254,10 @@ class _FastPlan:
     messages (Pose, Features, Status): no str sequences, no cross-field check, arrays
     either fixed or with one leading dimension that no other field shares.
 
-    `encode` returns None for anything unusual (a list instead of an array, another
-    dtype, a big array); `encode` then runs the field-by-field reference path, which
-    converts or raises the precise error. The unit tests hold the two paths to the same
-    bytes.
+    `_FastPlan.encode` returns None for anything unusual (a list instead of an array,
+    another dtype, a big array); `encode` then runs the field-by-field reference path,
+    which converts or raises the precise error. The unit tests hold the two paths to the
+    same bytes.
     """
 
     __slots__ = ("arrays", "int_index", "python_types", "str_index")
@@ -279,8 +277,7 @@ class _FastPlan:
             elements = int(np.prod(fixed)) if fixed else 1
             arrays.append(_FastArray(
                 index, field.dtype.str, field.dtype, fixed if whole else None,
-                () if whole else fixed, len(dims), (int,) * len(dims), elements,
-                elements * field.itemsize))
+                () if whole else fixed, len(dims), elements))
         self.arrays = tuple(arrays)
 
     @classmethod
@@ -302,6 +299,7 @@ class _FastPlan:
         return cls(schema)
 
     def encode(self, values: tuple[Any, ...], limits: Limits) -> list[Any] | None:
+        """The payload values of a message's field ``values``, or None (see the class)."""
         if tuple(map(type, values)) != self.python_types:
             return None
         longest = limits.max_string_chars
@@ -313,7 +311,7 @@ class _FastPlan:
                 return None
         out = list(values)
         most = limits.max_array_elements
-        for index, code, dtype, fixed, trailing, rank, _, elements, _ in self.arrays:
+        for index, code, dtype, fixed, trailing, rank, elements in self.arrays:
             array = values[index]
             shape = array.shape
             if array.dtype != dtype or array.nbytes >= ZERO_COPY_BYTES:
