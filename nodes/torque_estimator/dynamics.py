@@ -142,7 +142,7 @@ def jump_starts(qpos: np.ndarray, body: BodyModel, rate_hz: float, config: Estim
 def segment_bounds(starts: np.ndarray) -> list[tuple[int, int]]:
     """``[(begin, end), ...]`` half-open frame ranges of the segments ``starts`` marks."""
     begins = np.flatnonzero(starts).tolist()
-    return list(zip(begins, [*begins[1:], len(starts)], strict=True))
+    return list(zip(begins, [*begins[1:], len(starts)][: len(begins)], strict=True))
 
 
 def continuous_signs(quats: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:

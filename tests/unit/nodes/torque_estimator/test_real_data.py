@@ -1,0 +1,111 @@
+"""Every clip of the data folder, and the biomechanics of its walks (default settings).
+
+- Every clip gives finite features for every output frame.
+- Level walking (CMU 02_01 and 02_02, the ACCAD and Bandai-Namco walks; not CMU subject 03
+  on uneven terrain): per clip, the median over strides of the per-stride peak sagittal
+  ankle torque (plantarflexion, about the heading frame's medio-lateral axis) is between 0.8
+  and 2.5 N·m/kg and of the per-stride peak vertical ground reaction force between 1.0 and
+  1.6 body weights, the ranges gait laboratories report. Bandai's "happy" and "active"
+  walks are stylised, bouncing gaits (the pelvis rises and falls by 13 cm, against 5 cm in
+  its normal walks, which the mocap shows before any physics); their peaks are reported
+  separately and only bounded.
+- Over every walking frame, subject 03's uneven terrain included, the median residual root
+  force is under 10% of body weight, and no frame (broken ones of 03_02 included) has a
+  joint torque spike.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from nodes.mocap_streamer import load_clip
+from nodes.torque_estimator import BodyConfig, build_body, estimate
+from nodes.torque_estimator.model import GRAVITY
+
+pytestmark = pytest.mark.slow
+
+STYLISED = ("dataset-1_walk_happy_001", "dataset-2_walk_active_001")
+FIELDS = ("com", "torques", "positions", "rotations", "contact_force", "residual")
+
+
+def test_every_clip_gives_finite_features(labelled_clips, data_dir) -> None:
+    bodies = {}
+    for row in labelled_clips:
+        motion = load_clip(data_dir / row["file"])
+        key = motion.skeleton.fingerprint()
+        if key not in bodies:
+            bodies[key] = build_body(motion.skeleton, BodyConfig())
+        track = estimate(bodies[key], motion.root_positions, motion.rotations, motion.rate_hz)
+        assert len(track.frame) >= motion.duration_s * 30.0, row["file"]
+        for name in FIELDS:
+            assert np.isfinite(getattr(track.features, name)).all(), (row["file"], name)
+
+
+def strides(weights_force: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
+    """Frame ranges between successive foot strikes (the foot's load rising over 5% BW)."""
+    loaded = weights_force > 0.05
+    strikes = np.flatnonzero(loaded[1:] & ~loaded[:-1]) + 1
+    return [(a, b) for a, b in itertools.pairwise(strikes) if (b - a) / rate_hz < 2.5]
+
+
+@pytest.fixture(scope="module")
+def walks(walking_rows, data_dir) -> dict[str, dict[str, object]]:
+    results = {}
+    for row in walking_rows:
+        motion = load_clip(data_dir / row["file"])
+        body = build_body(motion.skeleton, BodyConfig())
+        track = estimate(body, motion.root_positions, motion.rotations, motion.rate_hz,
+                         output_rate_hz=motion.rate_hz)
+        f = track.features
+        names = [c.name for c in body.contacts]
+        vertical = f.contact_force[:, 2] / GRAVITY
+        peaks_grf, peaks_ankle = [], []
+        for side, prefix in enumerate("lr"):
+            foot = [i for i, n in enumerate(names)
+                    if n.startswith(prefix + "_") and n[2:].split("_")[0] in ("heel", "ball",
+                                                                              "toe")]
+            load = f.point_forces[:, foot, 2].sum(axis=1) / GRAVITY
+            for a, b in strides(load, motion.rate_hz):
+                peaks_grf.append(vertical[a:b].max())
+                peaks_ankle.append(f.torques_heading[a:b, 2 + side, 1].max())
+        results[row["clip_id"]] = {
+            "subject": row["subject"],
+            "grf": peaks_grf,
+            "ankle": peaks_ankle,
+            "residual": np.linalg.norm(f.residual[:, :3], axis=1) / GRAVITY,
+            "torque_max": float(np.abs(f.torques).max()),
+            "pelvis_range": float(np.ptp(motion.root_positions[:, 2])),
+        }
+    return results
+
+
+def test_level_walking_matches_gait_laboratories(walks) -> None:
+    checked = 0
+    for clip, result in walks.items():
+        if result["subject"] == "cmu03" or clip in STYLISED or not result["grf"]:
+            continue
+        checked += 1
+        grf, ankle = np.median(result["grf"]), np.median(result["ankle"])
+        assert 1.0 <= grf <= 1.6, f"{clip}: peak vertical GRF {grf:.2f} BW"
+        assert 0.8 <= ankle <= 2.5, f"{clip}: peak ankle plantarflexion {ankle:.2f} N·m/kg"
+    assert checked >= 9
+
+
+def test_stylised_walks_bounce_and_stay_bounded(walks) -> None:
+    for clip in STYLISED:
+        result = walks[clip]
+        assert result["pelvis_range"] > 0.1
+        assert 1.0 <= np.median(result["grf"]) <= 2.5
+        assert 0.8 <= np.median(result["ankle"]) <= 2.5
+
+
+def test_walking_residual_and_no_spikes(walks) -> None:
+    residual = np.concatenate([r["residual"] for r in walks.values()])
+    assert np.median(residual) < 0.10
+    uneven = np.concatenate([r["residual"] for r in walks.values() if r["subject"] == "cmu03"])
+    assert np.median(uneven) < 0.10
+    for clip, result in walks.items():
+        assert result["torque_max"] < 5.0, f"{clip}: a torque of {result['torque_max']:.1f}"
