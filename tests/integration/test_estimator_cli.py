@@ -1,0 +1,59 @@
+"""``torquematch features`` and ``torquematch bench features`` as real processes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from protocol.messages import FEATURE_SETS
+from tools.launch_engine.testing import Command
+
+CLIP = "hdm05_asfamc/bd/HDM_bd_squat1Reps_001_120.amc"
+
+
+def test_features_of_a_clip(data_dir: Path, tmp_path: Path) -> None:
+    out, model = tmp_path / "squat.npz", tmp_path / "body.xml"
+    with Command("features", str(data_dir / CLIP), "-o", str(out), "--rate", "30",
+                 "--mass", "80", "--body", "actor", "--dump-model", str(model)) as command:
+        assert command.wait(120) == 0, command.stderr
+        assert command.stdout == ""
+        assert "output frames at 30 Hz" in command.stderr
+    with np.load(out, allow_pickle=False) as arrays:
+        frames = len(arrays["frame"])
+        assert frames > 30
+        for name, size in FEATURE_SETS.items():
+            assert arrays[name].shape == (frames, size)
+            assert np.isfinite(arrays[name]).all()
+        assert arrays["contact_force"].shape == (frames, 3)
+        assert arrays["residual"].shape == (frames, 6)
+        assert arrays["time_ns"].dtype == np.int64
+        assert float(arrays["mass_kg"]) == 80.0 and str(arrays["body"]) == "actor"
+        assert str(arrays["filter"]) == "zero-phase"
+        # starting and ending at rest, the feet carry the body weight on average
+        assert 0.85 < np.mean(arrays["contact_force"][:, 2]) / 9.81 < 1.15
+    body = mujoco.MjModel.from_xml_path(str(model))
+    assert abs(body.body_mass.sum() - 80.0) < 1e-6
+
+
+def test_bad_clip_and_nothing_to_do(tmp_path: Path, data_dir: Path) -> None:
+    with Command("features", str(tmp_path / "missing.bvh"), "-o", str(tmp_path / "x.npz")) as c:
+        assert c.wait(60) == 1
+        assert "missing.bvh" in c.stderr and not (tmp_path / "x.npz").exists()
+    with Command("features", str(data_dir / CLIP)) as c:
+        assert c.wait(60) == 2
+        assert "nothing to do" in c.stderr
+
+
+def test_bench_prints_json_figures(data_dir: Path) -> None:
+    with Command("bench", "features", "--data", str(data_dir), "--limit", "3") as command:
+        assert command.wait(180) == 0, command.stderr
+        report = json.loads(command.stdout)
+    assert report["clips"] == 3 and report["cores"] == 1
+    assert report["input_frames"] > 0 and report["input_frames_per_s"] > 0
+    for stage in ("load", "model", "filter", "differences", "mj_inverse", "contact_solve",
+                  "features"):
+        assert stage in report["seconds"]
+    assert report["target_input_frames_per_s"] == 5000.0
