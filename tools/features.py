@@ -16,6 +16,7 @@ import argparse
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -85,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
     config = EstimatorConfig(cutoff_hz=args.cutoff, causal=args.causal, ground=not args.no_ground)
     track = estimate(body, motion.root_positions, motion.rotations, motion.rate_hz,
                      config=config, output_rate_hz=args.rate)
-    arrays = track_arrays(track, body)
+    arrays: dict[str, Any] = dict(track_arrays(track, body))
     arrays.update(
         skeleton=np.array(motion.skeleton.fingerprint()), clip=np.array(motion.name),
         rate_hz=np.array(args.rate), input_rate_hz=np.array(motion.rate_hz),

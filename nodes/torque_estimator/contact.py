@@ -127,7 +127,7 @@ def contact_weights(
     above = heights - lowest
     low = np.clip((rule.fade_height - above) / (rule.fade_height - rule.low_height), 0.0, 1.0)
     below_com = heights < np.asarray(com_height, dtype=np.float64)[:, None]
-    return still * low * below_com
+    return np.asarray(still * low * below_com, dtype=np.float64)
 
 
 def wrench_columns(

@@ -101,7 +101,7 @@ def heading_yaw(root_rotation: np.ndarray, heading_axes: np.ndarray) -> np.ndarr
     frame = np.einsum("tij,jk->tik", root_rotation, heading_axes)
     x = frame[:, 0, 0] + frame[:, 1, 1]
     y = frame[:, 1, 0] - frame[:, 0, 1]
-    return np.arctan2(y, x)
+    return np.asarray(np.arctan2(y, x))
 
 
 def quaternion_columns(body: BodyModel) -> np.ndarray:
@@ -177,7 +177,7 @@ def _extrapolate(tail: np.ndarray, count: int) -> np.ndarray:
     basis = np.vander(t, degree + 1)
     coefficients = np.linalg.lstsq(basis, tail, rcond=None)[0]
     ahead = np.vander(np.arange(1, count + 1, dtype=np.float64), degree + 1)
-    return ahead @ coefficients
+    return np.asarray(ahead @ coefficients)
 
 
 class Smoother:

@@ -63,7 +63,7 @@ def valid_frames(body: BodyModel, root_positions: np.ndarray, rotations: np.ndar
     moving = np.flatnonzero(body.anatomy.moving)
     quats = rotations[:, moving]
     norms = np.linalg.norm(quats, axis=2)
-    return (
+    return np.asarray(
         np.isfinite(root_positions).all(axis=1)
         & np.isfinite(quats).all(axis=(1, 2))
         & (norms > 1e-6).all(axis=1)
@@ -258,7 +258,7 @@ class StreamEstimator:
         jump = self._raw is not None and bool(
             jump_starts(np.stack([self._raw, qpos]), self.body, self.rate_hz, self.config)[1]
         )
-        if pending is None or restart or gap or jump or self._gap:
+        if pending is None or self._raw is None or restart or gap or jump or self._gap:
             outputs += self._finish(next_ns=time_ns)
             filtered, self._state = self.smoother.start(qpos)
             self._raw = qpos

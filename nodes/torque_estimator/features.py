@@ -160,7 +160,7 @@ def feature_matrix(features: FrameFeatures, name: str) -> np.ndarray:
     if name == "C3":
         return features.com.copy()
     if name in ("T5", "T10"):
-        return np.linalg.norm(features.torques[:, :size], axis=2)
+        return np.asarray(np.linalg.norm(features.torques[:, :size], axis=2))
     source = {"T": features.torques, "P": features.positions, "J": features.rotations}[name[0]]
     joints = END_EFFECTORS if size == 15 else 10
     return source[:, :joints].reshape(frames, size).copy()

@@ -153,9 +153,8 @@ _Item = tuple[float, np.ndarray, np.ndarray]
 
 def _unit(vector: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     norm = float(np.linalg.norm(vector))
-    if norm > 1e-6:
-        return vector / norm
-    return fallback / np.linalg.norm(fallback)
+    chosen = vector / norm if norm > 1e-6 else fallback / np.linalg.norm(fallback)
+    return np.asarray(chosen, dtype=np.float64)
 
 
 def _perpendicular(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -209,10 +208,10 @@ class _Geometry:
 
     def local(self, body: int, point: np.ndarray) -> np.ndarray:
         """A zero-pose world point in the frame of ``body``'s joint."""
-        return self.frames[body].inv().apply(point - self.positions[body])
+        return np.asarray(self.frames[body].inv().apply(point - self.positions[body]))
 
     def local_direction(self, body: int, vector: np.ndarray) -> np.ndarray:
-        return self.frames[body].inv().apply(vector)
+        return np.asarray(self.frames[body].inv().apply(vector))
 
     def incoming(self, joint: int) -> np.ndarray:
         """Unit direction of the bone into ``joint``, in the joint's own frame."""
@@ -235,7 +234,7 @@ class _Geometry:
         kids = self.children[joint]
         if not kids:
             return np.zeros(3)
-        return 0.5 * np.mean([self.offsets[k] for k in kids], axis=0)
+        return np.asarray(0.5 * np.mean([self.offsets[k] for k in kids], axis=0))
 
     def bone_length(self, joint: int) -> float:
         return max(sum(float(np.linalg.norm(self.offsets[k])) for k in self.children[joint]), 0.01)
@@ -332,7 +331,7 @@ def _share(
     if not bodies:
         return []
     lengths = np.array([geo.bone_length(j) for j in bodies])
-    parts = (mass * lengths / float(lengths.sum())).tolist()
+    parts: list[float] = (mass * lengths / float(lengths.sum())).tolist()
     for j, part, length in zip(bodies, parts, lengths.tolist(), strict=True):
         radius = 0.3 * max(length, 0.02)
         items[j].append((part, geo.bone_midpoint(j), part * radius**2 * np.eye(3)))
@@ -553,7 +552,7 @@ def _contact_points(
 
 def _combine(items: list[_Item]) -> _Item:
     total = sum(m for m, _, _ in items)
-    com = sum(m * x for m, x, _ in items) / total
+    com = np.sum([m * x for m, x, _ in items], axis=0) / total
     inertia = total * _MIN_RADIUS**2 * np.eye(3)
     for m, x, tensor in items:
         d = x - com
