@@ -4,7 +4,8 @@ Runs the torque estimator's offline pipeline (`nodes.torque_estimator.estimate`,
 settings: canonical body, zero-phase filter, 30 Hz output) over the clips of ``labels.csv``
 in the data folder (``--data``, default ``$TORQUEMATCH_DATA``), in this one process, so on
 one core. ``--limit N`` takes N clips spread evenly over the list (every source is in the
-sample). Prints one JSON object on stdout: clip and frame counts, seconds per stage (file
+sample; ``--every-frame`` evaluates every input frame, not just the output frames). Prints
+one JSON object on stdout: clip and frame counts, seconds per stage (file
 loading, model building, then the pipeline's own stages), input frames per second of the
 pipeline (model building included, file parsing not, since that is the readers' cost) and
 with loading, microseconds per input frame per stage, and the target (5,000 input
@@ -45,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="only N clips, spread evenly over labels.csv")
     parser.add_argument("--body", choices=("canonical", "actor"), default="canonical")
     parser.add_argument("--rate", type=float, default=30.0, help="output rate, Hz (default 30)")
+    parser.add_argument("--every-frame", action="store_true",
+                        help="features of every input frame (output rate = each clip's rate)")
 
 
 def sample(rows: list[dict[str, str]], limit: int | None) -> list[dict[str, str]]:
@@ -87,8 +90,9 @@ def main(args: argparse.Namespace) -> int:
         if key not in bodies:
             bodies[key] = build_body(motion.skeleton, config)
         timer.lap("model")
+        rate = motion.rate_hz if args.every_frame else args.rate
         track = estimate(bodies[key], motion.root_positions, motion.rotations, motion.rate_hz,
-                         output_rate_hz=args.rate, timer=timer)
+                         output_rate_hz=rate, timer=timer)
         if not all(np.isfinite(getattr(track.features, name)).all()
                    for name in ("com", "torques", "positions", "rotations", "contact_force",
                                 "residual")):
@@ -104,7 +108,8 @@ def main(args: argparse.Namespace) -> int:
         "input_frames": input_frames,
         "output_frames": output_frames,
         "cores": 1,
-        "settings": {"body": args.body, "output_rate_hz": args.rate, "filter": "zero-phase"},
+        "settings": {"body": args.body, "filter": "zero-phase",
+                     "output_rate_hz": "input rate" if args.every_frame else args.rate},
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "pipeline_seconds": round(pipeline, 3),
         "input_frames_per_s": round(rate, 1),

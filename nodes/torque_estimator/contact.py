@@ -26,10 +26,14 @@ non-negative least squares::
 
 ``rho`` keeps the split between simultaneous contacts well defined (least force), makes
 points that are about to lift off or land take load smoothly, and the prior (`model`)
-makes non-foot points carry load only when the feet cannot explain the motion. The kernel is
-a Lawson-Hanson active-set solver, compiled with numba, whose subproblems are solved through
-a 6 x 6 system (the push-through identity ``(rho + AᵀA)^-1 Aᵀ = rho^-1 Aᵀ (I + A rho^-1
-Aᵀ)^-1``), so an iteration costs O(36 N) whatever the number of contacts;
+makes non-foot points carry load only when the feet cannot explain the motion. The kernel
+(compiled with numba) solves the problem through its dual, which has only the 6 dimensions of
+the wrench: with the residual ``r = b - A x`` the optimality conditions give
+``x_i = max(0, a_iᵀ r) / rho_i``, and ``r`` minimises the strictly convex, piecewise
+quadratic ``½|r|² + Σ_i max(0, a_iᵀ r)² / (2 rho_i) - bᵀr``; Newton steps on that 6-vector
+(a 6 x 6 Cholesky each) with an exact line search reach the exact minimiser once the set of
+loaded edges settles, in 2-3 steps on average (8 at most on the data) whatever the number of
+contacts;
 `solve_contacts_reference` (scipy's NNLS on the stacked system) is the slow reference the
 tests compare it with.
 """
@@ -121,7 +125,7 @@ def contact_weights(
         (rule.moving_speed - speeds) / (rule.moving_speed - rule.still_speed), 0.0, 1.0
     )
     gap = horizontal[:, :, None, :] - horizontal[:, None, :, :]
-    near = np.einsum("tijk,tijk->tij", gap, gap) <= rule.near_radius**2
+    near = gap[..., 0] ** 2 + gap[..., 1] ** 2 <= rule.near_radius**2
     support = np.where(near & (still > 0.0)[:, None, :], heights[:, None, :], np.inf)
     lowest = np.minimum(support.min(axis=2), heights)
     above = heights - lowest
@@ -155,7 +159,8 @@ def wrench_columns(
     frames, count = points.shape[:2]
     arm = points - root_position[:, None, :]
     moment = np.cross(arm[:, :, None, :], edges[:, None, :, :])
-    local = np.einsum("tji,tcej->tcei", root_rotation, moment)
+    local = (moment.reshape(frames, count * EDGES, 3) @ root_rotation).reshape(
+        frames, count, EDGES, 3)
     columns = np.empty((frames, 6, count, EDGES))
     columns[:, 0:3] = np.broadcast_to(edges.transpose(0, 2, 1)[:, :, None, :],
                                       (frames, 3, count, EDGES))
@@ -164,107 +169,109 @@ def wrench_columns(
 
 
 @numba.njit(cache=True)
-def _solve_passive(
-    a: np.ndarray, target: np.ndarray, rho: np.ndarray, passive: np.ndarray, z: np.ndarray,
-    s: np.ndarray, y: np.ndarray,
-) -> None:
-    """z = (rho_P + A_Pᵀ A_P)^-1 A_Pᵀ b on the passive set, through the 6x6 system
-    (I + A_P rho_P^-1 A_Pᵀ) y = b, z_i = a_iᵀ y / rho_i (push-through identity)."""
+def _line_slope(
+    a: np.ndarray, target: np.ndarray, rho: np.ndarray, r: np.ndarray, d: np.ndarray,
+    s: np.ndarray, q: np.ndarray, t: float,
+) -> tuple[float, float]:
+    """Derivative and curvature of the dual objective along ``r + t d``."""
     rows, n = a.shape
-    for r in range(rows):
-        for c in range(rows):
-            s[r, c] = 1.0 if r == c else 0.0
+    value = 0.0
+    curvature = 0.0
+    for k in range(rows):
+        value += (r[k] + t * d[k] - target[k]) * d[k]
+        curvature += d[k] * d[k]
     for i in range(n):
-        if passive[i]:
-            inverse = 1.0 / rho[i]
-            for r in range(rows):
-                scaled = a[r, i] * inverse
-                for c in range(r + 1):
-                    s[r, c] += scaled * a[c, i]
-    for r in range(rows):
-        for c in range(r + 1):
-            total = s[r, c]
-            for k in range(c):
-                total -= s[r, k] * s[c, k]
-            if r == c:
-                s[r, r] = math.sqrt(total)
-            else:
-                s[r, c] = total / s[c, c]
-    for r in range(rows):
-        total = target[r]
-        for k in range(r):
-            total -= s[r, k] * y[k]
-        y[r] = total / s[r, r]
-    for r in range(rows - 1, -1, -1):
-        total = y[r]
-        for k in range(r + 1, rows):
-            total -= s[k, r] * y[k]
-        y[r] = total / s[r, r]
-    for i in range(n):
-        if passive[i]:
-            total = 0.0
-            for r in range(rows):
-                total += a[r, i] * y[r]
-            z[i] = total / rho[i]
-        else:
-            z[i] = 0.0
+        u = s[i] + t * q[i]
+        if u > 0.0:
+            value += u * q[i] / rho[i]
+            curvature += q[i] * q[i] / rho[i]
+    return value, curvature
 
 
 @numba.njit(cache=True)
-def _nnls(a: np.ndarray, target: np.ndarray, rho: np.ndarray, x: np.ndarray) -> None:
-    """Lawson-Hanson active set for min |Ax - b|² + Σ rho x², x >= 0 (A is 6 x n)."""
+def _dual_newton(a: np.ndarray, target: np.ndarray, rho: np.ndarray, x: np.ndarray) -> None:
+    """min |Ax - b|² + Σ rho x², x >= 0 through its 6-dimensional dual (module docstring):
+    Newton steps with an exact line search on the piecewise quadratic objective."""
     rows, n = a.shape
-    passive = np.zeros(n, dtype=np.bool_)
-    z = np.zeros(n)
-    s = np.zeros((rows, rows))
-    y = np.zeros(rows)
-    misfit = np.zeros(rows)
-    x[:] = 0.0
-    scale = 0.0
-    for r in range(rows):
-        scale = max(scale, abs(target[r]))
-    tolerance = 1e-12 * (1.0 + scale)
-    for _ in range(3 * n + 3):
-        for r in range(rows):
-            total = target[r]
-            for i in range(n):
-                if x[i] != 0.0:
-                    total -= a[r, i] * x[i]
-            misfit[r] = total
-        best = tolerance
-        entering = -1
+    r = target.copy()
+    s = np.zeros(n)
+    q = np.zeros(n)
+    gradient = np.zeros(rows)
+    hessian = np.zeros((rows, rows))
+    d = np.zeros(rows)
+    size_b = 0.0
+    for k in range(rows):
+        size_b = max(size_b, abs(target[k]))
+    for _ in range(60):
+        for k in range(rows):
+            gradient[k] = r[k] - target[k]
+            for c in range(rows):
+                hessian[k, c] = 1.0 if k == c else 0.0
+        size_terms = 0.0
         for i in range(n):
-            if passive[i]:
-                continue
-            gradient = -rho[i] * x[i]
-            for r in range(rows):
-                gradient += a[r, i] * misfit[r]
-            if gradient > best:
-                best = gradient
-                entering = i
-        if entering < 0:
-            return
-        passive[entering] = True
-        for _ in range(3 * n + 3):
-            _solve_passive(a, target, rho, passive, z, s, y)
-            feasible = True
-            for i in range(n):
-                if passive[i] and z[i] <= 0.0:
-                    feasible = False
-            if feasible:
-                for i in range(n):
-                    x[i] = z[i]
-                break
-            alpha = 1.0
-            for i in range(n):
-                if passive[i] and z[i] <= 0.0:
-                    alpha = min(alpha, x[i] / (x[i] - z[i]))
-            for i in range(n):
-                if passive[i]:
-                    x[i] = x[i] + alpha * (z[i] - x[i])
-                    if x[i] <= 1e-15:
-                        x[i] = 0.0
-                        passive[i] = False
+            total = 0.0
+            for k in range(rows):
+                total += a[k, i] * r[k]
+            s[i] = total
+            if total > 0.0:
+                w = 1.0 / rho[i]
+                for k in range(rows):
+                    term = a[k, i] * total * w
+                    gradient[k] += term
+                    size_terms = max(size_terms, abs(term))
+                    scaled = a[k, i] * w
+                    for c in range(k + 1):
+                        hessian[k, c] += scaled * a[c, i]
+        size = 0.0
+        for k in range(rows):
+            size = max(size, abs(gradient[k]))
+        if size <= 1e-12 * (1.0 + size_b + size_terms):
+            break
+        for k in range(rows):
+            for c in range(k + 1):
+                total = hessian[k, c]
+                for m in range(c):
+                    total -= hessian[k, m] * hessian[c, m]
+                if k == c:
+                    hessian[k, k] = math.sqrt(total)
+                else:
+                    hessian[k, c] = total / hessian[c, c]
+        for k in range(rows):
+            total = -gradient[k]
+            for m in range(k):
+                total -= hessian[k, m] * d[m]
+            d[k] = total / hessian[k, k]
+        for k in range(rows - 1, -1, -1):
+            total = d[k]
+            for m in range(k + 1, rows):
+                total -= hessian[m, k] * d[m]
+            d[k] = total / hessian[k, k]
+        for i in range(n):
+            total = 0.0
+            for k in range(rows):
+                total += a[k, i] * d[k]
+            q[i] = total
+        t = 1.0
+        value, curvature = _line_slope(a, target, rho, r, d, s, q, 1.0)
+        if value > 0.0:
+            low, high = 0.0, 1.0
+            for _ in range(60):
+                value, curvature = _line_slope(a, target, rho, r, d, s, q, t)
+                if abs(value) <= 1e-14 * (1.0 + curvature):
+                    break
+                if value > 0.0:
+                    high = t
+                else:
+                    low = t
+                guess = t - value / curvature
+                t = guess if low < guess < high else 0.5 * (low + high)
+        for k in range(rows):
+            r[k] += t * d[k]
+    for i in range(n):
+        total = 0.0
+        for k in range(rows):
+            total += a[k, i] * r[k]
+        x[i] = total / rho[i] if total > 0.0 else 0.0
 
 
 @numba.njit(cache=True)
@@ -287,7 +294,7 @@ def _solve_batch(columns: np.ndarray, target: np.ndarray, rho: np.ndarray, out: 
             for r in range(rows):
                 a[r, k] = columns[t, r, used[k]]
         x = np.zeros(count)
-        _nnls(a, target[t], weights, x)
+        _dual_newton(a, target[t], weights, x)
         for k in range(count):
             out[t, used[k]] = x[k]
 

@@ -292,6 +292,10 @@ class InverseDynamics:
         self.ball_columns = body.ball_dof[:, None] + np.arange(3)
         self.leaders = np.unique(body.contact_leader)
         self.follow = np.searchsorted(self.leaders, body.contact_leader)
+        led = body.contact_leader != np.arange(len(body.contacts))
+        # a point whose weight others share (the ball, its ring around it) carries no force
+        # of its own: the ring represents any force at its centre
+        self.loaded = ~np.isin(np.arange(len(body.contacts)), body.contact_leader[led])
 
     def run(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray, *,
             timer: Stopwatch | None = None) -> FrameDynamics:
@@ -332,13 +336,18 @@ class InverseDynamics:
             )[:, self.follow]
         else:
             weights = np.zeros((frames, count))
+        loading = weights * self.loaded
+        # only points in contact in some frame take part (the others' unknowns are left out
+        # anyway), so the work follows the contacts, not the body's candidate points
+        used = np.flatnonzero((loading > 0.0).any(axis=0))
         edges_of = friction_edges(self.config.contact.friction,
                                   heading_yaw(root_rotation, body.heading_axes))
-        columns = wrench_columns(points, root_position, root_rotation, edges_of)
+        columns = wrench_columns(points[:, used], root_position, root_rotation, edges_of)
         with np.errstate(divide="ignore"):
             rho = np.where(
-                weights > 0.0,
-                self.config.contact.regularisation * body.contact_prior / np.square(weights),
+                loading[:, used] > 0.0,
+                self.config.contact.regularisation * body.contact_prior[used]
+                / np.square(loading[:, used]),
                 np.inf,
             )
         if timer is not None:
@@ -346,18 +355,19 @@ class InverseDynamics:
         edges = solve_contacts(columns, qfrc[:, :6] / self.weight, np.repeat(rho, EDGES, axis=1))
         if timer is not None:
             timer.lap("contact_solve")
-        forces = self.weight * np.einsum(
-            "tce,tej->tcj", edges.reshape(frames, count, EDGES), edges_of
-        )
-        explained = self.weight * np.einsum("tkn,tn->tk", columns, edges)
+        forces = np.zeros((frames, count, 3))
+        forces[:, used] = self.weight * (edges.reshape(frames, len(used), EDGES) @ edges_of)
+        explained = self.weight * (columns @ edges[:, :, None])[:, :, 0]
         residual = qfrc[:, :6] - explained
-        residual[:, 3:6] = np.einsum("tij,tj->ti", root_rotation, residual[:, 3:6])
+        residual[:, 3:6] = (root_rotation @ residual[:, 3:6, None])[:, :, 0]
         ball_position = xpos[:, body.ball_body]
         ball_rotation = xmat[:, body.ball_body].reshape(frames, -1, 3, 3)
-        moments = np.einsum("kc,tcx->tkx", self.in_subtree, np.cross(points, forces))
-        totals = np.einsum("kc,tcx->tkx", self.in_subtree, forces)
+        mask = self.in_subtree[:, used]
+        moments = mask @ np.cross(points[:, used], forces[:, used])
+        totals = mask @ forces[:, used]
         world = moments - np.cross(ball_position, totals)
-        torques = qfrc[:, self.ball_columns] - np.einsum("tkji,tkj->tki", ball_rotation, world)
+        local = (world[:, :, None, :] @ ball_rotation)[:, :, 0, :]
+        torques = qfrc[:, self.ball_columns] - local
         if timer is not None:
             timer.lap("torques")
         return FrameDynamics(

@@ -85,9 +85,7 @@ def frame_features(body: BodyModel, qpos: np.ndarray, dyn: FrameDynamics) -> Fra
     torques = np.zeros((frames, len(semantic_ball), 3))
     torques[:, has] = dyn.torques[:, semantic_ball[has]] / mass
     world = np.zeros_like(torques)
-    world[:, has] = np.einsum(
-        "tkij,tkj->tki", dyn.ball_rotation[:, semantic_ball[has]], torques[:, has]
-    )
+    world[:, has] = (dyn.ball_rotation[:, semantic_ball[has]] @ torques[:, has, :, None])[..., 0]
     rotations = np.zeros((frames, len(semantic_ball), 3))
     joints = body.skeleton.semantic
     own = has & body.anatomy.moving[joints] & (np.asarray(body.skeleton.parents)[joints] >= 0)
