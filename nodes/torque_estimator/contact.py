@@ -18,7 +18,8 @@ convention), in body weight times metres.
 - *below the centre of mass*: a still hand held up in the air is not a support.
 
 **Forces** (`solve_contacts`): the non-negative combination ``x`` of friction-pyramid edges
-``n ± mu t`` at the weighted points that best explains the root wrench, by regularised
+``n ± mu t`` (tangents along and across the body's heading, so the pyramid turns with the
+body) at the weighted points that best explains the root wrench, by regularised
 non-negative least squares::
 
     minimise |A x - b|^2 + sum_i rho_i x_i^2  subject to  x >= 0,
@@ -32,8 +33,7 @@ the wrench: with the residual ``r = b - A x`` the optimality conditions give
 ``x_i = max(0, a_iᵀ r) / rho_i``, and ``r`` minimises the strictly convex, piecewise
 quadratic ``½|r|² + Σ_i max(0, a_iᵀ r)² / (2 rho_i) - bᵀr``; Newton steps on that 6-vector
 (a 6 x 6 Cholesky each) with an exact line search reach the exact minimiser once the set of
-loaded edges settles, in 2-3 steps on average (8 at most on the data) whatever the number of
-contacts;
+loaded edges settles, in 2-3 steps on average on the data whatever the number of contacts.
 `solve_contacts_reference` (scipy's NNLS on the stacked system) is the slow reference the
 tests compare it with.
 """
