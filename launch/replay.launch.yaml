@@ -30,6 +30,10 @@ launch:
     default: "false"
     description: stop the streamer (and so the launch) once the clip has played
 - arg:
+    name: wait_for
+    default: ""
+    description: nodes (comma-separated) to see running on /status before playing
+- arg:
     name: respawn
     default: "false"
     description: restart the streamer if it dies
@@ -45,3 +49,4 @@ launch:
     - {name: speed, value: $(var speed)}
     - {name: loop, value: $(var loop)}
     - {name: exit_at_end, value: $(var exit_at_end)}
+    - {name: wait_for, value: $(var wait_for)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 VERBS: dict[str, tuple[str, str]] = {
@@ -52,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.main(args))
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # stdout went away (e.g. `| head`): not an error of ours; silence the final flush
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -33,6 +33,12 @@ Publishes ``/mocap/skeleton`` (at start, whenever it changes, and every
 ``joint_map`` (``lwrist=LeftHand,rwrist=RightHand,...``; for skeletons the built-in rules
 do not resolve) apply to files and TCP streams. With ``exit_at_end`` the node stops (exit 0)
 once a file or bag has been played; otherwise it keeps publishing the skeleton.
+
+``wait_for`` (node names, comma-separated, e.g. ``/estimator``) holds a file or bag back
+until each of those nodes has reported "running" on ``/status`` (subscriptions are made
+before that), so a graph started at once does not lose the first seconds of a clip to a
+consumer that is still loading; after ``wait_timeout_s`` playback starts anyway, with a
+warning naming the nodes that never reported.
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ import numpy as np
 
 from protocol.bagfile import BagReader
 from protocol.codec import Header, ProtocolError, decode
-from protocol.messages import Pose, Skeleton
+from protocol.messages import Pose, Skeleton, Status
 from protocol.node import Node
 from protocol.node import main as node_main
 
@@ -77,6 +83,9 @@ BURST = 256
 TCP_POLL_S = 0.005
 """How long the TCP source waits for data before the node's loop turns again."""
 _LOG_EVERY_S = 1.0
+SUBSCRIPTION_MARGIN_S = 0.2
+"""Extra wait after the last awaited node reported running, for its subscriptions to
+reach this publisher through the bus."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -102,6 +111,8 @@ class StreamerConfig:
     input_skeleton_topic: str = "/mocap/input/skeleton"
     skeleton_period_s: float = 1.0
     exit_at_end: bool = False
+    wait_for: str = ""              # file/bag: "/a,/b", nodes to see running before playing
+    wait_timeout_s: float = 30.0    # start anyway after this long
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -125,7 +136,7 @@ class StreamerConfig:
             unit_scale(self.units)
         if not 0 < self.port < 65536:
             raise ValueError(f"`port` must be in 1..65535, got {self.port}")
-        for name in ("reconnect_s", "skeleton_period_s"):
+        for name in ("reconnect_s", "skeleton_period_s", "wait_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"`{name}` must be > 0, got {value}")
@@ -135,6 +146,12 @@ class StreamerConfig:
     def joint_overrides(self) -> dict[str, str]:
         """``joint_map`` as semantic joint -> joint name."""
         return parse_joint_map(self.joint_map)
+
+    @property
+    def awaited_nodes(self) -> frozenset[str]:
+        """``wait_for`` as fully qualified node names."""
+        names = (name.strip() for name in self.wait_for.split(","))
+        return frozenset("/" + name.lstrip("/") for name in names if name)
 
     @property
     def units_option(self) -> str | None:
@@ -158,6 +175,9 @@ class MocapStreamerNode(Node):
         self.finished = False
         self._last_log_ns = 0
         self.create_timer(config.skeleton_period_s, self._republish_skeleton)
+        self.waiting = set(config.awaited_nodes) if config.source in ("file", "bag") else set()
+        if self.waiting:
+            self.subscribe("/status", self._on_status, message_type=Status)
         if config.source == "file":
             self._setup_file(config)
         elif config.source == "bag":
@@ -178,6 +198,8 @@ class MocapStreamerNode(Node):
         if config.source == "topic":
             super().run()
             return
+        if self.waiting and not self._wait_for_nodes(config):
+            return
         while not self.stopping:
             if config.source == "tcp-bvh":
                 connected = self.client.connected
@@ -191,6 +213,28 @@ class MocapStreamerNode(Node):
                 self.spin_once(0.0 if not self.finished else 0.25)
             elif not self.spin_until(self.started_ns + round(wake_s * 1e9)):
                 return
+
+    def _wait_for_nodes(self, config: StreamerConfig) -> bool:
+        """Spin until every node of ``wait_for`` reported running (or the timeout); then
+        restart the playback clock. False if a stop was requested meanwhile."""
+        self.log.info("waiting for %s before playing", ", ".join(sorted(self.waiting)))
+        deadline = self.now_ns() + round(config.wait_timeout_s * 1e9)
+        while self.waiting and self.now_ns() < deadline:
+            if not self.spin_until(min(deadline, self.now_ns() + 50_000_000)):
+                return False
+        if self.waiting:
+            self.log.warning("%s did not report running within %g s; playing anyway",
+                             ", ".join(sorted(self.waiting)), config.wait_timeout_s)
+        margin = self.now_ns() + round(SUBSCRIPTION_MARGIN_S * 1e9)
+        if not self.spin_until(margin):
+            return False
+        self._republish_skeleton()
+        self.started_ns = self.now_ns()
+        return True
+
+    def _on_status(self, status: Status, header: Header) -> None:
+        if status.state == "running":
+            self.waiting.discard(status.node)
 
     # ---------------------------------------------------------------- skeletons
 

@@ -217,3 +217,36 @@ def test_tcp_source_publishes_a_broadcast(synthetic):
                                atol=1e-12)
     assert published[0].clip == f"tcp://127.0.0.1:{port}"
     assert published[2].time_ns == round(2e9 / 60)
+
+
+def _status(node: str, state: str) -> Status:
+    return Status(node=node, pid=1, uptime_s=0.1, received=0, sent=0, dropped=0, malformed=0,
+                  state=state, detail="")
+
+
+def test_wait_for_holds_playback_until_the_node_runs(clip_path):
+    node, bus = make_node(source="file", clip=str(clip_path), speed="0", exit_at_end="true",
+                          wait_for="estimator, /recorder", wait_timeout_s="30")
+    begin = bus.now_ns()
+    bus.inject("/status", _status("/estimator", "starting"))
+    bus.inject("/status", _status("/estimator", "running"))
+    bus.inject("/status", _status("/recorder", "running"))
+    node.run()
+    assert node.waiting == set()
+    assert len(poses(bus)) == 40
+    assert node.started_ns - begin < 1_000_000_000          # released well before the timeout
+    first_pose = next(i for i, r in enumerate(bus.published) if r.topic == "/mocap/pose")
+    assert bus.published[first_pose - 1].topic == "/mocap/skeleton"   # re-sent just before
+
+
+def test_wait_for_gives_up_after_the_timeout(clip_path, caplog):
+    node, bus = make_node(source="file", clip=str(clip_path), speed="0", exit_at_end="true",
+                          wait_for="/estimator", wait_timeout_s="2")
+    begin = bus.now_ns()
+    bus.inject("/status", _status("/estimator", "starting"))
+    bus.inject("/status", _status("/other", "running"))
+    node.run()
+    assert node.waiting == {"/estimator"}
+    assert node.started_ns - begin >= 2_000_000_000
+    assert len(poses(bus)) == 40
+    assert "/estimator did not report running within 2 s" in caplog.text
