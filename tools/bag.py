@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import signal
 import sys
 import time
@@ -24,53 +23,29 @@ from pathlib import Path
 from protocol.bagfile import BagError, BagMessage, BagReader, BagWriter, summarize
 from protocol.bus import BusEndpoints, Publisher, Subscriber
 from protocol.codec import ProtocolError, decode_header
+from tools.arguments import add_bus_option, non_negative_float, positive_float
 
 SPIN_NS = 600_000
 """The last stretch before a message is due is waited by spinning, not sleeping, so that
 playback timing is not at the mercy of the scheduler's wake-up latency."""
 
 
-def _rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from error
-    if not value > 0 or math.isinf(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from error
-    if not value >= 0 or math.isinf(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def _add_bus(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    parser.add_argument("--bus", metavar="PUB,SUB",
-                        help="bus endpoints (default: $TORQUEMATCH_BUS, else loopback)")
-    return parser
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="bag_verb", metavar="VERB", required=True)
-    record = _add_bus(verbs.add_parser("record", help="record topics into an MCAP bag"))
+    record = add_bus_option(verbs.add_parser("record", help="record topics into an MCAP bag"))
     record.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
     record.add_argument("topics", metavar="TOPIC", nargs="*", help="topics (default: all)")
-    record.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    record.add_argument("--duration", type=non_negative_float, metavar="S",
+                        help="stop after S seconds")
     record.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
-    play = _add_bus(verbs.add_parser("play", help="republish a bag with its original timing"))
+    play = add_bus_option(verbs.add_parser("play", help="republish a bag with its original timing"))
     play.add_argument("file", metavar="FILE")
-    play.add_argument("--rate", type=_rate, default=1.0, metavar="R",
+    play.add_argument("--rate", type=positive_float, default=1.0, metavar="R",
                       help="speed factor (default 1: original timing)")
     play.add_argument("--loop", action="store_true", help="start again at the end")
     play.add_argument("--topic", action="append", dest="topics", metavar="T",
                       help="play only this topic (repeatable)")
-    play.add_argument("--delay", type=_seconds, default=0.5, metavar="S",
+    play.add_argument("--delay", type=non_negative_float, default=0.5, metavar="S",
                       help="seconds to wait after connecting, before the first message, so "
                            "subscriptions reach the player (default 0.5)")
     info = verbs.add_parser("info", help="what a bag holds")

@@ -24,25 +24,17 @@ import sys
 import time
 from pathlib import Path
 
+from tools.arguments import positive_int
+
 logger = logging.getLogger(__name__)
 
 TARGET_FRAMES_PER_S = 5000.0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, help="the mocap folder with labels.csv "
                         "(default: $TORQUEMATCH_DATA)")
-    parser.add_argument("--limit", type=_positive_int,
+    parser.add_argument("--limit", type=positive_int,
                         help="only N clips, spread evenly over labels.csv")
     parser.add_argument("--body", choices=("canonical", "actor"), default="canonical")
     parser.add_argument("--rate", type=float, default=30.0, help="output rate, Hz (default 30)")

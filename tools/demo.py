@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import signal
 import subprocess
@@ -32,6 +31,7 @@ import numpy as np
 from protocol.bus import BusEndpoints, Subscriber
 from protocol.codec import ProtocolError
 from protocol.messages import SEMANTIC_JOINTS, Features, Pose
+from tools.arguments import positive_float
 from tools.data import DataError, data_dir
 from tools.launch_engine.testing import free_bus
 
@@ -46,20 +46,10 @@ GRAVITY = 9.81
 ANKLES = (SEMANTIC_JOINTS.index("lankle"), SEMANTIC_JOINTS.index("rankle"))
 
 
-def _speed(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clip", type=Path,
                         help=f"clip to replay (default: $TORQUEMATCH_DATA/{DEFAULT_CLIP})")
-    parser.add_argument("--speed", type=_speed, default=1.0,
+    parser.add_argument("--speed", type=positive_float, default=1.0,
                         help="times real time (default 1)")
     parser.add_argument("--loop", action="store_true",
                         help="replay the clip until Ctrl-C")

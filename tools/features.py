@@ -14,38 +14,29 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tools.arguments import positive_float
+
 logger = logging.getLogger(__name__)
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("clip", type=Path, metavar="CLIP", help="a .bvh or .amc clip (.gz too)")
     parser.add_argument("-o", "--output", type=Path, metavar="OUT.npz",
                         help="where to write the features")
-    parser.add_argument("--rate", type=_positive, default=30.0,
+    parser.add_argument("--rate", type=positive_float, default=30.0,
                         help="output frame rate in Hz (default 30)")
-    parser.add_argument("--mass", type=_positive, default=70.0,
+    parser.add_argument("--mass", type=positive_float, default=70.0,
                         help="total body mass in kg (default 70)")
     parser.add_argument("--body", choices=("canonical", "actor"), default="canonical",
                         help="the same body for every actor (default) or the actor's bones")
     parser.add_argument("--sex", choices=("male", "female"), default="male",
                         help="de Leva table (default male)")
-    parser.add_argument("--cutoff", type=_positive, default=6.0,
+    parser.add_argument("--cutoff", type=positive_float, default=6.0,
                         help="low-pass cut-off in Hz (default 6)")
     parser.add_argument("--causal", action="store_true",
                         help="causal filter, as the live node (default zero-phase)")

@@ -31,6 +31,7 @@ from pathlib import Path
 import yaml
 
 from protocol.bus import BusEndpoints
+from tools.arguments import positive_float
 from tools.launch_engine import LaunchError, LaunchGraph, load
 from tools.launch_engine.supervisor import ProcessSpec, Supervisor
 
@@ -47,16 +48,6 @@ def _assignment(text: str) -> tuple[str, str]:
     return match.group(1), match.group(2)
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from error
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE", help="a *.launch.yaml file")
     parser.add_argument("arguments", metavar="name:=value", nargs="*", type=_assignment,
@@ -70,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="print the resolved graph as YAML and exit without starting it")
     shown.add_argument("--check", action="store_true",
                        help="only check the launch file; exit 0 if it is valid")
-    parser.add_argument("--stop-timeout", type=_positive, default=1.5, metavar="S",
+    parser.add_argument("--stop-timeout", type=positive_float, default=1.5, metavar="S",
                         help="seconds between SIGINT and SIGKILL at shutdown (default 1.5)")
 
 

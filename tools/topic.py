@@ -18,7 +18,6 @@ import argparse
 import csv
 import dataclasses
 import io
-import math
 import sys
 import time
 from collections import deque
@@ -29,56 +28,31 @@ import numpy as np
 
 from protocol.bus import BusEndpoints, MalformedMessage, Subscriber
 from protocol.codec import ProtocolError, decode_header
+from tools.arguments import add_bus_option, positive_float, positive_int
 
 SUMMARY_ITEMS = 6
 """Arrays and tuples longer than this are summarised by ``echo`` unless ``--full``."""
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from error
-    if not value > 0 or math.isinf(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from error
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _add_bus(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    parser.add_argument("--bus", metavar="PUB,SUB",
-                        help="bus endpoints (default: $TORQUEMATCH_BUS, else loopback)")
-    return parser
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="topic_verb", metavar="VERB", required=True)
-    listing = _add_bus(verbs.add_parser("list", help="topics seen on the bus, types, counts"))
-    listing.add_argument("--duration", type=_positive_float, default=1.5, metavar="S",
+    listing = add_bus_option(verbs.add_parser("list", help="topics seen on the bus, types, counts"))
+    listing.add_argument("--duration", type=positive_float, default=1.5, metavar="S",
                          help="seconds to listen (default 1.5)")
-    echo = _add_bus(verbs.add_parser("echo", help="print the decoded messages of a topic"))
+    echo = add_bus_option(verbs.add_parser("echo", help="print the decoded messages of a topic"))
     echo.add_argument("topic", metavar="TOPIC")
     echo.add_argument("--once", action="store_true", help="print one message and exit")
     echo.add_argument("--field", metavar="a.b",
                       help="print only this field (attribute names, integer indices)")
-    echo.add_argument("--timeout", type=_positive_float, metavar="S",
+    echo.add_argument("--timeout", type=positive_float, metavar="S",
                       help="give up after S seconds without a message (exit 1)")
     echo.add_argument("--csv", action="store_true", help="one comma-separated line per message")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
-    hz = _add_bus(verbs.add_parser("hz", help="the rate of a topic"))
+    hz = add_bus_option(verbs.add_parser("hz", help="the rate of a topic"))
     hz.add_argument("topic", metavar="TOPIC")
-    hz.add_argument("--window", type=_positive_int, default=10000, metavar="N",
+    hz.add_argument("--window", type=positive_int, default=10000, metavar="N",
                     help="messages the statistics are over (default 10000)")
-    hz.add_argument("--duration", type=_positive_float, metavar="S",
+    hz.add_argument("--duration", type=positive_float, metavar="S",
                     help="stop after S seconds (default: until Ctrl-C)")
 
 

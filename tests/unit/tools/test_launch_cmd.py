@@ -46,7 +46,7 @@ def test_check_reports_every_problem_and_exits_2(capsys: pytest.CaptureFixture[s
     line = Path(REPLAY).read_text().splitlines().index("    name: clip")  # 1-based "- arg:"
     assert err == [
         f"error: {REPLAY}: command line: 'clp' is not an argument of {REPLAY}; it declares: "
-        "clip, source, rate, speed, loop, exit_at_end, respawn",
+        "clip, source, rate, speed, loop, exit_at_end, wait_for, respawn",
         f"error: {REPLAY}:{line}: arg 'clip': is required and has no default; give clip:=VALUE on "
         "the command line; it is the clip to replay, a .bvh or .amc file (.gz too) or an "
         ".mcap bag (source:=bag)",
