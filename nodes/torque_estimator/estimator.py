@@ -39,7 +39,7 @@ from .dynamics import (
     segment_bounds,
 )
 from .features import FrameFeatures, feature_matrix, frame_features, output_selection
-from .model import BodyModel, qpos_from_poses
+from .model import BodyModel, pose_arrays, qpos_from_poses
 
 CHUNK = 4096
 """Frames per inverse-dynamics batch (bounds memory on long clips)."""
@@ -72,16 +72,7 @@ def valid_frames(body: BodyModel, root_positions: np.ndarray, rotations: np.ndar
 
 def _check_inputs(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray,
                   rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    root_positions = np.asarray(root_positions, dtype=np.float64)
-    rotations = np.asarray(rotations, dtype=np.float64)
-    joints = len(body.skeleton.joint_names)
-    if rotations.ndim != 3 or rotations.shape[1:] != (joints, 4):
-        raise ValueError(f"`rotations` must have shape (T, {joints}, 4), got {rotations.shape}")
-    if root_positions.shape != (rotations.shape[0], 3):
-        raise ValueError(
-            f"`root_positions` must have shape ({rotations.shape[0]}, 3), "
-            f"got {root_positions.shape}"
-        )
+    root_positions, rotations = pose_arrays(body, root_positions, rotations)
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"`rate_hz` must be > 0, got {rate_hz}")
     return root_positions, rotations
