@@ -3,17 +3,20 @@
 Topology. One proxy process (``torquematch bus``) binds two endpoints: publishers connect
 a PUB socket to ``BusEndpoints.publish`` (the proxy's XSUB) and subscribers a SUB socket
 to ``BusEndpoints.subscribe`` (its XPUB); libzmq's proxy forwards messages one way and
-subscriptions the other, in C. A message on the bus is ``[topic, header, payload,
-*buffers]`` where everything after the topic comes from `protocol.codec`. Topics are
-exact: a subscriber to ``/mocap/pose`` never sees ``/mocap/pose2`` (ZeroMQ matches
-prefixes; `Subscriber` drops the longer names).
+subscriptions the other, in C. A message on the bus is ``[topic, message, *buffers]``:
+the topic name (UTF-8) and then the frames of `protocol.codec` (one msgpack frame with the
+envelope and the payload, plus a frame per big array), so most messages are two frames.
+Receiving reads frame by frame and checks ZeroMQ's "more" flag on each, so a message with
+a missing or an extra frame is reported as malformed instead of being mis-parsed or
+desynchronising the stream. Topics are exact: a subscriber to ``/mocap/pose`` never sees
+``/mocap/pose2`` (ZeroMQ matches prefixes; `Subscriber` drops the longer names).
 
 Services (``/index/knn``) do not go through the proxy: a `ServiceServer` binds a ROUTER
 socket at its own endpoint and `ServiceClient` connects a DEALER. A request is
-``[envelope, header, payload, *buffers]`` with ``envelope = msgpack [request_id,
-deadline_ns]`` (deadline on the wall clock, ``time.time_ns()``); a reply is ``[envelope,
-header, payload, ...]`` with ``envelope = [request_id, error]`` and no message frames
-when ``error`` is not empty. The client never blocks past its timeout and discards late
+``[envelope, message, *buffers]`` with ``envelope = msgpack [request_id, deadline_ns]``
+(deadline on the wall clock, ``time.time_ns()``); a reply is ``[envelope, message,
+*buffers]`` with ``envelope = [request_id, error]`` and no message frames when ``error``
+is not empty. The client never blocks past its timeout and discards late
 replies by request id; the server drops requests whose deadline has passed.
 
 Endpoints and security. ``BusEndpoints.parse("PUB,SUB")`` or ``"PUB,SUB,curve=DIR"``;
@@ -325,9 +328,10 @@ draft routing_id/group options): half the cost of a send, a fifth less for a rec
 def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None:
     """One whole multipart message, or None if nothing is waiting.
 
-    Reads frame by frame with ``Frame.more`` (much cheaper than the RCVMORE socket option
-    in pyzmq), so a message with too many frames is drained and reported as
-    ``limit + 1`` frames instead of desynchronising the stream.
+    Reads frame by frame, checking ``Frame.more`` (ZeroMQ's RCVMORE of that frame, much
+    cheaper in pyzmq than the socket option), so every frame of the message and nothing
+    of the next is read; a message with too many frames is drained and comes back as
+    ``limit + 1`` frames. The common two-frame message is read without a loop.
     """
     try:
         first = _BASE_RECV(sock, _NOBLOCK, False)
@@ -335,11 +339,8 @@ def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None
         return None
     if not first.more:
         return [first]
-    header = _BASE_RECV(sock, 0, False)
-    if not header.more:
-        return [first, header]
     frame = _BASE_RECV(sock, 0, False)
-    frames = [first, header, frame]
+    frames = [first, frame]
     while frame.more:
         frame = _BASE_RECV(sock, 0, False)
         if len(frames) <= limit:
@@ -394,10 +395,10 @@ class Publisher:
         return seq
 
     def publish_frames(self, topic: str, frames: Sequence[Frame]) -> None:
-        """Send already encoded ``[header, payload, *buffers]`` as they are (bag replay)."""
-        if len(frames) < 2:
-            raise ProtocolError(f"publish_frames: expected a header and a payload, got "
-                                f"{len(frames)} frame(s)")
+        """Send already encoded ``[message, *buffers]`` as they are (bag replay)."""
+        if not frames:
+            raise ProtocolError("publish_frames: expected a message frame (and its buffers), "
+                                "got no frames")
         self._send(topic, frames)
 
     def _send(self, topic: str, frames: Sequence[Frame]) -> None:
@@ -409,6 +410,9 @@ class Publisher:
         sock = self._socket
         _BASE_SEND(sock, name, _MORE)
         last = len(frames) - 1
+        if last == 0 and type(frames[0]) is bytes:
+            _BASE_SEND(sock, frames[0], _NOBLOCK)
+            return
         for index, frame in enumerate(frames):
             flags = _NOBLOCK if index == last else _MORE
             if type(frame) is bytes:
@@ -502,8 +506,8 @@ class Subscriber:
                 return topic, frames[1:]
 
     def receive_raw(self, timeout_s: float | None = 0.0) -> list[bytes] | None:
-        """The next message's frames ``[topic, header, payload, *buffers]`` as bytes,
-        undecoded (``bag record``), or None after ``timeout_s``."""
+        """The next message's frames ``[topic, message, *buffers]`` as bytes, undecoded
+        (``bag record``), or None after ``timeout_s``."""
         got = self.receive_frames(timeout_s)
         if got is None:
             return None

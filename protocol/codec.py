@@ -1,34 +1,55 @@
 """The wire codec: typed messages to msgpack frames and back, checking everything decoded.
 
-A message travels as ``[header, payload, *buffers]`` (the bus adds the topic frame in
-front):
+A message travels as ``[message, *buffers]`` (the bus adds the topic frame in front):
 
-- ``header``: a msgpack array ``[type, version, seq, stamp_ns, source]`` (see `Header`).
-- ``payload``: a msgpack array with one entry per dataclass field of the message, in
-  declaration order. ``str`` and ``int`` fields are msgpack str and int (int64 range),
-  ``float`` fields msgpack float64, ``tuple[str, ...]`` fields msgpack arrays of str, and
-  numpy array fields ``[dtype, shape, data]``: ``dtype`` a numpy type string
-  (little-endian, e.g. ``"<f8"``), ``shape`` an array of ints and ``data`` either the
-  C-order bytes (a msgpack bin) or, for arrays of at least `ZERO_COPY_BYTES`, the index
-  ``i`` of a separate frame ``buffers[i]`` that carries the bytes without a copy.
+- ``message``: **one** msgpack array of six elements,
+  ``[type, version, seq, stamp_ns, source, payload]``. The first five are the envelope,
+  `Header`: ``type`` the message class name (str, e.g. ``"Pose"``), ``version`` its schema
+  version (int), ``seq`` the sender's sequence number on the topic (int in [0, 2**63)),
+  ``stamp_ns`` the wall-clock publication time (int64) and ``source`` the sending node's
+  name (str). ``payload`` is a msgpack array with one entry per dataclass field of the
+  message, in declaration order: ``str`` and ``int`` fields are msgpack str and int
+  (int64 range), ``float`` fields msgpack float64 (an int is accepted), ``tuple[str, ...]``
+  fields msgpack arrays of str, and numpy array fields ``[dtype, shape, data]`` with
+  ``dtype`` a numpy type string (little-endian, e.g. ``"<f8"``), ``shape`` an array of ints
+  and ``data`` the C-order bytes as a msgpack bin or, for an array of at least
+  `ZERO_COPY_BYTES` (only arrays with a symbolic dimension can be that big), the index
+  ``i`` of the buffer frame that carries its bytes.
+- ``buffers``: zero or more frames of raw array bytes, sent without a copy, each
+  referenced by exactly one field, in field order (the first one referenced is 0).
+
+For example a 31-joint `Pose` is a single frame of about 1,070 bytes::
+
+    ["Pose", 1, 12, 1718000000123456789, "/streamer",
+     ["0123456789abcdef", "02_01", 12, 400000000,
+      ["<f8", [3], <24 bytes>], ["<f8", [31, 4], <992 bytes>]]]
+
+It is plain msgpack: any msgpack tool reads it (``msgpack.unpackb(frame)``).
 
 Every array field has a fixed dtype and a shape with fixed or symbolic dimensions (``J``
 joints, ``N`` queries, ...; see `ARRAY_FIELDS`); a symbol must take the same value in every
 field of one message (``Skeleton.joint_names`` has ``J`` entries, ``Skeleton.offsets`` is
 ``(J, 3)``). `encode` converts arrays to the field's dtype where that is a safe cast and
 checks the shapes, so a bad message fails at the sender. `decode` trusts nothing: frame
-count and sizes, header, msgpack structure, Python types, string and sequence lengths,
-dtypes, shapes, element counts, buffer sizes, extra or missing fields and the few
+count and sizes, the envelope, msgpack structure, Python types, string and sequence
+lengths, dtypes, shapes, element counts, buffer sizes, extra or missing fields and the few
 cross-field rules (indices of a skeleton, the dimension of a kNN query); anything wrong
 raises `ProtocolError` naming the message type and field, e.g. ``Pose.rotations:
 expected shape (J, 4), got (31, 3)``. There is no pickle anywhere.
 
-Speed: the structure, types, lengths, dtypes and fixed dimensions are checked in C by
-msgspec decoders generated from the message classes (fixed-length typed tuples, so extra
-or missing elements are errors; one set per `Limits`); Python then checks symbols,
-element counts and sizes and wraps the bytes with ``np.ndarray`` (no copy). Float fields
-accept msgpack ints. Encoding has a fast path for the common messages and a
-field-by-field reference path (conversions, precise errors) that produces the same bytes.
+How decoding is checked, and fast: the envelope comes first, through a msgspec decoder
+that checks the five header elements in C and keeps the payload as a `msgspec.Raw` (a
+view of the frame, no copy), so an unknown type or version fails before the payload is
+looked at. The type then picks the payload's decoder, a fixed-length typed tuple
+generated from the message class (one set per `Limits`), which checks in C the structure,
+Python types, string and sequence lengths, dtypes, fixed dimensions and the byte size of
+fixed-shape arrays. Python is left with the symbolic dimensions, element counts, byte
+sizes of the other arrays and buffers, and wraps the bytes with ``np.ndarray`` (no copy).
+`Pose`, `Features` and `Status` (the high-rate messages) have a fast path each way with
+their fields unrolled; anything unusual for them (a list instead of an array, another
+dtype, a big array, buffer frames, tiny limits) takes the field-by-field reference path,
+which converts or raises the precise error. The unit tests hold the paths to the same
+results.
 
 Decoded arrays are **read-only views** of the received buffers (no copy; ``np.array(x)``
 gives a writable copy). Strings are ``str``; ``tuple[str, ...]`` fields are tuples.
@@ -43,6 +64,7 @@ import re
 from collections.abc import Callable, Sequence
 from typing import Annotated, Any, Literal, NamedTuple
 
+import msgpack
 import msgspec
 import numpy as np
 
@@ -50,9 +72,12 @@ from protocol.messages import (
     FEATURE_SETS,
     MESSAGE_TYPES,
     SEMANTIC_JOINTS,
+    Features,
     KnnRequest,
     Message,
+    Pose,
     Skeleton,
+    Status,
 )
 
 __all__ = [
@@ -89,7 +114,7 @@ class Limits:
     """Size limits that `decode` enforces (and `encode` too, so a sender fails first)."""
 
     max_message_bytes: int = 64 * 2**20    # all frames of one message together, bytes
-    max_frames: int = 16                   # header, payload and zero-copy buffers
+    max_frames: int = 16                   # the message frame and its buffer frames
     max_string_chars: int = 4096           # any one str field or sequence entry
     max_sequence_length: int = 65536       # entries of a tuple[str, ...] field
     max_array_elements: int = 2**24        # elements of any one array field
@@ -99,15 +124,13 @@ class Limits:
             value = getattr(self, field.name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"`{field.name}` must be an int >= 1, got {value!r}")
-        if self.max_frames < 2:
-            raise ValueError(f"`max_frames` must be >= 2, got {self.max_frames}")
 
 
 DEFAULT_LIMITS = Limits()
 
 
 class Header(NamedTuple):
-    """The envelope of every message (the first frame after the topic).
+    """The envelope of every message: the first five elements of its message frame.
 
     ``stamp_ns`` is the sender's wall-clock time (``time.time_ns()``) at publication;
     ``seq`` counts the sender's messages on one topic from 0, so gaps reveal drops;
@@ -120,6 +143,9 @@ class Header(NamedTuple):
     stamp_ns: int
     source: str
 
+
+_HEADER_FIELDS = Header._fields
+_ENVELOPE_TEXT = "[type, version, seq, stamp_ns, source, payload]"
 
 ARRAY_FIELDS: dict[tuple[str, str], tuple[str, tuple[int | str, ...]]] = {
     ("Skeleton", "parents"): ("<i4", ("J",)),
@@ -150,6 +176,7 @@ SEQUENCE_FIELDS: dict[tuple[str, str], str] = {
 }
 """``(type, field) -> symbol`` of the length of every ``tuple[str, ...]`` field."""
 
+
 def _shape_text(dims: Sequence[object]) -> str:
     inner = ", ".join(str(d) for d in dims)
     return f"({inner},)" if len(dims) == 1 else f"({inner})"
@@ -172,8 +199,8 @@ _KINDS = {"str": _STR, "int": _INT, "float": _FLOAT, "tuple[str, ...]": _STRS, "
 class _Field:
     """What the codec knows about one field of one message type."""
 
-    __slots__ = ("dims", "dtype", "itemsize", "kind", "label", "name", "shape_text", "shared",
-                 "symbol", "symbol_axes")
+    __slots__ = ("dims", "dtype", "fixed_bytes", "itemsize", "kind", "label", "name",
+                 "shape_text", "symbol", "symbol_axes")
 
     def __init__(self, type_name: str, field: dataclasses.Field[Any]) -> None:
         self.name = field.name
@@ -197,32 +224,40 @@ class _Field:
         self.shape_text = _shape_text(self.dims)
         self.symbol_axes = tuple((axis, d) for axis, d in enumerate(self.dims)
                                  if isinstance(d, str))
-        self.shared = False     # set by _Schema: a symbol of this field is in another field
+        fixed = [d for d in self.dims if isinstance(d, int)]
+        size = math.prod(fixed) * self.itemsize
+        whole = kind == _ARRAY and len(fixed) == len(self.dims)
+        self.fixed_bytes: int | None = size if whole and size < ZERO_COPY_BYTES else None
+        """Bytes of a fixed-shape array small enough to always travel inline, else None."""
 
-    def symbols(self) -> set[str]:
-        """The dimension symbols this field binds."""
-        return {self.symbol} if self.symbol else {d for _, d in self.symbol_axes}
+    @property
+    def fixed_elements(self) -> int:
+        """Elements of a fixed-shape array field (0 for other fields)."""
+        return self.fixed_bytes // self.itemsize if self.fixed_bytes is not None else 0
 
 
 class _Schema:
-    """Per message class: its fields in wire order and its cross-field check."""
+    """Per message class: its fields in wire order, cross-field check and fast paths."""
 
-    __slots__ = ("check", "cls", "fast", "fields", "getter", "names", "post", "post_init",
-                 "setters")
+    __slots__ = ("check", "cls", "fields", "from_wire", "getter", "largest_fixed", "names",
+                 "post", "post_init", "setters", "to_wire", "type_name", "version")
 
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
+        self.type_name = cls.TYPE
+        self.version = cls.VERSION
         self.fields = tuple(_Field(cls.TYPE, f) for f in dataclasses.fields(cls))
-        for field in self.fields:
-            others = set().union(*(f.symbols() for f in self.fields if f is not field))
-            field.shared = bool(field.symbols() & others)
         self.post = tuple((i, f) for i, f in enumerate(self.fields) if f.kind in (_ARRAY, _STRS))
         self.names = tuple(f.name for f in self.fields)
         self.getter = operator.attrgetter(*self.names)
         self.setters = tuple(getattr(cls, name).__set__ for name in self.names)
         self.post_init: Callable[[Any], None] | None = getattr(cls, "__post_init__", None)
         self.check: Callable[[Any], None] | None = _CHECKS.get(cls)
-        self.fast = _FastPlan.of(self)
+        self.largest_fixed = max((f.fixed_elements for f in self.fields), default=0)
+        """The fast paths assume every fixed-shape array is within the element limit."""
+        fast = _FAST.get(cls)
+        self.to_wire: _ToWire | None = fast[0] if fast else None
+        self.from_wire: _FromWire | None = fast[1] if fast else None
 
     def build(self, values: Sequence[object]) -> Any:
         """A message from checked field values, without the keyword-argument overhead of
@@ -233,96 +268,6 @@ class _Schema:
         if self.post_init is not None:
             self.post_init(msg)
         return msg
-
-
-_PYTHON_TYPES: dict[int, type[Any]] = {_STR: str, _INT: int, _FLOAT: float, _STRS: tuple,
-                                       _ARRAY: np.ndarray}
-
-
-class _FastArray(NamedTuple):
-    position: int                      # of the field in the payload
-    code: str
-    dtype: np.dtype[Any]
-    fixed: tuple[int, ...] | None     # the whole shape, when every dimension is fixed
-    trailing: tuple[int, ...]          # otherwise the fixed dimensions after the symbol
-    rank: int
-    elements: int                      # of the whole array if fixed, else of one row
-
-
-class _FastPlan:
-    """`encode`'s checks folded into a few C-level comparisons, for the common, simple
-    messages (Pose, Features, Status): no str sequences, no cross-field check, arrays
-    either fixed or with one leading dimension that no other field shares.
-
-    `_FastPlan.encode` returns None for anything unusual (a list instead of an array,
-    another dtype, a big array); `encode` then runs the field-by-field reference path,
-    which converts or raises the precise error. The unit tests hold the two paths to the
-    same bytes.
-    """
-
-    __slots__ = ("arrays", "int_index", "python_types", "str_index")
-
-    def __init__(self, schema: _Schema) -> None:
-        fields = schema.fields
-        self.python_types = tuple(_PYTHON_TYPES[f.kind] for f in fields)
-        self.str_index = tuple(i for i, f in enumerate(fields) if f.kind == _STR)
-        self.int_index = tuple(i for i, f in enumerate(fields) if f.kind == _INT)
-        arrays = []
-        for index, field in enumerate(fields):
-            if field.kind != _ARRAY:
-                continue
-            dims = field.dims
-            fixed = tuple(d for d in dims if isinstance(d, int))
-            whole = len(fixed) == len(dims)
-            elements = int(np.prod(fixed)) if fixed else 1
-            arrays.append(_FastArray(
-                index, field.dtype.str, field.dtype, fixed if whole else None,
-                () if whole else fixed, len(dims), elements))
-        self.arrays = tuple(arrays)
-
-    @classmethod
-    def of(cls, schema: _Schema) -> _FastPlan | None:
-        """The plan for ``schema``, or None when it needs the reference path."""
-        if schema.check is not None or schema.post_init is not None:
-            return None
-        symbols: list[str] = []
-        for field in schema.fields:
-            if field.kind == _STRS:
-                return None
-            if field.kind == _ARRAY:
-                names = [d for d in field.dims if isinstance(d, str)]
-                if len(names) > 1 or (names and field.dims[0] != names[0]):
-                    return None
-                symbols += names
-        if len(symbols) != len(set(symbols)):
-            return None
-        return cls(schema)
-
-    def encode(self, values: tuple[Any, ...], limits: Limits) -> list[Any] | None:
-        """The payload values of a message's field ``values``, or None (see the class)."""
-        if tuple(map(type, values)) != self.python_types:
-            return None
-        longest = limits.max_string_chars
-        for i in self.str_index:
-            if len(values[i]) > longest:
-                return None
-        for i in self.int_index:
-            if not _INT64_MIN <= values[i] <= _INT64_MAX:
-                return None
-        out = list(values)
-        most = limits.max_array_elements
-        for index, code, dtype, fixed, trailing, rank, elements in self.arrays:
-            array = values[index]
-            shape = array.shape
-            if array.dtype != dtype or array.nbytes >= ZERO_COPY_BYTES:
-                return None
-            if fixed is not None:
-                if shape != fixed or elements > most:
-                    return None
-            elif len(shape) != rank or shape[1:] != trailing or shape[0] * elements > most:
-                return None
-            out[index] = (code, shape, array.tobytes())
-        return out
 
 
 def _check_skeleton(msg: Skeleton) -> None:
@@ -367,11 +312,160 @@ _CHECKS: dict[type[Any], Callable[[Any], None]] = {
     Skeleton: _check_skeleton,
     KnnRequest: _check_knn_request,
 }
+
+
+# ------------------------------------------------------------------------ fast paths
+#
+# One function each way per high-rate message class, fields unrolled: ``to_wire(msg,
+# longest, most)`` returns the payload values (exactly what the reference path
+# `_encode_fields` gives) or None when anything is unusual; ``from_wire(values, most)``
+# gets the payload tuple that the msgspec decoder has already checked and returns the
+# message (what `_decode_fields` gives) or None, when the reference path must look.
+# ``longest`` is `Limits.max_string_chars`, ``most`` `Limits.max_array_elements`.
+
+_ToWire = Callable[[Any, int, int], "tuple[Any, ...] | None"]
+_FromWire = Callable[["tuple[Any, ...]", int], Any]
+
+_F8 = np.dtype("<f8")
+_ndarray = np.ndarray
+_new = object.__new__
+_MIN = _INT64_MIN
+_MAX = _INT64_MAX
+
+
+def _setters(cls: type[Any], *names: str) -> tuple[Callable[[Any, Any], None], ...]:
+    """The slot setters of ``cls``'s fields, which must be exactly ``names`` in order
+    (so a changed message class fails at import instead of mis-encoding)."""
+    actual = tuple(f.name for f in dataclasses.fields(cls))
+    if actual != names:
+        raise TypeError(f"the codec's fast path of {cls.__name__} is written for the fields "
+                        f"{names}, the class has {actual}")
+    return tuple(getattr(cls, name).__set__ for name in names)
+
+
+_POSE = _setters(Pose, "skeleton", "clip", "frame", "time_ns", "root_position", "rotations")
+
+
+def _pose_to_wire(msg: Pose, longest: int, most: int) -> tuple[Any, ...] | None:
+    skeleton, clip, frame, time_ns = msg.skeleton, msg.clip, msg.frame, msg.time_ns
+    root, rotations = msg.root_position, msg.rotations
+    if (type(skeleton) is not str or len(skeleton) > longest
+            or type(clip) is not str or len(clip) > longest
+            or type(frame) is not int or not _MIN <= frame <= _MAX
+            or type(time_ns) is not int or not _MIN <= time_ns <= _MAX
+            or type(root) is not _ndarray or root.dtype is not _F8 or root.shape != (3,)
+            or type(rotations) is not _ndarray or rotations.dtype is not _F8):
+        return None
+    shape = rotations.shape
+    if len(shape) != 2 or shape[1] != 4 or shape[0] * 4 > most or shape[0] * 32 >= ZERO_COPY_BYTES:
+        return None
+    return (skeleton, clip, frame, time_ns, ("<f8", (3,), root.tobytes()),
+            ("<f8", shape, rotations.tobytes()))
+
+
+def _pose_from_wire(values: tuple[Any, ...], most: int) -> Pose | None:
+    skeleton, clip, frame, time_ns, root, rotations = values
+    shape, data = rotations[1], rotations[2]
+    joints = shape[0]
+    if type(data) is not bytes or len(data) != joints * 32 or joints * 4 > most:
+        return None
+    msg: Pose = _new(Pose)
+    set_skeleton, set_clip, set_frame, set_time, set_root, set_rotations = _POSE
+    set_skeleton(msg, skeleton)
+    set_clip(msg, clip)
+    set_frame(msg, frame)
+    set_time(msg, time_ns)
+    set_root(msg, _ndarray((3,), _F8, root[2]))
+    set_rotations(msg, _ndarray(shape, _F8, data))
+    return msg
+
+
+_FEATURES = _setters(Features, "skeleton", "clip", "frame", "time_ns", "com", "torques",
+                     "positions", "rotations", "contact_force", "residual")
+_JOINTS3 = (len(SEMANTIC_JOINTS), 3)
+
+
+def _features_to_wire(msg: Features, longest: int, most: int) -> tuple[Any, ...] | None:
+    skeleton, clip, frame, time_ns = msg.skeleton, msg.clip, msg.frame, msg.time_ns
+    com, torques, positions, rotations = msg.com, msg.torques, msg.positions, msg.rotations
+    contact, residual = msg.contact_force, msg.residual
+    if (type(skeleton) is not str or len(skeleton) > longest
+            or type(clip) is not str or len(clip) > longest
+            or type(frame) is not int or not _MIN <= frame <= _MAX
+            or type(time_ns) is not int or not _MIN <= time_ns <= _MAX
+            or type(com) is not _ndarray or com.dtype is not _F8 or com.shape != (3,)
+            or type(torques) is not _ndarray or torques.dtype is not _F8
+            or torques.shape != _JOINTS3
+            or type(positions) is not _ndarray or positions.dtype is not _F8
+            or positions.shape != _JOINTS3
+            or type(rotations) is not _ndarray or rotations.dtype is not _F8
+            or rotations.shape != _JOINTS3
+            or type(contact) is not _ndarray or contact.dtype is not _F8
+            or contact.shape != (3,)
+            or type(residual) is not _ndarray or residual.dtype is not _F8
+            or residual.shape != (6,)):
+        return None
+    return (skeleton, clip, frame, time_ns, ("<f8", (3,), com.tobytes()),
+            ("<f8", _JOINTS3, torques.tobytes()), ("<f8", _JOINTS3, positions.tobytes()),
+            ("<f8", _JOINTS3, rotations.tobytes()), ("<f8", (3,), contact.tobytes()),
+            ("<f8", (6,), residual.tobytes()))
+
+
+def _features_from_wire(values: tuple[Any, ...], most: int) -> Features:
+    skeleton, clip, frame, time_ns, com, torques, positions, rotations, contact, residual = (
+        values)
+    msg: Features = _new(Features)
+    (set_skeleton, set_clip, set_frame, set_time, set_com, set_torques, set_positions,
+     set_rotations, set_contact, set_residual) = _FEATURES
+    set_skeleton(msg, skeleton)
+    set_clip(msg, clip)
+    set_frame(msg, frame)
+    set_time(msg, time_ns)
+    set_com(msg, _ndarray((3,), _F8, com[2]))
+    set_torques(msg, _ndarray(_JOINTS3, _F8, torques[2]))
+    set_positions(msg, _ndarray(_JOINTS3, _F8, positions[2]))
+    set_rotations(msg, _ndarray(_JOINTS3, _F8, rotations[2]))
+    set_contact(msg, _ndarray((3,), _F8, contact[2]))
+    set_residual(msg, _ndarray((6,), _F8, residual[2]))
+    return msg
+
+
+_STATUS = _setters(Status, "node", "pid", "uptime_s", "received", "sent", "dropped",
+                   "malformed", "state", "detail")
+
+
+def _status_to_wire(msg: Status, longest: int, most: int) -> tuple[Any, ...] | None:
+    values = (msg.node, msg.pid, msg.uptime_s, msg.received, msg.sent, msg.dropped,
+              msg.malformed, msg.state, msg.detail)
+    node, pid, uptime_s, received, sent, dropped, malformed, state, detail = values
+    if (type(node) is not str or len(node) > longest
+            or type(pid) is not int or not _MIN <= pid <= _MAX
+            or type(uptime_s) is not float
+            or type(received) is not int or not _MIN <= received <= _MAX
+            or type(sent) is not int or not _MIN <= sent <= _MAX
+            or type(dropped) is not int or not _MIN <= dropped <= _MAX
+            or type(malformed) is not int or not _MIN <= malformed <= _MAX
+            or type(state) is not str or len(state) > longest
+            or type(detail) is not str or len(detail) > longest):
+        return None
+    return values
+
+
+def _status_from_wire(values: tuple[Any, ...], most: int) -> Status:
+    msg: Status = _new(Status)
+    for setter, value in zip(_STATUS, values, strict=True):
+        setter(msg, value)
+    return msg
+
+
+_FAST: dict[type[Any], tuple[_ToWire, _FromWire]] = {
+    Pose: (_pose_to_wire, _pose_from_wire),
+    Features: (_features_to_wire, _features_from_wire),
+    Status: (_status_to_wire, _status_from_wire),
+}
+
 _SCHEMAS: dict[str, _Schema] = {name: _Schema(cls) for name, cls in MESSAGE_TYPES.items()}
 _SCHEMAS_BY_CLASS: dict[type[Any], _Schema] = {s.cls: s for s in _SCHEMAS.values()}
-_SCHEMAS_BY_KEY: dict[tuple[object, ...], _Schema] = {
-    (s.cls.TYPE, s.cls.VERSION): s for s in _SCHEMAS.values()
-}
 _KNOWN_TYPES = ", ".join(_SCHEMAS)
 
 
@@ -391,7 +485,7 @@ def _frame_size(frame: object, index: int) -> int:
 def encode(
     msg: Message, *, seq: int, stamp_ns: int, source: str, limits: Limits = DEFAULT_LIMITS
 ) -> list[Frame]:
-    """The frames ``[header, payload, *buffers]`` of ``msg``.
+    """The frames ``[message, *buffers]`` of ``msg`` (layout in the module docstring).
 
     Parameters
     ----------
@@ -410,9 +504,9 @@ def encode(
     Returns
     -------
     list of bytes or memoryview
-        ``bytes`` for the header and payload; arrays of at least `ZERO_COPY_BYTES` are
-        extra frames that are read-only memoryviews of the array's buffer (send them with
-        ``copy=False``, or ``bytes()`` them to keep them).
+        ``bytes`` for the message frame; arrays of at least `ZERO_COPY_BYTES` are extra
+        frames that are read-only memoryviews of the array's buffer (send them with
+        ``copy=False``, or ``bytes()`` them to keep them). Most messages are one frame.
 
     Raises
     ------
@@ -423,7 +517,6 @@ def encode(
     if schema is None:
         raise ProtocolError(f"cannot encode {type(msg).__name__}: not a message type "
                             f"(known: {_KNOWN_TYPES})")
-    cls = schema.cls
     if type(seq) is not int or not 0 <= seq <= _INT64_MAX:
         raise ProtocolError(f"header.seq: expected an int in [0, 2**63), got {_describe(seq)}")
     if type(stamp_ns) is not int or not _INT64_MIN <= stamp_ns <= _INT64_MAX:
@@ -433,28 +526,33 @@ def encode(
             f"header.source: expected a str of at most {limits.max_string_chars} chars, "
             f"got {_describe(source)}"
         )
-    header: bytes = _ENCODE((cls.TYPE, cls.VERSION, seq, stamp_ns, source))
-    fast = schema.fast
-    wire = None if fast is None else fast.encode(schema.getter(msg), limits)
-    frames: list[Frame] = []
-    if wire is None:
-        wire = _encode_fields(schema, msg, frames, limits)
-    payload: bytes = _ENCODE(wire)
-    total = len(header) + len(payload)
-    for frame in frames:
+    to_wire = schema.to_wire
+    payload: Sequence[object] | None = None
+    most = limits.max_array_elements
+    if to_wire is not None and schema.largest_fixed <= most:
+        payload = to_wire(msg, limits.max_string_chars, most)
+    buffers: list[Frame] = []
+    if payload is None:
+        payload = _encode_fields(schema, msg, buffers, limits)
+    message: bytes = _ENCODE((schema.type_name, schema.version, seq, stamp_ns, source,
+                              payload))
+    total = len(message)
+    for frame in buffers:
         total += memoryview(frame).nbytes
     if total > limits.max_message_bytes:
         raise ProtocolError(
-            f"{cls.TYPE}: message of {total} bytes exceeds the limit of "
+            f"{schema.type_name}: message of {total} bytes exceeds the limit of "
             f"{limits.max_message_bytes}"
         )
-    return [header, payload, *frames]
+    if buffers:
+        return [message, *buffers]
+    return [message]
 
 
-def _encode_fields(schema: _Schema, msg: Message, frames: list[Frame],
+def _encode_fields(schema: _Schema, msg: Message, buffers: list[Frame],
                    limits: Limits) -> list[object]:
     """The reference path of `encode`: the payload values, field by field, appending
-    big arrays to ``frames``."""
+    big arrays to ``buffers``."""
     values: list[object] = []
     converted: list[object] = []
     dims: dict[str, tuple[int, str]] = {}
@@ -481,8 +579,8 @@ def _encode_fields(schema: _Schema, msg: Message, frames: list[Frame],
             array = _as_array(field, value, dims, limits)
             converted.append(array)
             if array.nbytes >= ZERO_COPY_BYTES:
-                frames.append(array.data.cast("B").toreadonly())
-                values.append((field.dtype.str, array.shape, len(frames) - 1))
+                buffers.append(array.data.cast("B").toreadonly())
+                values.append((field.dtype.str, array.shape, len(buffers) - 1))
             else:
                 values.append((field.dtype.str, array.shape, array.tobytes()))
             continue
@@ -574,7 +672,11 @@ def _as_array(field: _Field, value: object, dims: dict[str, tuple[int, str]],
 # ----------------------------------------------------------------------------- decode
 
 
-# ----------------------------------------------------------------------------- decode
+class _TypeDecoder(NamedTuple):
+    schema: _Schema
+    version: int
+    payload: msgspec.msgpack.Decoder[Any]
+    from_wire: _FromWire | None          # None when the limits are too tight for it
 
 
 class _Decoders:
@@ -588,10 +690,15 @@ class _Decoders:
         dim: Any = Annotated[int, msgspec.Meta(ge=0, le=limits.max_array_elements)]
         strings: Any = Annotated[tuple[text, ...],
                                  msgspec.Meta(max_length=limits.max_sequence_length)]
-        header: Any = tuple[str, int, seq, int64, text]
-        self.header = msgspec.msgpack.Decoder(header)
-        self.payloads = {
-            name: msgspec.msgpack.Decoder(_wire_type(schema, text, int64, strings, dim))
+        self.header: Any = tuple[str, int, seq, int64, text]
+        envelope: Any = tuple[str, int, seq, int64, text, msgspec.Raw]
+        self.envelope = msgspec.msgpack.Decoder(envelope)
+        most = limits.max_array_elements
+        self.types = {
+            name: _TypeDecoder(
+                schema, schema.version,
+                msgspec.msgpack.Decoder(_wire_type(schema, text, int64, strings, dim)),
+                schema.from_wire if schema.largest_fixed <= most else None)
             for name, schema in _SCHEMAS.items()
         }
 
@@ -614,7 +721,10 @@ def _wire_type(schema: _Schema, text: Any, int64: Any, strings: Any, dim: Any) -
         else:
             shape = fixed_tuple[tuple(literal[d] if isinstance(d, int) else dim
                                       for d in field.dims)]
-            fields.append(fixed_tuple[literal[field.dtype.str], shape, bytes | int])
+            size = field.fixed_bytes
+            data: Any = (bytes | int if size is None else
+                         Annotated[bytes, msgspec.Meta(min_length=size, max_length=size)])
+            fields.append(fixed_tuple[literal[field.dtype.str], shape, data])
     return fixed_tuple[tuple(fields)]
 
 
@@ -629,9 +739,8 @@ def _decoders(limits: Limits) -> _Decoders:
 
 
 _DEFAULT_DECODERS = _decoders(DEFAULT_LIMITS)
-_prod = math.prod
-_ndarray = np.ndarray
 _AT = re.compile(r"^(.*?)(?: - at `\$((?:\[\d+\])*)`)?$", re.DOTALL)
+_new_header = tuple.__new__
 
 
 def _split(exc: msgspec.ValidationError) -> tuple[str, list[int]]:
@@ -642,10 +751,10 @@ def _split(exc: msgspec.ValidationError) -> tuple[str, list[int]]:
     return text, [int(i) for i in re.findall(r"\d+", path)]
 
 
-def _peek(frame: Frame, path: Sequence[int]) -> object:
+def _peek(payload: Any, path: Sequence[int]) -> object:
     """The raw value at ``path`` in a payload, for an error message (None if unreachable)."""
     try:
-        value: Any = msgspec.msgpack.decode(frame)
+        value: Any = msgspec.msgpack.decode(payload)
         for index in path:
             value = value[index]
     except (msgspec.DecodeError, IndexError, KeyError, TypeError):
@@ -653,49 +762,76 @@ def _peek(frame: Frame, path: Sequence[int]) -> object:
     return value
 
 
-_HEADER_FIELDS = Header._fields
+def _envelope_error(exc: msgspec.ValidationError) -> ProtocolError:
+    text, path = _split(exc)
+    if path and path[0] < len(_HEADER_FIELDS):
+        return ProtocolError(f"header.{_HEADER_FIELDS[path[0]]}: {text}")
+    return ProtocolError(f"message (expected {_ENVELOPE_TEXT}): {text}")
 
 
-def _decode_header(frame: Frame, decoders: _Decoders) -> Header:
+def _unknown(type_name: str, version: int, decoders: _Decoders) -> ProtocolError:
+    known = decoders.types.get(type_name)
+    if known is None:
+        return ProtocolError(f"header.type: unknown message type {type_name!r} "
+                             f"(known: {_KNOWN_TYPES})")
+    return ProtocolError(f"header.version: unknown schema version {version} of "
+                         f"{type_name} (this build speaks version {known.version})")
+
+
+def _salvage_header(frame: Any, decoders: _Decoders) -> Header:
+    """The checked header of a message frame whose payload is not (whole) msgpack: its
+    first five elements, read one by one."""
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(1, _frame_size(frame, 0)))
     try:
-        value = decoders.header.decode(frame)
+        unpacker.feed(frame)
+        length = unpacker.read_array_header()
+        values = [unpacker.unpack() for _ in range(min(length, len(_HEADER_FIELDS)))]
+    except (msgpack.UnpackException, ValueError, TypeError) as exc:
+        raise ProtocolError(f"message: not valid msgpack ({type(exc).__name__})") from exc
+    if length != len(_HEADER_FIELDS) + 1:
+        raise ProtocolError(f"message (expected {_ENVELOPE_TEXT}): expected `array` of "
+                            f"length {len(_HEADER_FIELDS) + 1}, got {length}")
+    try:
+        header = msgspec.convert(values, decoders.header)
     except msgspec.ValidationError as exc:
-        text, path = _split(exc)
-        where = f"header.{_HEADER_FIELDS[path[0]]}" if path else (
-            "header (expected [type, version, seq, stamp_ns, source])")
-        raise ProtocolError(f"{where}: {text}") from exc
-    except msgspec.DecodeError as exc:
-        raise ProtocolError(f"header: not valid msgpack ({exc})") from exc
-    schema = _SCHEMAS_BY_KEY.get(value[:2])
-    if schema is None:
-        type_name, version = value[0], value[1]
-        known = _SCHEMAS.get(type_name)
-        if known is None:
-            raise ProtocolError(f"header.type: unknown message type {type_name!r} "
-                                f"(known: {_KNOWN_TYPES})")
-        raise ProtocolError(f"header.version: unknown schema version {version} of "
-                            f"{type_name} (this build speaks version {known.cls.VERSION})")
-    return _new_header(Header, value)
-
-
-_new_header = tuple.__new__
+        raise _envelope_error(exc) from exc
+    entry = decoders.types.get(header[0])
+    if entry is None or header[1] != entry.version:
+        raise _unknown(header[0], header[1], decoders)
+    result: Header = _new_header(Header, header)
+    return result
 
 
 def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
-    """The checked `Header` of a header frame (type and version must be known).
+    """The checked `Header` of a message frame: its first five elements (type and version
+    must be known), for tools that route or count messages without decoding them.
+
+    The payload is not decoded: a message whose payload is cut short or not msgpack still
+    has its header read (so a malformed message can be reported by seq and source).
 
     Raises
     ------
     ProtocolError
-        The frame is not a header, or names an unknown message type or schema version.
+        The frame is not a message frame, or names an unknown message type or version.
     """
     if _frame_size(frame, 0) > limits.max_message_bytes:
-        raise ProtocolError(f"header: frame exceeds the limit of {limits.max_message_bytes}")
-    return _decode_header(frame, _decoders(limits))
+        raise ProtocolError(f"message: frame exceeds the limit of {limits.max_message_bytes}")
+    decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
+    try:
+        envelope = decoders.envelope.decode(frame)
+    except msgspec.ValidationError as exc:
+        raise _envelope_error(exc) from exc
+    except (msgspec.DecodeError, RecursionError):
+        return _salvage_header(frame, decoders)
+    entry = decoders.types.get(envelope[0])
+    if entry is None or envelope[1] != entry.version:
+        raise _unknown(envelope[0], envelope[1], decoders)
+    header: Header = _new_header(Header, envelope[:5])
+    return header
 
 
 def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple[Header, Message]:
-    """The header and message of ``frames = [header, payload, *buffers]``.
+    """The header and message of ``frames = [message, *buffers]``.
 
     Arrays in the message are read-only views of the frames (see the module docstring).
 
@@ -706,58 +842,83 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         schema version, a field's type, length, dtype or shape, extra or missing fields,
         unused buffers. The message names the type and field.
     """
-    if not isinstance(frames, list | tuple):
+    if type(frames) is not list and not isinstance(frames, list | tuple):
         raise ProtocolError(f"expected a list of frames, got {type(frames).__name__}")
     count = len(frames)
-    if not 2 <= count <= limits.max_frames:
+    if not 1 <= count <= limits.max_frames:
         raise ProtocolError(
-            f"message has {count} frame(s), expected a header, a payload and at most "
-            f"{limits.max_frames - 2} buffers"
+            f"message has {count} frame(s), expected a message frame and at most "
+            f"{limits.max_frames - 1} buffers"
         )
-    total = 0
-    for index, frame in enumerate(frames):
-        total += len(frame) if type(frame) is bytes else _frame_size(frame, index)
+    message = frames[0]
+    total = len(message) if type(message) is bytes else _frame_size(message, 0)
+    if count > 1:
+        for index in range(1, count):
+            total += _frame_size(frames[index], index)
     if total > limits.max_message_bytes:
         raise ProtocolError(
             f"message of {total} bytes exceeds the limit of {limits.max_message_bytes}"
         )
     decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
-    header = _decode_header(frames[0], decoders)
-    type_name = header[0]
-    schema = _SCHEMAS[type_name]
     try:
-        wire = decoders.payloads[type_name].decode(frames[1])
+        envelope = decoders.envelope.decode(message)
     except msgspec.ValidationError as exc:
-        raise _payload_error(schema, frames[1], exc) from exc
-    except msgspec.DecodeError as exc:
-        raise ProtocolError(f"{type_name} payload: not valid msgpack ({exc})") from exc
+        raise _envelope_error(exc) from exc
+    except (msgspec.DecodeError, RecursionError) as exc:
+        raise _undecodable(message, decoders, exc) from exc
+    entry = decoders.types.get(envelope[0])
+    if entry is None or envelope[1] != entry.version:
+        raise _unknown(envelope[0], envelope[1], decoders)
+    schema, _, payload, from_wire = entry
+    try:
+        values = payload.decode(envelope[5])
+    except msgspec.ValidationError as exc:
+        raise _payload_error(schema, envelope[5], exc) from exc
+    except (msgspec.DecodeError, RecursionError) as exc:
+        raise ProtocolError(f"{schema.type_name} payload: not valid msgpack ({exc})") from exc
+    header: Header = _new_header(Header, envelope[:5])
+    if count == 1 and from_wire is not None:
+        msg = from_wire(values, limits.max_array_elements)
+        if msg is not None:
+            return header, msg
+    return header, _decode_fields(schema, values, frames[1:], limits)
+
+
+def _undecodable(message: Any, decoders: _Decoders, exc: Exception) -> ProtocolError:
+    """The error for a message frame that is not msgpack (or nests deeper than msgspec
+    recurses), naming its type if the header part is whole."""
+    reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+    try:
+        header = _salvage_header(message, decoders)
+    except ProtocolError:
+        return ProtocolError(f"message: not valid msgpack ({reason})")
+    return ProtocolError(f"{header.type} payload: not valid msgpack ({reason})")
+
+
+def _decode_fields(schema: _Schema, wire: Sequence[Any], buffers: Sequence[Frame],
+                   limits: Limits) -> Any:
+    """The reference path of `decode`: the message from its checked payload values,
+    field by field, taking big arrays from ``buffers``."""
     values = list(wire)
-    buffers = frames[2:]
     used = 0
     dims: dict[str, tuple[int, str]] = {}
-    most = limits.max_array_elements
     for position, field in schema.post:
         value = values[position]
         if field.kind == _STRS:
-            if field.shared:
-                _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
+            _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
             continue
-        shape, data = value[1], value[2]
-        if not field.shared and type(data) is bytes:
-            count = _prod(shape)
-            if count <= most and len(data) == count * field.itemsize:
-                values[position] = _ndarray(shape, field.dtype, data)
-                continue
-        values[position], taken = _array(field, shape, data, dims, buffers, used, limits)
+        values[position], taken = _array(field, value[1], value[2], dims, buffers, used,
+                                         limits)
         used += taken
     if used != len(buffers):
         raise ProtocolError(
-            f"{type_name}: {len(buffers)} buffer frame(s) but {used} referenced by fields"
+            f"{schema.type_name}: {len(buffers)} buffer frame(s) but {used} referenced by "
+            f"fields"
         )
     msg = schema.build(values)
     if schema.check is not None:
         schema.check(msg)
-    return header, msg
+    return msg
 
 
 def _array(field: _Field, shape: tuple[int, ...], data: bytes | int,
@@ -765,29 +926,27 @@ def _array(field: _Field, shape: tuple[int, ...], data: bytes | int,
            limits: Limits) -> tuple[np.ndarray, int]:
     """The array of one decoded field and how many buffer frames it took (0 or 1);
     buffers are referenced in order, ``used`` is the index the next one must have."""
-    if field.shared:
-        for axis, symbol in field.symbol_axes:
-            _bind(field, symbol, shape[axis], dims, _shape_text(shape))
+    for axis, symbol in field.symbol_axes:
+        _bind(field, symbol, shape[axis], dims, _shape_text(shape))
     count = math.prod(shape)
-    if (type(data) is bytes and count <= limits.max_array_elements
-            and len(data) == count * field.itemsize):
-        return np.ndarray(shape, field.dtype, data), 0
     if count > limits.max_array_elements:
         raise ProtocolError(
             f"{field.label}: {count} elements exceed the limit of {limits.max_array_elements}"
         )
     if isinstance(data, bytes):
-        raise ProtocolError(
-            f"{field.label}: shape {_shape_text(shape)} of {field.dtype.name} needs "
-            f"{count * field.itemsize} bytes, got {len(data)}"
-        )
+        if len(data) != count * field.itemsize:
+            raise ProtocolError(
+                f"{field.label}: shape {_shape_text(shape)} of {field.dtype.name} needs "
+                f"{count * field.itemsize} bytes, got {len(data)}"
+            )
+        return np.ndarray(shape, field.dtype, data), 0
     if data != used or data >= len(buffers):
         raise ProtocolError(
             f"{field.label}: buffer frame {data} is not the next unused one "
             f"({used} of {len(buffers)} sent)"
         )
     buffer = buffers[data]
-    size = _frame_size(buffer, 2 + data)
+    size = _frame_size(buffer, 1 + data)
     if size != count * field.itemsize:
         raise ProtocolError(
             f"{field.label}: shape {_shape_text(shape)} of {field.dtype.name} needs "
@@ -798,10 +957,10 @@ def _array(field: _Field, shape: tuple[int, ...], data: bytes | int,
     return array, 1
 
 
-def _payload_error(schema: _Schema, payload: Frame, exc: msgspec.ValidationError) -> ProtocolError:
+def _payload_error(schema: _Schema, payload: Any, exc: msgspec.ValidationError) -> ProtocolError:
     """A ProtocolError naming the field that msgspec rejected, with the offending value."""
     text, path = _split(exc)
-    type_name = schema.cls.TYPE
+    type_name = schema.type_name
     if not path:
         return ProtocolError(f"{type_name}: expected an array of {len(schema.fields)} fields "
                              f"({', '.join(schema.names)}): {text}")
@@ -817,6 +976,14 @@ def _payload_error(schema: _Schema, payload: Frame, exc: msgspec.ValidationError
             shown = _shape_text(got) if isinstance(got, list) else _describe(got)
             return ProtocolError(f"{field.label}: expected shape {field.shape_text}, got "
                                  f"{shown} ({text})")
+        if part == "data" and field.fixed_bytes is not None:
+            if isinstance(got, bytes):
+                return ProtocolError(
+                    f"{field.label}: shape {field.shape_text} of {field.dtype.name} needs "
+                    f"{field.fixed_bytes} bytes, got {len(got)}")
+            return ProtocolError(f"{field.label}: data must be bin of {field.fixed_bytes} "
+                                 f"bytes (a fixed-shape array travels inline), got "
+                                 f"{_describe(got)}")
         if part == "data":
             return ProtocolError(f"{field.label}: data must be bin or a buffer index ({text})")
     if field.kind == _STRS and rest:

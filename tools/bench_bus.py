@@ -93,7 +93,7 @@ def _with(pose: Pose, *, frame: int, time_ns: int) -> Pose:
 
 
 def _raw_number(frames: list[bytes]) -> int:
-    return int.from_bytes(frames[2][:8], "little", signed=True)
+    return int.from_bytes(frames[1][:8], "little", signed=True)
 
 
 # -------------------------------------------------------------------------- processes
@@ -184,11 +184,11 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         sock.connect(endpoint)
     poses = _poses(joints)
     sample = encode(poses[0], seq=1, stamp_ns=time.time_ns(), source="/bench_publisher")
-    header, payload = b"h" * len(sample[0]), len(sample[1])
+    size = len(sample[0])
 
     def raw_frames(path: str, kind: str, number: int) -> list[bytes]:
-        return [f"/{path}/{kind}".encode(), header,
-                number.to_bytes(8, "little", signed=True) + b"\0" * (payload - 8)]
+        return [f"/{path}/{kind}".encode(),
+                number.to_bytes(8, "little", signed=True) + b"\0" * (size - 8)]
 
     def send_latency(path: str, stamp: int) -> None:
         if path == "bus":

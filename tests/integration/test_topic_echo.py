@@ -95,7 +95,7 @@ def test_echo_a_field_as_csv_and_survive_malformed_messages(bus: str) -> None:
     assert len(rows) >= 5
     assert all(row[:2] == [0.25, -0.5] and row[2].is_integer() for row in rows)
     assert np.all(np.diff([row[2] for row in rows]) == 1)
-    assert "malformed message on /mocap/pose: header: " in command.stderr
+    assert "malformed message on /mocap/pose: message: not valid msgpack" in command.stderr
 
 
 def test_echo_once_prints_one_whole_message(bus: str) -> None:

@@ -160,18 +160,21 @@ def test_malformed_messages_raise_and_do_not_desynchronise(proxy: BusProxy) -> N
         with Subscriber(proxy.endpoints, ["/t"]) as sub:
             first_message(sub, lambda: raw.send_multipart([b"/t", *good]))
             raw.send_multipart([b"/t"])
-            raw.send_multipart([b"/t", good[0], b"\xc1"])
+            raw.send_multipart([b"/t", good[0][:-1]])
+            raw.send_multipart([b"/t", good[0], b"extra"])
             raw.send_multipart([b"/t", *([b"x"] * 30)])
             raw.send_multipart([b"/t", *good])
             errors = []
-            for _ in range(3):
+            for _ in range(4):
                 with pytest.raises(MalformedMessage) as info:
                     sub.receive(2.0)
                 errors.append(info.value)
             assert all(e.topic == "/t" for e in errors)
+            assert "message has 0 frame(s)" in str(errors[0])
             assert errors[1].header is not None and errors[1].header.seq == 12
-            assert "seq 12 from '/raw'" in str(errors[1])
-            assert "message has 17 frame(s)" in str(errors[2])
+            assert "seq 12 from '/raw': Pose payload: not valid msgpack" in str(errors[1])
+            assert "1 buffer frame(s) but 0 referenced" in str(errors[2])
+            assert "message has 17 frame(s)" in str(errors[3])
             got = sub.receive(2.0)
             assert got is not None and got.message.frame == 9  # type: ignore[union-attr]
     finally:
@@ -185,9 +188,13 @@ def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
         frames = encode(pose(5), seq=99, stamp_ns=1, source="/bag")
         pub.publish_frames("/y", frames)
         raw = sub.receive_raw(2.0)
-        assert raw == [b"/y", *(bytes(f) for f in frames)]
-        with pytest.raises(ProtocolError, match="expected a header and a payload"):
-            pub.publish_frames("/y", frames[:1])
+        assert raw == [b"/y", *(bytes(f) for f in frames)] and len(raw) == 2
+        big = encode(request(rows=6000), seq=1, stamp_ns=1, source="/bag")
+        pub.publish_frames("/y", big)
+        raw = sub.receive_raw(2.0)
+        assert raw == [b"/y", *(bytes(f) for f in big)] and len(raw) == 3
+        with pytest.raises(ProtocolError, match="expected a message frame"):
+            pub.publish_frames("/y", [])
         with pytest.raises(ValueError, match="topics are absolute"):
             pub.publish("relative", pose())
 
@@ -268,10 +275,8 @@ def test_malformed_requests_get_an_error_and_are_counted(echo: EchoService) -> N
     sock.linger = 0
     sock.connect(echo.server.endpoint)
     try:
-        envelope = encode(pose(), seq=0, stamp_ns=0, source="/x")[0]
         deadline = time.time_ns() + 5 * 10**9
-        sock.send_multipart([msgspec.msgpack.encode((7, deadline)), envelope,
-                             b"\xc1"])
+        sock.send_multipart([msgspec.msgpack.encode((7, deadline)), b"\xc1"])
         assert sock.poll(5000)
         reply = sock.recv_multipart()
         assert "malformed request" in reply[0].decode(errors="replace")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import msgpack
 import msgspec
 import numpy as np
 import pytest
@@ -86,18 +87,22 @@ EXAMPLES = {
 }
 
 
+SCALAR_TYPES = {"str": str, "int": int, "float": float, "tuple[str, ...]": tuple}
+
+
 def assert_same(a: object, b: object) -> None:
-    """Field-by-field equality, arrays bitwise (so NaN == NaN) with dtype and shape."""
+    """Field-by-field equality of ``b`` (decoded) with ``a``, arrays bitwise (so NaN ==
+    NaN) with shape; ``b``'s fields must have the declared types exactly."""
     assert type(a) is type(b)
     for field in dataclasses.fields(a):  # type: ignore[arg-type]
         left, right = getattr(a, field.name), getattr(b, field.name)
-        if isinstance(left, np.ndarray):
+        if isinstance(right, np.ndarray):
             expected = np.ascontiguousarray(left, dtype=right.dtype)
-            assert right.shape == left.shape, field.name
+            assert right.shape == expected.shape, field.name
             assert right.tobytes() == expected.tobytes(), field.name
         else:
             assert left == right, field.name
-            assert type(left) is type(right), field.name
+            assert type(right) is SCALAR_TYPES[str(field.type)], field.name
 
 
 def round_trip(msg: object, **kwargs: object) -> tuple[codec.Header, object]:
@@ -105,15 +110,24 @@ def round_trip(msg: object, **kwargs: object) -> tuple[codec.Header, object]:
     return decode([bytes(frame) for frame in frames], **kwargs)  # type: ignore[arg-type]
 
 
+HEADER = ["Pose", 1, 0, 0, "/t"]
+
+
 def payload(msg: object) -> list[object]:
     """The decoded-but-unchecked payload of ``msg``, to tamper with."""
     frames = encode(msg, seq=0, stamp_ns=0, source="/t")  # type: ignore[arg-type]
-    return list(msgspec.msgpack.decode(frames[1]))
+    return list(msgspec.msgpack.decode(frames[0])[5])
 
 
-def frames_with(msg: object, values: list[object]) -> list[bytes]:
+def frames_with(msg: object, values: object) -> list[bytes]:
+    """The message frame of ``msg``'s header with ``values`` as its payload."""
     frames = encode(msg, seq=0, stamp_ns=0, source="/t")  # type: ignore[arg-type]
-    return [bytes(frames[0]), PACK(values)]
+    return [PACK([*msgspec.msgpack.decode(frames[0])[:5], values])]
+
+
+def message_with(header: object, values: object) -> list[bytes]:
+    """A message frame of the given header elements and payload."""
+    return [PACK([*header, values])]  # type: ignore[misc]
 
 
 # ------------------------------------------------------------------------ round trips
@@ -182,8 +196,9 @@ def test_one_element_arrays() -> None:
 def test_big_arrays_travel_in_their_own_zero_copy_frame() -> None:
     msg = knn_request(rows=1000)
     frames = encode(msg, seq=0, stamp_ns=0, source="/t")
-    assert len(frames) == 3 and isinstance(frames[2], memoryview)
-    assert memoryview(frames[2]).nbytes == 1000 * 30 * 4
+    assert len(frames) == 2 and isinstance(frames[1], memoryview)
+    assert memoryview(frames[1]).nbytes == 1000 * 30 * 4
+    assert msgspec.msgpack.decode(frames[0])[5][3] == ["<f4", [1000, 30], 0]
     _, decoded = decode([bytes(f) for f in frames])
     assert_same(msg, decoded)
     assert isinstance(decoded, KnnRequest) and not decoded.queries.flags.writeable
@@ -201,25 +216,110 @@ def test_encode_converts_safe_casts_and_lists() -> None:
     assert strided.rotations.tolist() == np.arange(24.0).reshape(3, 8)[:, ::2].tolist()
 
 
-@pytest.mark.parametrize("msg", [pose(), features(), status(), pose(0), pose(5, clip="")])
+def test_the_wire_layout_is_plain_msgpack() -> None:
+    msg = pose(2)
+    frames = encode(msg, seq=12, stamp_ns=-3, source="/streamer")
+    assert len(frames) == 1
+    assert msgpack.unpackb(frames[0]) == [
+        "Pose", 1, 12, -3, "/streamer",
+        ["0123456789abcdef", "02_01", 12, 100_000_000,
+         ["<f8", [3], msg.root_position.tobytes()], ["<f8", [2, 4], msg.rotations.tobytes()]]]
+
+
+FAST = [pose(), features(), status(), pose(0), pose(5, clip=""), pose(200),
+        dataclasses.replace(status(), uptime_s=-0.0, detail="x" * 4096)]
+
+
+@pytest.mark.parametrize("msg", FAST)
 def test_fast_and_reference_encoders_agree(msg: object) -> None:
     schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    assert schema.fast is not None
-    fast = schema.fast.encode(schema.getter(msg), DEFAULT_LIMITS)
+    assert schema.to_wire is not None
+    fast = schema.to_wire(msg, DEFAULT_LIMITS.max_string_chars, DEFAULT_LIMITS.max_array_elements)
     assert fast is not None
     reference = codec._encode_fields(schema, msg, [], DEFAULT_LIMITS)  # type: ignore[arg-type]
     assert PACK(fast) == PACK(reference)
 
 
+@pytest.mark.parametrize("msg", FAST)
+def test_fast_and_reference_decoders_agree(msg: object) -> None:
+    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
+    entry = codec._DEFAULT_DECODERS.types[schema.type_name]
+    message = encode(msg, seq=0, stamp_ns=0, source="/t")[0]  # type: ignore[arg-type]
+    values = entry.payload.decode(codec._DEFAULT_DECODERS.envelope.decode(message)[5])
+    assert entry.from_wire is not None
+    fast = entry.from_wire(values, DEFAULT_LIMITS.max_array_elements)
+    reference = codec._decode_fields(schema, values, [], DEFAULT_LIMITS)
+    assert fast is not None
+    assert_same(reference, fast)
+    assert_same(msg, fast)
+    for field in dataclasses.fields(fast):
+        value = getattr(fast, field.name)
+        if isinstance(value, np.ndarray):
+            assert not value.flags.writeable, field.name
+
+
+@pytest.mark.parametrize(("msg", "why"), [
+    (pose(2, rotations=[[1, 0, 0, 0], [1, 0, 0, 0]]), "a list"),
+    (pose(2, rotations=np.ones((2, 4), dtype=np.float32)), "float32"),
+    (pose(2, root_position=np.ones(3, dtype=">f8")), "big-endian"),
+    (pose(2, frame=np.int64(3)), "numpy int"),
+    (pose(3000), "a zero-copy buffer"),
+    (dataclasses.replace(status(), uptime_s=3), "an int for a float"),
+    (dataclasses.replace(features(), torques=np.zeros((10, 3), dtype=np.float32)), "float32"),
+])
+def test_unusual_messages_take_the_reference_path(msg: object, why: str) -> None:
+    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
+    assert schema.to_wire is not None
+    assert schema.to_wire(msg, DEFAULT_LIMITS.max_string_chars,
+                          DEFAULT_LIMITS.max_array_elements) is None, why
+    _, decoded = round_trip(msg)
+    assert_same(msg, decoded)
+
+
+def test_tight_limits_bypass_the_fast_paths() -> None:
+    limits = Limits(max_array_elements=12)
+    with pytest.raises(ProtocolError, match=r"Features\.torques: 30 elements exceed the limit"):
+        encode(features(), seq=0, stamp_ns=0, source="/t", limits=limits)
+    with pytest.raises(ProtocolError, match=r"Features\.torques: 30 elements exceed the limit"):
+        decode(encode(features(), seq=0, stamp_ns=0, source="/t"), limits=limits)
+    with pytest.raises(ProtocolError, match=r"Status\.detail: string of 9 chars exceeds"):
+        encode(dataclasses.replace(status(), detail="x" * 9), seq=0, stamp_ns=0, source="/t",
+               limits=Limits(max_string_chars=8))
+
+
 def test_decode_accepts_memoryviews_and_bytearrays() -> None:
     frames = encode(pose(), seq=1, stamp_ns=2, source="/t")
-    header, decoded = decode([memoryview(bytes(frames[0])), bytearray(frames[1])])
+    header, decoded = decode([memoryview(bytes(frames[0]))])
     assert header.seq == 1 and isinstance(decoded, Pose)
+    header, decoded = decode((bytearray(frames[0]),))
+    assert header.seq == 1 and isinstance(decoded, Pose)
+    assert not decoded.rotations.flags.writeable
+    big = encode(knn_request(1000), seq=3, stamp_ns=0, source="/t")
+    header, request = decode([big[0], bytearray(big[1])])
+    assert isinstance(request, KnnRequest) and not request.queries.flags.writeable
 
 
 def test_decode_header_alone() -> None:
     frames = encode(match(), seq=77, stamp_ns=-5, source="/m")
     assert decode_header(frames[0]) == codec.Header("Match", 1, 77, -5, "/m")
+
+
+def test_decode_header_reads_the_header_of_a_broken_payload() -> None:
+    frame = encode(pose(), seq=41, stamp_ns=7, source="/sender")[0]
+    expected = codec.Header("Pose", 1, 41, 7, "/sender")
+    not_msgpack = PACK(["Pose", 1, 41, 7, "/sender", None])[:-1] + b"\xc1"
+    for broken in (frame[:-3], frame[:40], not_msgpack, frame + b"trailing"):
+        assert decode_header(broken) == expected
+        with pytest.raises(ProtocolError, match=r"^Pose payload: not valid msgpack"):
+            decode([broken])
+    with pytest.raises(ProtocolError, match=r"^message: not valid msgpack"):
+        decode_header(frame[:12])
+    with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Nope'"):
+        decode_header(PACK(["Nope", 1, 0, 0, "/t", None])[:-1] + b"\x91")
+    with pytest.raises(ProtocolError, match=r"expected `array` of length 6, got 7"):
+        decode_header(PACK([*HEADER, [], 1])[:-1])
+    with pytest.raises(ProtocolError, match=r"header\.seq: expected `int` >= 0"):
+        decode_header(PACK(["Pose", 1, -1, 0, "/t", []])[:-1])
 
 
 # ------------------------------------------------------------------------------ limits
@@ -278,9 +378,11 @@ def test_message_size_limit_exactly_at_and_one_over() -> None:
 def test_frame_count_limit() -> None:
     frames = encode(pose(), seq=0, stamp_ns=0, source="/t")
     with pytest.raises(ProtocolError, match="message has 17 frame"):
-        decode([*frames, *([b""] * 15)])
-    with pytest.raises(ProtocolError, match="message has 1 frame"):
-        decode(frames[:1])
+        decode([*frames, *([b""] * 16)])
+    with pytest.raises(ProtocolError, match="message has 0 frame"):
+        decode([])
+    with pytest.raises(ProtocolError, match="message has 3 frame"):
+        decode([*frames, b"", b""], limits=Limits(max_frames=2))
 
 
 @pytest.mark.parametrize("field", [f.name for f in dataclasses.fields(Limits)])
@@ -360,26 +462,33 @@ def test_knn_request_dimension_follows_the_feature_set() -> None:
 
 
 def test_decode_unknown_type_and_version() -> None:
-    good = encode(pose(), seq=0, stamp_ns=0, source="/t")
+    good = payload(pose())
     with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Posture'"):
-        decode([PACK(("Posture", 1, 0, 0, "/t")), good[1]])
+        decode(message_with(("Posture", 1, 0, 0, "/t"), good))
     with pytest.raises(ProtocolError,
                        match=r"header\.version: unknown schema version 2 of Pose "
                              r"\(this build speaks version 1\)"):
-        decode([PACK(("Pose", 2, 0, 0, "/t")), good[1]])
+        decode(message_with(("Pose", 2, 0, 0, "/t"), good))
+    with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Posture'"):
+        decode(message_with(("Posture", 1, 0, 0, "/t"), "not a payload"))
 
 
-@pytest.mark.parametrize(("header", "expected"), [
-    (("Pose", 1, -1, 0, "/t"), r"header\.seq: expected `int` >= 0"),
-    (("Pose", 1, 0, 2**63, "/t"), r"header\.stamp_ns: expected `int` <= "),
-    (("Pose", 1, 0, 0, 5), r"header\.source: expected `str`, got `int`"),
-    (("Pose", 1, 0, 0), r"header \(expected \[type, version, seq, stamp_ns, source\]\)"),
-    ({"type": "Pose"}, r"header \(expected"),
+@pytest.mark.parametrize(("message", "expected"), [
+    (["Pose", 1, -1, 0, "/t", None], r"header\.seq: expected `int` >= 0"),
+    (["Pose", 1, 0, 2**63, "/t", None], r"header\.stamp_ns: expected `int` <= "),
+    (["Pose", 1, 0, 0, 5, None], r"header\.source: expected `str`, got `int`"),
+    (["Pose", True, 0, 0, "/t", None], r"header\.version: expected `int`, got `bool`"),
+    (["Pose", 1, 0, 0, "/t"], r"message \(expected \[type, version, seq, stamp_ns, source, "
+                              r"payload\]\): expected `array` of length 6, got 5"),
+    (["Pose", 1, 0, 0, "/t", [], []], r"expected `array` of length 6, got 7"),
+    ({"type": "Pose"}, r"message \(expected"),
+    ("Pose", r"message \(expected"),
 ])
-def test_decode_bad_headers(header: object, expected: str) -> None:
-    good = encode(pose(), seq=0, stamp_ns=0, source="/t")
+def test_decode_bad_headers(message: object, expected: str) -> None:
     with pytest.raises(ProtocolError, match=expected):
-        decode([PACK(header), good[1]])
+        decode([PACK(message)])
+    with pytest.raises(ProtocolError, match=expected):
+        decode_header(PACK(message))
 
 
 def _field(name: str) -> int:
@@ -409,6 +518,13 @@ def _field(name: str) -> int:
      r"Pose\.rotations: expected `array` of length 3, got 2"),
     (lambda v: v.__setitem__(_field("rotations"), ["<f8", [31, 4], b"", b""]),
      r"Pose\.rotations: expected `array` of .*length 3"),
+    (lambda v: v.__setitem__(_field("root_position"), ["<f8", [3], b"\0" * 23]),
+     r"Pose\.root_position: shape \(3,\) of float64 needs 24 bytes, got 23"),
+    (lambda v: v.__setitem__(_field("root_position"), ["<f8", [3], 0]),
+     r"Pose\.root_position: data must be bin of 24 bytes \(a fixed-shape array travels "
+     r"inline\), got int 0"),
+    (lambda v: v.__setitem__(_field("root_position"), ["<f8", [4], b"\0" * 32]),
+     r"Pose\.root_position: expected shape \(3,\), got \(4,\)"),
     (lambda v: v.__setitem__(_field("frame"), "12"), r"Pose\.frame: expected `int`, got `str`"),
     (lambda v: v.__setitem__(_field("frame"), True), r"Pose\.frame: expected `int`, got `bool`"),
     (lambda v: v.__setitem__(_field("frame"), 2**64 - 1), r"Pose\.frame: expected `int` <= "),
@@ -437,10 +553,8 @@ def test_decode_sequence_entries_and_symbols() -> None:
 
 
 def test_decode_rejects_payload_of_another_type() -> None:
-    header = encode(pose(), seq=0, stamp_ns=0, source="/t")[0]
-    other = encode(status(), seq=0, stamp_ns=0, source="/t")[1]
     with pytest.raises(ProtocolError, match=r"^Pose"):
-        decode([header, other])
+        decode(message_with(HEADER, payload(status())))
 
 
 def test_decode_rejects_unreferenced_buffers_and_bad_frames() -> None:
@@ -450,10 +564,17 @@ def test_decode_rejects_unreferenced_buffers_and_bad_frames() -> None:
     big = encode(knn_request(1000), seq=0, stamp_ns=0, source="/t")
     with pytest.raises(ProtocolError, match=r"KnnRequest\.queries: shape \(1000, 30\) of "
                                             r"float32 needs 120000 bytes, got 119999"):
-        decode([big[0], big[1], bytes(big[2])[:-1]])
+        decode([big[0], bytes(big[1])[:-1]])
+    with pytest.raises(ProtocolError, match=r"KnnRequest\.queries: buffer frame 0 is not the "
+                                            r"next unused one \(0 of 0 sent\)"):
+        decode(big[:1])
     with pytest.raises(ProtocolError, match="frame 1: expected a bytes-like object, got int"):
         decode([frames[0], 5])  # type: ignore[list-item]
+    with pytest.raises(ProtocolError, match="frame 0: expected a bytes-like object, got str"):
+        decode(["text"])  # type: ignore[list-item]
     with pytest.raises(ProtocolError, match="expected a list of frames"):
         decode(b"".join(frames))  # type: ignore[arg-type]
     with pytest.raises(ProtocolError, match=r"Pose payload: not valid msgpack"):
-        decode([frames[0], frames[1][:-1]])
+        decode([frames[0][:-1]])
+    with pytest.raises(ProtocolError, match=r"^message: not valid msgpack"):
+        decode([b"\xc1"])

@@ -10,7 +10,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from protocol.codec import Limits, ProtocolError, decode, encode
+from protocol.codec import Header, Limits, ProtocolError, decode, decode_header, encode
 from tests.unit.protocol.test_codec import EXAMPLES, knn_request
 
 PACK = msgspec.msgpack.Encoder().encode
@@ -40,6 +40,16 @@ def pick_frame(rng: np.random.Generator, frames: Frames) -> int:
     return int(rng.integers(len(frames)))
 
 
+def unpack(frames: Frames) -> tuple[list[object], list[object]]:
+    """The five header elements and the payload values of a valid message frame."""
+    message = msgspec.msgpack.decode(frames[0])
+    return list(message[:5]), list(message[5])
+
+
+def repack(frames: Frames, header: list[object], values: list[object]) -> Frames:
+    return [PACK([*header, values]), *frames[1:]]
+
+
 # ------------------------------------------------------------- generators of bad input
 
 
@@ -49,34 +59,34 @@ def garbage(rng: np.random.Generator, valid: list[Frames]) -> Frames:
 
 def truncated(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     frames = pick(rng, valid)
-    index = int(rng.integers(2))
+    index = pick_frame(rng, frames)
     frames[index] = frames[index][: int(rng.integers(len(frames[index])))]
     return frames
 
 
 def extended(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    """One to 16 random bytes after the end of a frame."""
     frames = pick(rng, valid)
     index = pick_frame(rng, frames)
-    frames[index] = frames[index] + random_bytes(rng, 16)[:1] + random_bytes(rng, 16)
-    if len(frames[index]) == len(pick(rng, valid)[0]):
-        frames.append(b"x")
+    frames[index] += bytes([int(rng.integers(256))]) + random_bytes(rng, 16)
     return frames
 
 
 def dropped_or_extra_frames(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     frames = pick(rng, valid)
-    if rng.random() < 0.5 and len(frames) > 2:
-        return frames[:2]
-    if rng.random() < 0.5:
-        return frames[: int(rng.integers(0, 2))]
+    if rng.random() < 0.5 and len(frames) > 1:
+        return frames[:1]
+    if rng.random() < 0.3:
+        return []
     return [*frames, *(random_bytes(rng, 50) for _ in range(int(rng.integers(1, 15))))]
 
 
 def swapped(rng: np.random.Generator, valid: list[Frames]) -> Frames:
+    """The header of one message type with the payload (and buffers) of another."""
     first, second = pick(rng, valid), pick(rng, valid)
-    while msgspec.msgpack.decode(first[0])[0] == msgspec.msgpack.decode(second[0])[0]:
+    while unpack(first)[0][0] == unpack(second)[0][0]:
         second = pick(rng, valid)
-    return [first[0], *second[1:]]
+    return repack(second, unpack(first)[0], unpack(second)[1])
 
 
 BAD_DTYPES: list[object] = ["<f4", ">f8", "|O", "<c16", "", "float64", "<f8\0", 5, None,
@@ -89,7 +99,7 @@ BAD_SHAPES: list[object] = [[-1], [2**40, 4], [2**63, 4], [2**64 - 1], [3.0], ["
 def bad_arrays(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     """A wrong dtype, shape or data size in one array field."""
     frames = pick(rng, valid)
-    values = list(msgspec.msgpack.decode(frames[1]))
+    header, values = unpack(frames)
     arrays = [i for i, v in enumerate(values)
               if isinstance(v, list) and len(v) == 3 and isinstance(v[0], str)
               and v[0][:1] in "<|"]
@@ -110,7 +120,7 @@ def bad_arrays(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     else:
         data = [-1, 1, 99, "x", None, 1.5][int(rng.integers(6))]
     values[index] = [dtype, shape, data]
-    return [frames[0], PACK(values), *frames[2:]]
+    return repack(frames, header, values)
 
 
 HUGE_PREFIXES = [b"\xdd\xff\xff\xff\xff", b"\xdc\xff\xff", b"\xdb\xff\xff\xff\xff",
@@ -122,15 +132,19 @@ def huge_sizes(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     """A msgpack array, map, str, bin or ext that declares gigabytes and holds little."""
     frames = pick(rng, valid)
     prefix = HUGE_PREFIXES[int(rng.integers(len(HUGE_PREFIXES)))]
-    index = int(rng.integers(2))
-    if rng.random() < 0.5:
-        frames[index] = prefix + random_bytes(rng, 40)
+    header, values = unpack(frames)
+    choice = rng.random()
+    if choice < 0.3:
+        frames[0] = prefix + random_bytes(rng, 40)
+    elif choice < 0.5:
+        packed = [PACK(v) for v in header]
+        packed[int(rng.integers(len(packed)))] = prefix + random_bytes(rng, 8)
+        frames[0] = b"\x96" + b"".join(packed) + PACK(values)
     else:
-        values = list(msgspec.msgpack.decode(frames[1]))
-        position = int(rng.integers(len(values)))
         packed = [PACK(v) for v in values]
-        packed[position] = prefix + random_bytes(rng, 8)
-        frames[1] = bytes([0x90 | len(values)]) + b"".join(packed)
+        packed[int(rng.integers(len(packed)))] = prefix + random_bytes(rng, 8)
+        frames[0] = (b"\x96" + b"".join(PACK(v) for v in header)
+                     + bytes([0x90 | len(values)]) + b"".join(packed))
     return frames
 
 
@@ -163,10 +177,11 @@ def wrong_nesting(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     """A field, or an entry inside one, replaced by a value of another kind; or deep
     nesting."""
     frames = pick(rng, valid)
-    values = list(msgspec.msgpack.decode(frames[1]))
+    header, values = unpack(frames)
     if rng.random() < 0.1:
         depth = int(rng.integers(100, 5000))
-        return [frames[0], b"\x91" * depth + b"\x90", *frames[2:]]
+        nested = b"\x91" * depth + b"\x90"
+        return [b"\x96" + b"".join(PACK(v) for v in header) + nested, *frames[1:]]
     position = int(rng.integers(len(values)))
     original = values[position]
     if rng.random() < 0.5 and isinstance(original, list) and original:
@@ -176,7 +191,7 @@ def wrong_nesting(rng: np.random.Generator, valid: list[Frames]) -> Frames:
         values[position] = inner
     else:
         values[position] = other_kind(rng, original)
-    return [frames[0], PACK(values), *frames[2:]]
+    return repack(frames, header, values)
 
 
 HEADER_BAD: list[list[object]] = [
@@ -190,16 +205,17 @@ HEADER_BAD: list[list[object]] = [
 
 def header_tampering(rng: np.random.Generator, valid: list[Frames]) -> Frames:
     frames = pick(rng, valid)
-    header = list(msgspec.msgpack.decode(frames[0]))
+    header, values = unpack(frames)
+    message: list[object] = [*header, values]
     position = int(rng.integers(len(header) + 2))
     if position == len(header):
-        header.append(0)
+        message.append(0)
     elif position > len(header):
-        header.pop()
+        message.pop(int(rng.integers(len(message))))
     else:
         options = HEADER_BAD[position]
-        header[position] = options[int(rng.integers(len(options)))]
-    return [PACK(header), *frames[1:]]
+        message[position] = options[int(rng.integers(len(options)))]
+    return [PACK(message), *frames[1:]]
 
 
 MUST_FAIL: dict[str, Callable[[np.random.Generator, list[Frames]], Frames]] = {
@@ -248,6 +264,31 @@ def test_bad_frames_raise_protocol_error(name: str) -> None:
             continue
         pytest.fail(f"{name} case {number} (seed {seed}) decoded without error: "
                     f"{[f[:40] for f in frames]}")
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", sorted(MUST_FAIL))
+def test_decode_header_of_bad_frames_returns_a_header_or_raises_protocol_error(
+        name: str) -> None:
+    """What tools (``topic hz``, ``bag record``) read: never another exception."""
+    seed = SEED + sorted(MUST_FAIL).index(name)
+    headers = 0
+    for frames in cases(MUST_FAIL[name], seed):
+        if not frames:
+            continue
+        try:
+            header = decode_header(frames[0], limits=LIMITS)
+        except ProtocolError as exc:
+            assert str(exc)
+            continue
+        assert type(header) is Header and header.type in {"Skeleton", "Pose", "Features",
+                                                          "KnnRequest", "KnnReply", "Match",
+                                                          "Status"}
+        headers += 1
+    if name in ("garbage", "header"):
+        assert headers == 0
+    if name in ("extended", "nesting", "swapped"):      # the header part is left whole
+        assert headers == PER_KIND
 
 
 def test_the_corpus_is_big_enough() -> None:

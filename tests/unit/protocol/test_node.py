@@ -108,7 +108,7 @@ def test_garbage_is_counted_and_skipped(bus: FakeBus, node: EchoNode) -> None:
 def test_malformed_payload_is_logged_with_topic_and_seq(bus: FakeBus, node: EchoNode,
                                                          caplog: pytest.LogCaptureFixture) -> None:
     good = [bytes(f) for f in encode(pose(), seq=41, stamp_ns=0, source="/sender")]
-    bus.inject_frames("/mocap/pose", [good[0], good[1][:-3]])
+    bus.inject_frames("/mocap/pose", [good[0][:-3]])
     node.spin_once(0)
     assert node.counters.malformed == 1
     assert "/mocap/pose seq 41 from /sender" in caplog.text
