@@ -333,17 +333,33 @@ _MIN = _INT64_MIN
 _MAX = _INT64_MAX
 
 
-def _setters(cls: type[Any], *names: str) -> tuple[Callable[[Any, Any], None], ...]:
-    """The slot setters of ``cls``'s fields, which must be exactly ``names`` in order
-    (so a changed message class fails at import instead of mis-encoding)."""
+def _slots_of(cls: type[Any], *names: str) -> type[Any]:
+    """A plain class with the slot layout of the frozen dataclass ``cls``, whose fields
+    must be exactly ``names`` in order (so a changed message class fails at import
+    instead of mis-coding).
+
+    A frozen dataclass's slots can only be filled through descriptor calls (its
+    ``__setattr__`` raises), which cost ~100 ns each; an instance of this class takes
+    plain attribute stores and then becomes a ``cls`` instance, identical to one made by
+    the constructor, by ``__class__`` assignment (allowed between classes of the same
+    layout, which is checked here).
+    """
     actual = tuple(f.name for f in dataclasses.fields(cls))
     if actual != names:
         raise TypeError(f"the codec's fast path of {cls.__name__} is written for the fields "
                         f"{names}, the class has {actual}")
-    return tuple(getattr(cls, name).__set__ for name in names)
+    slots = type(f"_{cls.__name__}Slots", (), {"__slots__": cls.__slots__})
+    probe: Any = _new(slots)
+    try:
+        probe.__class__ = cls
+    except TypeError as exc:
+        raise TypeError(f"{cls.__name__} no longer has a plain slot layout that the "
+                        f"codec's fast path can fill ({exc})") from exc
+    return slots
 
 
-_POSE = _setters(Pose, "skeleton", "clip", "frame", "time_ns", "root_position", "rotations")
+_POSE_SLOTS = _slots_of(Pose, "skeleton", "clip", "frame", "time_ns", "root_position",
+                        "rotations")
 
 
 def _pose_to_wire(msg: Pose, longest: int, most: int) -> tuple[Any, ...] | None:
@@ -369,19 +385,19 @@ def _pose_from_wire(values: tuple[Any, ...], most: int) -> Pose | None:
     joints = shape[0]
     if type(data) is not bytes or len(data) != joints * 32 or joints * 4 > most:
         return None
-    msg: Pose = _new(Pose)
-    set_skeleton, set_clip, set_frame, set_time, set_root, set_rotations = _POSE
-    set_skeleton(msg, skeleton)
-    set_clip(msg, clip)
-    set_frame(msg, frame)
-    set_time(msg, time_ns)
-    set_root(msg, _ndarray((3,), _F8, root[2]))
-    set_rotations(msg, _ndarray(shape, _F8, data))
-    return msg
+    msg: Any = _new(_POSE_SLOTS)
+    msg.skeleton = skeleton
+    msg.clip = clip
+    msg.frame = frame
+    msg.time_ns = time_ns
+    msg.root_position = _ndarray((3,), _F8, root[2])
+    msg.rotations = _ndarray(shape, _F8, data)
+    msg.__class__ = Pose
+    return msg  # type: ignore[no-any-return]
 
 
-_FEATURES = _setters(Features, "skeleton", "clip", "frame", "time_ns", "com", "torques",
-                     "positions", "rotations", "contact_force", "residual")
+_FEATURES_SLOTS = _slots_of(Features, "skeleton", "clip", "frame", "time_ns", "com",
+                            "torques", "positions", "rotations", "contact_force", "residual")
 _JOINTS3 = (len(SEMANTIC_JOINTS), 3)
 
 
@@ -412,26 +428,20 @@ def _features_to_wire(msg: Features, longest: int, most: int) -> tuple[Any, ...]
 
 
 def _features_from_wire(values: tuple[Any, ...], most: int) -> Features:
-    skeleton, clip, frame, time_ns, com, torques, positions, rotations, contact, residual = (
-        values)
-    msg: Features = _new(Features)
-    (set_skeleton, set_clip, set_frame, set_time, set_com, set_torques, set_positions,
-     set_rotations, set_contact, set_residual) = _FEATURES
-    set_skeleton(msg, skeleton)
-    set_clip(msg, clip)
-    set_frame(msg, frame)
-    set_time(msg, time_ns)
-    set_com(msg, _ndarray((3,), _F8, com[2]))
-    set_torques(msg, _ndarray(_JOINTS3, _F8, torques[2]))
-    set_positions(msg, _ndarray(_JOINTS3, _F8, positions[2]))
-    set_rotations(msg, _ndarray(_JOINTS3, _F8, rotations[2]))
-    set_contact(msg, _ndarray((3,), _F8, contact[2]))
-    set_residual(msg, _ndarray((6,), _F8, residual[2]))
-    return msg
+    msg: Any = _new(_FEATURES_SLOTS)
+    msg.skeleton, msg.clip, msg.frame, msg.time_ns = values[:4]
+    msg.com = _ndarray((3,), _F8, values[4][2])
+    msg.torques = _ndarray(_JOINTS3, _F8, values[5][2])
+    msg.positions = _ndarray(_JOINTS3, _F8, values[6][2])
+    msg.rotations = _ndarray(_JOINTS3, _F8, values[7][2])
+    msg.contact_force = _ndarray((3,), _F8, values[8][2])
+    msg.residual = _ndarray((6,), _F8, values[9][2])
+    msg.__class__ = Features
+    return msg  # type: ignore[no-any-return]
 
 
-_STATUS = _setters(Status, "node", "pid", "uptime_s", "received", "sent", "dropped",
-                   "malformed", "state", "detail")
+_STATUS_SLOTS = _slots_of(Status, "node", "pid", "uptime_s", "received", "sent", "dropped",
+                          "malformed", "state", "detail")
 
 
 def _status_to_wire(msg: Status, longest: int, most: int) -> tuple[Any, ...] | None:
@@ -452,10 +462,11 @@ def _status_to_wire(msg: Status, longest: int, most: int) -> tuple[Any, ...] | N
 
 
 def _status_from_wire(values: tuple[Any, ...], most: int) -> Status:
-    msg: Status = _new(Status)
-    for setter, value in zip(_STATUS, values, strict=True):
-        setter(msg, value)
-    return msg
+    msg: Any = _new(_STATUS_SLOTS)
+    (msg.node, msg.pid, msg.uptime_s, msg.received, msg.sent, msg.dropped, msg.malformed,
+     msg.state, msg.detail) = values
+    msg.__class__ = Status
+    return msg  # type: ignore[no-any-return]
 
 
 _FAST: dict[type[Any], tuple[_ToWire, _FromWire]] = {
@@ -517,36 +528,42 @@ def encode(
     if schema is None:
         raise ProtocolError(f"cannot encode {type(msg).__name__}: not a message type "
                             f"(known: {_KNOWN_TYPES})")
-    if type(seq) is not int or not 0 <= seq <= _INT64_MAX:
-        raise ProtocolError(f"header.seq: expected an int in [0, 2**63), got {_describe(seq)}")
-    if type(stamp_ns) is not int or not _INT64_MIN <= stamp_ns <= _INT64_MAX:
-        raise ProtocolError(f"header.stamp_ns: expected an int64, got {_describe(stamp_ns)}")
-    if type(source) is not str or len(source) > limits.max_string_chars:
-        raise ProtocolError(
-            f"header.source: expected a str of at most {limits.max_string_chars} chars, "
-            f"got {_describe(source)}"
-        )
+    longest = limits.max_string_chars
+    if (type(seq) is not int or type(stamp_ns) is not int or type(source) is not str
+            or not 0 <= seq <= _INT64_MAX or not _INT64_MIN <= stamp_ns <= _INT64_MAX
+            or len(source) > longest):
+        raise _header_error(seq, stamp_ns, source, longest)
     to_wire = schema.to_wire
-    payload: Sequence[object] | None = None
     most = limits.max_array_elements
     if to_wire is not None and schema.largest_fixed <= most:
-        payload = to_wire(msg, limits.max_string_chars, most)
+        payload = to_wire(msg, longest, most)
+        if payload is not None:
+            message: bytes = _ENCODE((schema.type_name, schema.version, seq, stamp_ns,
+                                      source, payload))
+            if len(message) > limits.max_message_bytes:
+                raise _too_big(schema, len(message), limits)
+            return [message]
     buffers: list[Frame] = []
-    if payload is None:
-        payload = _encode_fields(schema, msg, buffers, limits)
-    message: bytes = _ENCODE((schema.type_name, schema.version, seq, stamp_ns, source,
-                              payload))
-    total = len(message)
-    for frame in buffers:
-        total += memoryview(frame).nbytes
+    values = _encode_fields(schema, msg, buffers, limits)
+    message = _ENCODE((schema.type_name, schema.version, seq, stamp_ns, source, values))
+    total = len(message) + sum(memoryview(frame).nbytes for frame in buffers)
     if total > limits.max_message_bytes:
-        raise ProtocolError(
-            f"{schema.type_name}: message of {total} bytes exceeds the limit of "
-            f"{limits.max_message_bytes}"
-        )
-    if buffers:
-        return [message, *buffers]
-    return [message]
+        raise _too_big(schema, total, limits)
+    return [message, *buffers]
+
+
+def _header_error(seq: object, stamp_ns: object, source: object, longest: int) -> ProtocolError:
+    if type(seq) is not int or not 0 <= seq <= _INT64_MAX:
+        return ProtocolError(f"header.seq: expected an int in [0, 2**63), got {_describe(seq)}")
+    if type(stamp_ns) is not int or not _INT64_MIN <= stamp_ns <= _INT64_MAX:
+        return ProtocolError(f"header.stamp_ns: expected an int64, got {_describe(stamp_ns)}")
+    return ProtocolError(f"header.source: expected a str of at most {longest} chars, got "
+                         f"{_describe(source)}")
+
+
+def _too_big(schema: _Schema, size: int, limits: Limits) -> ProtocolError:
+    return ProtocolError(f"{schema.type_name}: message of {size} bytes exceeds the limit of "
+                         f"{limits.max_message_bytes}")
 
 
 def _encode_fields(schema: _Schema, msg: Message, buffers: list[Frame],
@@ -796,7 +813,7 @@ def _salvage_header(frame: Any, decoders: _Decoders) -> Header:
     except msgspec.ValidationError as exc:
         raise _envelope_error(exc) from exc
     entry = decoders.types.get(header[0])
-    if entry is None or header[1] != entry.version:
+    if entry is None or header[1] != entry[1]:
         raise _unknown(header[0], header[1], decoders)
     result: Header = _new_header(Header, header)
     return result
@@ -824,7 +841,7 @@ def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
     except (msgspec.DecodeError, RecursionError):
         return _salvage_header(frame, decoders)
     entry = decoders.types.get(envelope[0])
-    if entry is None or envelope[1] != entry.version:
+    if entry is None or envelope[1] != entry[1]:
         raise _unknown(envelope[0], envelope[1], decoders)
     header: Header = _new_header(Header, envelope[:5])
     return header
@@ -867,9 +884,11 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
     except (msgspec.DecodeError, RecursionError) as exc:
         raise _undecodable(message, decoders, exc) from exc
     entry = decoders.types.get(envelope[0])
-    if entry is None or envelope[1] != entry.version:
+    if entry is None:
         raise _unknown(envelope[0], envelope[1], decoders)
-    schema, _, payload, from_wire = entry
+    schema, version, payload, from_wire = entry
+    if envelope[1] != version:
+        raise _unknown(envelope[0], envelope[1], decoders)
     try:
         values = payload.decode(envelope[5])
     except msgspec.ValidationError as exc:

@@ -256,6 +256,10 @@ def test_fast_and_reference_decoders_agree(msg: object) -> None:
         value = getattr(fast, field.name)
         if isinstance(value, np.ndarray):
             assert not value.flags.writeable, field.name
+    first = dataclasses.fields(fast)[0].name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        setattr(fast, first, "changed")
+    assert getattr(dataclasses.replace(fast, **{first: "x"}), first) == "x"
 
 
 @pytest.mark.parametrize(("msg", "why"), [
