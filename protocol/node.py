@@ -25,10 +25,14 @@ A node is a small subclass; its pure core lives elsewhere in its package::
         return protocol.node.main(EchoNode, argv)
 
 `main` implements the process contract ``torquematch run NODE [--name N] [--namespace NS]
-[--param key=value ...] [--remap /from:=/to ...] [--bus PUB,SUB]``: parameters are YAML
-scalars converted to the Config field types (`build_config`), an unknown parameter or
-a failing ``__post_init__`` exits 2 with one line on stderr, SIGINT/SIGTERM stop the node
-(exit 0) within the 2 s the launch engine allows, provided callbacks return promptly.
+[--param key=value ...] [--remap /from:=/to ...] [--bus PUB,SUB] [--exit-with-parent[=PID]]``:
+parameters are YAML scalars converted to the Config field types (`build_config`), an
+unknown parameter or a failing ``__post_init__`` exits 2 with one line on stderr,
+SIGINT/SIGTERM stop the node (exit 0) within the 2 s the launch engine allows, provided
+callbacks return promptly. With ``--exit-with-parent`` (the launch engine passes its own
+pid) the node also stops cleanly, exit 0, within `PARENT_CHECK_S` of its parent process
+going away: the launch engine starts each node in a session of its own, so nothing else
+would stop a node whose launcher was SIGKILLed.
 
 Semantics:
 
@@ -49,6 +53,7 @@ Semantics:
   about 0.1 ms. Source nodes that pace themselves override `Node.run` and call
   `Node.spin_until` between publications (which keeps subscriptions, timers and the
   heartbeat going and returns False once a stop was requested).
+- Messages a node publishes carry its fully qualified name as ``Header.source``.
 - `FakeBus` replaces the sockets in unit tests: inject messages or raw garbage, drive
   the loop with `Node.spin_once` / `Node.spin_until` on a fake clock, inspect
   ``bus.published``.
@@ -90,6 +95,7 @@ from protocol.messages import Message, Status
 
 __all__ = [
     "HEARTBEAT_S",
+    "PARENT_CHECK_S",
     "STATUS_TOPIC",
     "BusPort",
     "ConfigError",
@@ -108,6 +114,8 @@ __all__ = [
 
 STATUS_TOPIC = "/status"
 HEARTBEAT_S = 1.0
+PARENT_CHECK_S = 0.25
+"""How often a node watching its parent (`Node.stop_with_parent`) checks it."""
 MAX_BATCH = 256
 """Messages handled per `Node.spin_once` before timers get another look."""
 
@@ -236,6 +244,9 @@ class BusPort(Protocol):
     def now_ns(self) -> int:
         """The monotonic clock, ns."""
 
+    def attach(self, name: str) -> None:
+        """Serve the node ``name`` (fully qualified): the source of what it publishes."""
+
     def subscribe(self, topic: str) -> None:
         """Deliver ``topic`` (resolved, absolute) from now on."""
 
@@ -279,6 +290,9 @@ class ZmqPort:
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
+
+    def attach(self, name: str) -> None:
+        self._publisher.source = name
 
     def subscribe(self, topic: str) -> None:
         self._subscriber.subscribe(topic)
@@ -326,9 +340,10 @@ class ZmqPort:
 class FakeBus:
     """An in-memory `BusPort` for unit tests, with a fake monotonic clock.
 
-    Messages go through the real codec both ways, so a test also proves they encode.
-    `wait` returns at once when something is injected, else advances the clock by the
-    timeout, so timers and heartbeats run deterministically without sleeping::
+    Messages go through the real codec both ways, so a test also proves they encode;
+    what the node publishes has the node's name as source. `wait` returns at once when
+    something is injected, else advances the clock by the timeout, so timers and
+    heartbeats run deterministically without sleeping::
 
         bus = FakeBus()
         node = MyNode(MyNode.Config(), port=bus)
@@ -342,6 +357,8 @@ class FakeBus:
     def __init__(self, *, start_ns: int = 1_000_000_000, limits: Limits = DEFAULT_LIMITS) -> None:
         self.clock_ns = start_ns
         self.limits = limits
+        self.source = ""
+        """The name of the node using this bus, set when the node is made."""
         self.subscriptions: set[str] = set()
         self.published: list[Received] = []
         self.closed = False
@@ -356,13 +373,19 @@ class FakeBus:
         """Move the fake clock forward."""
         self.clock_ns += int(seconds * 1e9)
 
+    def attach(self, name: str) -> None:
+        if self.source and self.source != name:
+            raise ValueError(f"this FakeBus already serves {self.source}; give {name} its own")
+        self.source = name
+
     def subscribe(self, topic: str) -> None:
         self.subscriptions.add(topic)
 
     def publish(self, topic: str, msg: Message) -> int:
         seq = self._out_seq.get(topic, 0)
         self._out_seq[topic] = seq + 1
-        frames = encode(msg, seq=seq, stamp_ns=time.time_ns(), source="fake", limits=self.limits)
+        frames = encode(msg, seq=seq, stamp_ns=time.time_ns(), source=self.source,
+                        limits=self.limits)
         header, decoded = decode([bytes(frame) for frame in frames], limits=self.limits)
         self.published.append(Received(topic, header, decoded))
         return seq
@@ -478,6 +501,7 @@ class Node:
         self._started_ns = 0
         self._state = "starting"
         self._status_topic = self.resolve(STATUS_TOPIC)
+        port.attach(self.name)
 
     # ---------------------------------------------------------------- for subclasses
 
@@ -538,6 +562,25 @@ class Node:
         """Ask the loop to finish (safe from signal handlers and other threads)."""
         self._stop = True
         self._port.wake()
+
+    def stop_with_parent(self, parent_pid: int) -> Timer:
+        """Stop, as on SIGTERM, once process ``parent_pid`` is no longer this process's
+        parent (it died, even by SIGKILL, and the node was re-parented); checked every
+        `PARENT_CHECK_S` by a timer, so while the loop spins.
+
+        ``os.getppid()`` rather than Linux's ``PR_SET_PDEATHSIG``: it works everywhere,
+        and the death signal fires when the parent *thread* that forked the child ends,
+        which is not the same as the launcher going away.
+        """
+
+        def check() -> None:
+            if os.getppid() != parent_pid:
+                timer.cancel()
+                self.request_stop()
+                self.log.warning("parent process %d is gone; stopping", parent_pid)
+
+        timer = self.create_timer(PARENT_CHECK_S, check)
+        return timer
 
     # ------------------------------------------------------------------- the loop
 
@@ -738,7 +781,21 @@ def _parser(prog: str, config_class: type[Any]) -> argparse.ArgumentParser:
                         help="rename a topic; repeatable")
     parser.add_argument("--bus", metavar="PUB,SUB[,curve=DIR]",
                         help="bus endpoints (default: $TORQUEMATCH_BUS or loopback)")
+    parser.add_argument("--exit-with-parent", nargs="?", type=_pid, const=0, metavar="PID",
+                        help="stop when the parent process goes away (with PID: when PID, "
+                             "which should be the parent, is no longer the parent); the "
+                             "launch engine passes its pid")
     return parser
+
+
+def _pid(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a process id, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a process id >= 1, got {value}")
+    return value
 
 
 def _fail(prog: str, code: int, text: str) -> int:
@@ -779,6 +836,8 @@ def main(node_class: type[Node], argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError) as exc:
         port.close()
         return _fail(prog, 2, str(exc))
+    if args.exit_with_parent is not None:
+        node.stop_with_parent(args.exit_with_parent or os.getppid())
     return _run_process(node, port, prog)
 
 

@@ -8,7 +8,9 @@ The launch engine starts it as its own process::
 ``,curve=DIR`` for CURVE). Once both endpoints are bound it prints one JSON line on
 stdout, ``{"publish": ..., "subscribe": ..., "pid": ...}`` with the bound addresses (so
 ``tcp://127.0.0.1:*`` works), and runs until a signal, then exits 0. A port in use or a
-bad spec exits 1 or 2 with one line on stderr.
+bad spec exits 1 or 2 with one line on stderr. With ``--exit-with-parent[=PID]`` (the
+launch engine passes its pid) it also stops, exit 0, when its parent process goes away,
+like a node (`protocol.node.PARENT_CHECK_S`).
 
 ``torquematch bus --generate-keys DIR`` writes a new CURVE key directory and exits.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import sys
@@ -25,6 +28,10 @@ import types
 from pathlib import Path
 
 from protocol.bus import BusEndpoints, BusError, KeyDirectory, run_bus
+from protocol.node import PARENT_CHECK_S
+from tools.arguments import positive_int
+
+logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +39,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="endpoints to bind (default: $TORQUEMATCH_BUS or loopback)")
     parser.add_argument("--generate-keys", type=Path, metavar="DIR",
                         help="write a CURVE key directory (server and client keys) and exit")
+    parser.add_argument("--exit-with-parent", nargs="?", type=positive_int, const=0,
+                        metavar="PID", help="stop when the parent process (PID) goes away")
+
+
+def _watch_parent(parent: int, stop: threading.Event) -> None:
+    """Set ``stop`` once ``parent`` is no longer our parent (the log line may not reach
+    anyone: the stderr pipe usually died with the parent)."""
+    while not stop.wait(PARENT_CHECK_S):
+        if os.getppid() != parent:
+            stop.set()
+            logger.warning("parent process %d is gone; stopping", parent)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -56,6 +74,10 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if args.exit_with_parent is not None:
+        threading.Thread(target=_watch_parent, args=(args.exit_with_parent or os.getppid(),
+                                                     stop), name="parent-watch",
+                         daemon=True).start()
 
     def ready(bound: BusEndpoints) -> None:
         print(json.dumps({"publish": bound.publish, "subscribe": bound.subscribe,

@@ -5,7 +5,9 @@ line each with file, line, entity and attribute, and nothing starts (exit 2). Th
 proxy is started (unless ``--no-bus``) and every node as its own process
 (``torquematch run NODE --name ... --namespace ... --param ... --remap ...``) with
 ``TORQUEMATCH_BUS`` set, their output lines prefixed with the node name. Ctrl-C (or
-SIGTERM, or SIGHUP when the terminal closes) stops them all within about 2 s.
+SIGTERM, or SIGHUP when the terminal closes) stops them all within about 2 s. The bus
+and the nodes get ``--exit-with-parent=<this pid>``, so they stop by themselves if the
+launcher dies without stopping them (SIGKILL).
 
 Exit status: 0 after a requested stop or when every node ended well; 1 if a node without
 ``respawn`` failed or the bus could not start; 2 for a bad launch file or arguments.
@@ -69,11 +71,16 @@ def _cli(*words: str) -> tuple[str, ...]:
     return (sys.executable, "-m", "tools.cli", *words)
 
 
+def _exit_with_us() -> str:
+    """The option that makes a child stop when this launcher dies, even by SIGKILL."""
+    return f"--exit-with-parent={os.getpid()}"
+
+
 def _node_specs(graph: LaunchGraph) -> list[ProcessSpec]:
     return [
         ProcessSpec(
             name=node.full_name.lstrip("/"),
-            argv=_cli("run", *node.run_arguments()),
+            argv=_cli("run", *node.run_arguments(), _exit_with_us()),
             respawn=node.respawn,
             respawn_delay=node.respawn_delay,
         )
@@ -187,8 +194,8 @@ def main(args: argparse.Namespace) -> int:
                       "bus?); attach to it with --no-bus or choose endpoints with --bus",
                       file=sys.stderr)
                 return 1
-            supervisor.add(ProcessSpec(name="bus", argv=_cli("bus"), respawn=True,
-                                       stop_last=True))
+            supervisor.add(ProcessSpec(name="bus", argv=_cli("bus", _exit_with_us()),
+                                       respawn=True, stop_last=True))
             if not _wait_for_bus(endpoints, supervisor):
                 print(f"error: the bus did not start on {bus} (its output is above)",
                       file=sys.stderr)

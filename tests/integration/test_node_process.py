@@ -1,10 +1,13 @@
 """A node as a real process on a real bus: garbage on its topic is counted in its /status
-heartbeat and it keeps working; SIGINT/SIGTERM stop it within 2 s; bad start-ups exit
-with one line. The node class is defined here, in a script in the test's tmp dir."""
+heartbeat and it keeps working; SIGINT/SIGTERM stop it within 2 s; it stops by itself
+when its launcher is SIGKILLed; bad start-ups exit with one line. The node class is
+defined here, in a script in the test's tmp dir."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import queue
 import signal
 import subprocess
@@ -22,6 +25,7 @@ import zmq
 import nodes
 from protocol.bus import BusEndpoints, Publisher, Subscriber
 from protocol.messages import Pose, Status
+from tools.launch_engine.testing import Command, alive, free_bus, wait_until_gone
 
 NODE_SCRIPT = textwrap.dedent('''
     import dataclasses
@@ -187,6 +191,66 @@ def test_signals_stop_the_node_within_two_seconds(
     assert code == 0
     assert elapsed < 2.0, f"stopping took {elapsed:.2f} s"
     assert last.state == "stopping"
+
+
+LAUNCHER_SCRIPT = textwrap.dedent('''
+    import os
+    import subprocess
+    import sys
+    import time
+
+    child = subprocess.Popen([sys.executable, *sys.argv[1:], f"--exit-with-parent={os.getpid()}"],
+                             start_new_session=True)
+    print(child.pid, flush=True)
+    time.sleep(60)
+''')
+
+
+def test_a_node_stops_when_its_launcher_is_killed(
+        bus: str, script: Path, children: list[Child], tmp_path: Path) -> None:
+    """Like the launch engine, the parent starts the node in a session of its own, so
+    nothing but the node's own watch can stop it once the parent is SIGKILLed."""
+    launcher_script = tmp_path / "launcher.py"
+    launcher_script.write_text(LAUNCHER_SCRIPT)
+    launcher = Child([sys.executable, str(launcher_script), str(script), "--bus", bus,
+                      "--name", "orphan"])
+    children.append(launcher)
+    pid = int(launcher.line(20))
+    try:
+        with Subscriber(BusEndpoints.parse(bus), ["/status"]) as sub:
+            heartbeat(sub, "/orphan", 20, lambda s: s.state == "running")
+            launcher.process.kill()
+            start = time.monotonic()
+            last = heartbeat(sub, "/orphan", 5, lambda s: s.state == "stopping")
+            assert wait_until_gone([pid], 5) == []
+            elapsed = time.monotonic() - start
+        assert last.pid == pid
+        assert elapsed < 2.0, f"the node took {elapsed:.2f} s to stop"
+    finally:
+        if alive(pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_launched_bus_and_nodes_stop_when_the_launcher_is_killed(tmp_path: Path) -> None:
+    launch_file = tmp_path / "one.launch.yaml"
+    launch_file.write_text(textwrap.dedent("""\
+        launch:
+        - node: {exec: torque_estimator, name: estimator}
+        """))
+    bus = free_bus()
+    with Command("launch", str(launch_file), "--bus", bus) as launch:
+        launch.wait_for_line(r"launched 1 node\(s\)", timeout=20)
+        with Subscriber(BusEndpoints.parse(bus), ["/status"]) as sub:
+            heartbeat(sub, "/estimator", 30, lambda s: s.state == "running")
+        children = launch.descendants()
+        assert len(children) == 2
+        os.kill(launch.pid, signal.SIGKILL)
+        start = time.monotonic()
+        left = wait_until_gone(children, 5)
+        elapsed = time.monotonic() - start
+    assert left == []
+    assert elapsed < 2.0, f"the children took {elapsed:.2f} s to stop"
 
 
 def test_bad_parameters_exit_2_with_one_line(script: Path, children: list[Child]) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from protocol.codec import Header, encode
 from protocol.messages import Pose, Status
 from protocol.node import (
     HEARTBEAT_S,
+    PARENT_CHECK_S,
     ConfigError,
     FakeBus,
     Node,
@@ -89,6 +91,7 @@ def test_messages_reach_the_callback_and_are_counted(bus: FakeBus, node: EchoNod
     bus.inject("/mocap/pose", pose(2))
     node.spin_once(0)
     assert [m.frame for m in bus.messages("/out")] == [1, 2]  # type: ignore[union-attr]
+    assert {item.header.source for item in bus.published} == {"/echo"}
     assert [h.seq for h in node.headers] == [0, 1]
     assert node.counters.received == 2 and node.counters.sent == 2
     assert node.counters.malformed == 0 and node.counters.dropped == 0
@@ -184,6 +187,17 @@ def test_spin_until_returns_false_once_stopped(bus: FakeBus, node: EchoNode) -> 
     assert node.spin_until(node.now_ns() + 10**9) is False
 
 
+def test_stop_with_parent_stops_once_the_parent_is_not_ours(node: EchoNode) -> None:
+    node.stop_with_parent(os.getppid())
+    assert node.spin_until(node.now_ns() + int(4 * PARENT_CHECK_S * 1e9))
+    assert not node.stopping
+    node.stop_with_parent(os.getpid())          # never this process's parent
+    start = node.now_ns()
+    assert node.spin_until(start + 10**9) is False
+    assert node.stopping
+    assert node.now_ns() - start <= PARENT_CHECK_S * 1e9
+
+
 def test_create_timer_rejects_non_positive_periods(node: EchoNode) -> None:
     with pytest.raises(ValueError, match="`period_s` must be > 0, got 0"):
         node.create_timer(0, lambda: None)
@@ -199,6 +213,9 @@ def test_names_namespaces_and_remaps() -> None:
     assert node.resolve("other") == "/robot/other"
     assert node.resolve("/mocap/pose") == "/mocap/pose"
     assert bus.published[0].topic == "/robot/status"
+    assert bus.published[0].header.source == "/robot/first"
+    with pytest.raises(ValueError, match="already serves /robot/first"):
+        EchoNode(port=bus, name="second")
     assert qualified_name("x") == "/x" and qualified_name("x", "a/b") == "/a/b/x"
     with pytest.raises(ValueError, match="node name 'a b'"):
         qualified_name("a b")
@@ -267,6 +284,15 @@ def test_main_rejects_bad_startup_with_exit_2(argv: list[str], expected: str,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("torquematch run echo: error: ")
     assert expected in err[0]
+
+
+@pytest.mark.parametrize("value", ["abc", "0"])
+def test_exit_with_parent_takes_a_process_id(value: str,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(EchoNode, [f"--exit-with-parent={value}"])
+    assert info.value.code == 2
+    assert "--exit-with-parent: expected a process id" in capsys.readouterr().err
 
 
 def test_help_lists_the_parameters(capsys: pytest.CaptureFixture[str]) -> None:
