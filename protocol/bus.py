@@ -359,6 +359,9 @@ class Received(NamedTuple):
     message: Message
 
 
+_new_received = tuple.__new__
+
+
 class Publisher:
     """Publishes messages on the bus (a PUB socket connected to the proxy's XSUB).
 
@@ -490,20 +493,8 @@ class Subscriber:
         A message with more frames than a message may have comes back with
         ``max_frames + 1`` frames, for `decode_frames` to reject.
         """
-        frames = _receive_frames(self._socket, self._frame_limit)
-        while frames is not None:
-            topic = self._topics.get(frames[0].bytes) or self._wanted(frames[0].bytes)
-            if topic is not None:
-                return topic, frames[1:]
-            frames = _receive_frames(self._socket, self._frame_limit)
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            frames = self._next(deadline)
-            if frames is None:
-                return None
-            topic = self._wanted(frames[0].bytes)
-            if topic is not None:
-                return topic, frames[1:]
+        got = self._take()
+        return got if got is not None else self._wait(timeout_s)
 
     def receive_raw(self, timeout_s: float | None = 0.0) -> list[bytes] | None:
         """The next message's frames ``[topic, message, *buffers]`` as bytes, undecoded
@@ -523,33 +514,73 @@ class Subscriber:
             The next message does not decode (it is consumed; the next call goes on with
             the message after it).
         """
-        got = self.receive_frames(timeout_s)
+        got = self._take()
         if got is None:
-            return None
-        return self.decode_frames(*got)
+            got = self._wait(timeout_s)
+            if got is None:
+                return None
+        topic, frames = got
+        try:
+            header, message = decode(frames, limits=self.limits)  # type: ignore[arg-type]
+        except ProtocolError as exc:
+            raise self._malformed(topic, frames, exc) from exc
+        return _new_received(Received, (topic, header, message))
 
     def decode_frames(self, topic: str, frames: Sequence[Frame | zmq.Frame]) -> Received:
         """Decode the frames after the topic, raising `MalformedMessage` naming ``topic``."""
         try:
             header, message = decode(frames, limits=self.limits)  # type: ignore[arg-type]
         except ProtocolError as exc:
-            try:
-                header = decode_header(frames[0], limits=self.limits)  # type: ignore[arg-type]
-            except (ProtocolError, IndexError):
-                raise MalformedMessage(topic, None, str(exc)) from exc
-            raise MalformedMessage(topic, header, str(exc)) from exc
+            raise self._malformed(topic, frames, exc) from exc
         return Received(topic, header, message)
 
-    def _next(self, deadline: float | None) -> list[zmq.Frame] | None:
-        limit = self._frame_limit
-        frames = _receive_frames(self._socket, limit)
-        while frames is None:
+    def _malformed(self, topic: str, frames: Sequence[Frame | zmq.Frame],
+                   exc: ProtocolError) -> MalformedMessage:
+        """The error for ``frames`` that did not decode, with their header if it reads."""
+        try:
+            header = decode_header(frames[0], limits=self.limits)  # type: ignore[arg-type]
+        except (ProtocolError, IndexError):
+            return MalformedMessage(topic, None, str(exc))
+        return MalformedMessage(topic, header, str(exc))
+
+    def _wait(self, timeout_s: float | None) -> tuple[str, list[zmq.Frame]] | None:
+        """`_take` once a message comes, or None after ``timeout_s``."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 return None
             if _wait_readable(self._socket, remaining):
-                frames = _receive_frames(self._socket, limit)
-        return frames
+                got = self._take()
+                if got is not None:
+                    return got
+
+    def _take(self) -> tuple[str, list[zmq.Frame]] | None:
+        """The next waiting message on a subscribed topic, without waiting (None when
+        nothing is waiting); messages on other topics are dropped.
+
+        Reads frame by frame and checks each frame's "more" flag, so exactly the frames
+        of one message are taken (a topic frame alone gives no frames, too many give
+        ``max_frames + 1``); the usual two-frame message takes no loop.
+        """
+        sock = self._socket
+        while True:
+            try:
+                first = _BASE_RECV(sock, _NOBLOCK, False)
+            except zmq.Again:
+                return None
+            frames: list[zmq.Frame] = []
+            if first.more:
+                frame = _BASE_RECV(sock, 0, False)
+                frames.append(frame)
+                while frame.more:
+                    frame = _BASE_RECV(sock, 0, False)
+                    if len(frames) < self._frame_limit:
+                        frames.append(frame)
+            name = first.bytes
+            topic = self._topics.get(name) or self._wanted(name)
+            if topic is not None:
+                return topic, frames
 
     def _wanted(self, name: bytes) -> str | None:
         """The topic ``name`` as str if it is one we asked for (exact match), else None.
