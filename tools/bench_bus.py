@@ -1,21 +1,38 @@
 """``torquematch bench bus``: poses per second and one-way latency through the bus, beside
-raw pyzmq measured in the same run.
+raw pyzmq measured in the same run, and the codec's cost per pose.
 
 Bus path: real `Pose` messages (``--joints`` joints) encoded and sent by
 `Publisher.publish` in a publisher process, forwarded by a ``torquematch bus`` proxy
-process, received and decoded by `Subscriber.receive` in a subscriber process. Raw path
-(``raw_pyzmq``): the same two processes also hold a plain pyzmq PUB socket connected
-straight to a SUB socket (``send_multipart``/``recv_multipart``, frames of the same
-sizes, no proxy, no codec). ``raw_pyzmq_via_bus`` is the same plain pyzmq traffic through
-the same proxy, which separates the cost of the proxy hop from the cost of the codec.
+process, received (every frame's "more" flag checked) and decoded (every field checked)
+by `Subscriber.receive` in a subscriber process. Raw paths: the same two processes also
+hold plain pyzmq PUB and SUB sockets that send and receive frames of the same sizes as the
+bus's two (topic, message) with the fastest plain calls, ``send(topic, SNDMORE)``,
+``send(message)``, ``recv()``, ``recv()`` (no codec, no checks): ``raw_pyzmq`` straight
+from PUB to SUB, ``raw_pyzmq_via_bus`` through the same proxy, which tells the cost of
+the proxy hop from the cost of the codec and checks.
 
-Each of ``--rounds`` rounds measures throughput on each path in turn (the publisher sends
-flat out for ``--seconds``, each pose its own message; the rate is the subscriber's
-received messages over the span between its first and last arrival), then latency on
-all paths interleaved (``--count`` messages per path at ``--rate`` per second overall,
-in turn, so that all see the same load on a shared machine; one-way latency on the
-host-wide monotonic clock from before encoding to after decoding). Figures are medians
-over rounds. Prints one JSON object on stdout.
+Each of ``--rounds`` rounds measures throughput on each path in turn, then latency on
+all paths interleaved. Throughput: the publisher sends as fast as it can for
+``--seconds``, each pose its own message, but never more than `WINDOW` messages ahead
+of what the subscriber has received (it reports its count through shared memory every
+`PROGRESS_EVERY` messages): the rate is the subscriber's received messages over the
+span between its first and last arrival, and ``sent - received`` counts the messages
+lost. Without that window a publisher that is faster than the subscriber only fills
+queues until ZeroMQ drops, and on a small machine the CPU it spends on messages that
+are then dropped is taken from the subscriber, so the figure would measure the
+overload, not the bus. Latency: ``--count`` messages per path at ``--rate`` per second
+overall, in turn, so that all see the same load on a shared machine; one-way latency
+on the host-wide monotonic clock from before encoding to after decoding. Figures are
+medians over rounds. ``codec`` is `protocol.codec.encode` and `decode` of one pose, in
+this process, best of several runs.
+
+Options that were measured (2-core machine, 31-joint poses) and are not the default:
+``--transport ipc`` puts the bus on Unix sockets in a private temporary folder instead
+of loopback TCP (same throughput within noise, a few per cent more CPU per message, so
+the bus keeps its loopback TCP default); ``--pin`` pins the publisher and the subscriber
+to CPUs of their own, the proxy going anywhere (slower, by a fifth to a quarter: each
+process's ZeroMQ I/O thread is then pinned to its core too and competes with it).
+Prints one JSON object on stdout.
 """
 
 from __future__ import annotations
@@ -23,9 +40,15 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
+import timeit
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from multiprocessing.connection import Connection
 from multiprocessing.sharedctypes import Synchronized
 from multiprocessing.synchronize import Event
@@ -35,8 +58,9 @@ import numpy as np
 import zmq
 
 from protocol.bus import BusEndpoints, Publisher, Subscriber
-from protocol.codec import encode
+from protocol.codec import decode, encode
 from protocol.messages import Pose
+from tools.arguments import positive_float, positive_int
 
 BUS_POSE = "/bench/pose"
 BUS_LATENCY = "/bench/latency"
@@ -46,36 +70,34 @@ RAW_PATHS = ("raw", "raw_via_bus")
 STOP = -1
 TARGET_POSES_PER_S = 100_000
 TARGET_P50_RATIO = 2.0
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
+SOURCE = "/bench_publisher"
+WINDOW = 8192
+"""Messages the publisher may be ahead of the subscriber in a throughput phase (less
+than any queue on the way holds, so nothing is dropped)."""
+PROGRESS_EVERY = 256
+"""The subscriber reports its count of the phase every this many messages."""
+BATCH = 64
+"""Messages the publisher sends between looks at the clock and the subscriber's count."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seconds", type=_positive_float, default=2.0,
+    parser.add_argument("--seconds", type=positive_float, default=2.0,
                         help="length of each throughput phase (default 2)")
-    parser.add_argument("--count", type=_positive_int, default=1500,
+    parser.add_argument("--count", type=positive_int, default=1500,
                         help="latency samples per path and round (default 1500)")
-    parser.add_argument("--rate", type=_positive_float, default=2000.0,
+    parser.add_argument("--rate", type=positive_float, default=2000.0,
                         help="messages per second in the latency phase (default 2000)")
-    parser.add_argument("--joints", type=_positive_int, default=31,
+    parser.add_argument("--joints", type=positive_int, default=31,
                         help="joints of the skeleton whose poses are sent (default 31)")
-    parser.add_argument("--rounds", type=_positive_int, default=2,
+    parser.add_argument("--rounds", type=positive_int, default=2,
                         help="rounds; figures are medians over them (default 2)")
-    parser.add_argument("--hwm", type=_positive_int, default=100_000,
+    parser.add_argument("--hwm", type=positive_int, default=100_000,
                         help="high-water mark of the benchmark's own sockets (default "
                              "100000; the bus process keeps its default)")
+    parser.add_argument("--transport", choices=("tcp", "ipc"), default="tcp",
+                        help="loopback TCP (default) or Unix sockets in a private folder")
+    parser.add_argument("--pin", action="store_true",
+                        help="pin the publisher and the subscriber to CPUs of their own")
 
 
 def _poses(joints: int, count: int = 64) -> list[Pose]:
@@ -92,26 +114,41 @@ def _with(pose: Pose, *, frame: int, time_ns: int) -> Pose:
                 root_position=pose.root_position, rotations=pose.rotations)
 
 
-def _raw_number(frames: list[bytes]) -> int:
-    return int.from_bytes(frames[1][:8], "little", signed=True)
+def _raw_number(message: bytes) -> int:
+    return int.from_bytes(message[:8], "little", signed=True)
+
+
+def _pin(cpus: set[int] | None) -> None:
+    """Run this process (and the threads it starts from now on) on ``cpus``."""
+    if cpus is not None:
+        os.sched_setaffinity(0, cpus)
 
 
 # -------------------------------------------------------------------------- processes
 
 
-def _subscriber(spec: str, hwm: int, ready: Event, done: Synchronized[int],
+def _progress(phase: int, count: int) -> int:
+    """Phase and count in one shared int64, so a count is never read for another phase."""
+    return phase << 32 | count
+
+
+def _subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
+                ready: Event, done: Synchronized[int], progress: Synchronized[int],
                 out: Connection) -> None:
-    """Receives both paths; counts throughput per phase, records latencies per path."""
-    sub = Subscriber(BusEndpoints.parse(spec), [BUS_POSE, BUS_LATENCY, BUS_END], hwm=hwm)
+    """Receives all paths; counts throughput per phase, records latencies per path."""
+    _pin(cpus)
+    endpoints = BusEndpoints.parse(spec)
+    sub = Subscriber(endpoints, [BUS_POSE, BUS_LATENCY, BUS_END], hwm=hwm)
     context = zmq.Context()
     raws: dict[str, zmq.Socket[Any]] = {}
     for path in RAW_PATHS:
         raws[path] = sock = context.socket(zmq.SUB)
         sock.rcvhwm = hwm
         sock.subscribe(f"/{path}/".encode())
-    raws["raw"].bind("tcp://127.0.0.1:*")
-    raws["raw_via_bus"].connect(BusEndpoints.parse(spec).subscribe)
-    out.send(raws["raw"].last_endpoint.decode())
+    raws["raw"].bind(raw_endpoint)
+    raws["raw_via_bus"].connect(endpoints.subscribe)
+    bound = raws["raw"].last_endpoint
+    out.send(bound.decode() if isinstance(bound, bytes) else str(bound))
     poller = zmq.Poller()
     poller.register(sub.socket, zmq.POLLIN)
     for sock in raws.values():
@@ -119,48 +156,67 @@ def _subscriber(spec: str, hwm: int, ready: Event, done: Synchronized[int],
     spans: dict[int, list[int]] = {}
     latencies: dict[str, list[int]] = {path: [] for path in ("bus", *RAW_PATHS)}
     seen: set[str] = set()
-
-    def arrival(phase: int, now: int) -> None:
-        span = spans.setdefault(phase, [0, now, now])
-        span[0] += 1
-        span[2] = now
+    clock = time.monotonic_ns
 
     def end(phase: int) -> bool:
         done.value = phase
         return phase == STOP
 
     stopping = False
-    while not stopping and poller.poll(20_000):
-        while (got := sub.receive(0)) is not None:
-            now = time.monotonic_ns()
-            message = got.message
-            if not isinstance(message, Pose):
+    receive = sub.receive
+    paths = {sock: path for path, sock in raws.items()}
+    while not stopping:
+        readable = poller.poll(20_000)
+        if not readable:
+            break
+        for sock, _ in readable:        # only these: an empty socket costs a zmq.Again
+            if sock is sub.socket:
+                while (got := receive(0)) is not None:
+                    now = clock()
+                    topic, _, message = got
+                    if type(message) is not Pose:
+                        continue
+                    if topic == BUS_POSE:
+                        span = spans.get(message.frame)
+                        if span is None:
+                            span = spans[message.frame] = [0, now, now]
+                        span[0] += 1
+                        span[2] = now
+                        if not span[0] % PROGRESS_EVERY:
+                            progress.value = _progress(message.frame, span[0])
+                    elif topic == BUS_LATENCY:
+                        seen.add("bus")
+                        if message.time_ns:
+                            latencies["bus"].append(now - message.time_ns)
+                    else:
+                        stopping = end(message.frame) or stopping
                 continue
-            if got.topic == BUS_POSE:
-                arrival(message.frame, now)
-            elif got.topic == BUS_LATENCY:
-                seen.add("bus")
-                if message.time_ns:
-                    latencies["bus"].append(now - message.time_ns)
-            else:
-                stopping = end(message.frame) or stopping
-        for path, sock in raws.items():
+            path = paths[sock]
+            recv = sock.recv
             while True:
                 try:
-                    frames = sock.recv_multipart(zmq.NOBLOCK)
+                    topic = recv(zmq.NOBLOCK)
                 except zmq.Again:
                     break
-                now = time.monotonic_ns()
-                kind = frames[0].rpartition(b"/")[2]
+                body = recv()
+                now = clock()
+                kind = topic.rpartition(b"/")[2]
                 if kind == b"pose":
-                    arrival(_raw_number(frames), now)
+                    phase = _raw_number(body)
+                    span = spans.get(phase)
+                    if span is None:
+                        span = spans[phase] = [0, now, now]
+                    span[0] += 1
+                    span[2] = now
+                    if not span[0] % PROGRESS_EVERY:
+                        progress.value = _progress(phase, span[0])
                 elif kind == b"latency":
                     seen.add(path)
-                    stamp = _raw_number(frames)
+                    stamp = _raw_number(body)
                     if stamp:
                         latencies[path].append(now - stamp)
                 else:
-                    stopping = end(_raw_number(frames)) or stopping
+                    stopping = end(_raw_number(body)) or stopping
         if len(seen) == 1 + len(RAW_PATHS):
             ready.set()
     out.send({"spans": spans, "latencies": latencies})
@@ -171,30 +227,37 @@ def _subscriber(spec: str, hwm: int, ready: Event, done: Synchronized[int],
 
 
 def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count: int,
-               rate: float, rounds: int, hwm: int, ready: Event, done: Synchronized[int],
+               rate: float, rounds: int, hwm: int, cpus: set[int] | None, ready: Event,
+               done: Synchronized[int], progress: Synchronized[int],
                out: Connection) -> None:
     """Drives the phases: per round, throughput on each path, then interleaved latency."""
-    pub = Publisher(BusEndpoints.parse(spec), source="/bench_publisher", hwm=hwm)
+    _pin(cpus)
+    endpoints = BusEndpoints.parse(spec)
+    pub = Publisher(endpoints, source=SOURCE, hwm=hwm)
     context = zmq.Context()
     raws: dict[str, zmq.Socket[Any]] = {}
-    for path, endpoint in zip(RAW_PATHS, (raw_endpoint, BusEndpoints.parse(spec).publish),
-                              strict=True):
+    for path, endpoint in zip(RAW_PATHS, (raw_endpoint, endpoints.publish), strict=True):
         raws[path] = sock = context.socket(zmq.PUB)
         sock.sndhwm = hwm
         sock.connect(endpoint)
     poses = _poses(joints)
-    sample = encode(poses[0], seq=1, stamp_ns=time.time_ns(), source="/bench_publisher")
-    size = len(sample[0])
+    size = len(encode(poses[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE)[0])
 
-    def raw_frames(path: str, kind: str, number: int) -> list[bytes]:
-        return [f"/{path}/{kind}".encode(),
-                number.to_bytes(8, "little", signed=True) + b"\0" * (size - 8)]
+    def raw_frames(path: str, kind: str, number: int) -> tuple[bytes, bytes]:
+        """A topic and a message frame of the bus's size that starts with ``number``."""
+        return (f"/{path}/{kind}".encode(),
+                number.to_bytes(8, "little", signed=True) + b"\0" * (size - 8))
+
+    def send_raw(path: str, kind: str, number: int) -> None:
+        topic, body = raw_frames(path, kind, number)
+        raws[path].send(topic, zmq.SNDMORE)
+        raws[path].send(body)
 
     def send_latency(path: str, stamp: int) -> None:
         if path == "bus":
             pub.publish(BUS_LATENCY, _with(poses[stamp % len(poses)], frame=0, time_ns=stamp))
         else:
-            raws[path].send_multipart(raw_frames(path, "latency", stamp))
+            send_raw(path, "latency", stamp)
 
     paths_all = ("bus", *RAW_PATHS)
     while not ready.is_set():
@@ -206,8 +269,8 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         end = time.monotonic() + 60
         while done.value != phase and time.monotonic() < end:
             pub.publish(BUS_END, _with(poses[0], frame=phase, time_ns=0))
-            for path, sock in raws.items():
-                sock.send_multipart(raw_frames(path, "end", phase))
+            for path in raws:
+                send_raw(path, "end", phase)
             time.sleep(0.05)
 
     sent: dict[int, int] = {}
@@ -218,23 +281,8 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         order = paths_all[number % 3:] + paths_all[:number % 3]
         for path in order:
             time.sleep(0.2)
-            total = 0
-            stop = time.monotonic() + seconds
-            if path == "bus":
-                batch = [_with(p, frame=phase, time_ns=0) for p in poses]
-                publish = pub.publish
-                while time.monotonic() < stop:
-                    for pose in batch:
-                        publish(BUS_POSE, pose)
-                    total += len(batch)
-            else:
-                frames = raw_frames(path, "pose", phase)
-                send = raws[path].send_multipart
-                while time.monotonic() < stop:
-                    for _ in range(64):
-                        send(frames)
-                    total += 64
-            sent[phase], paths[phase] = total, path
+            sent[phase], paths[phase] = _flat_out(path, phase, seconds, poses, pub, raws,
+                                                  raw_frames, progress), path
             finish(phase)
             phase += 1
         start = time.monotonic()
@@ -253,41 +301,109 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
     context.term()
 
 
+def _flat_out(path: str, phase: int, seconds: float, poses: list[Pose], pub: Publisher,
+              raws: dict[str, zmq.Socket[Any]],
+              raw_frames: Callable[[str, str, int], tuple[bytes, bytes]],
+              progress: Synchronized[int]) -> int:
+    """Send as fast as possible on ``path`` for ``seconds``, at most `WINDOW` messages
+    ahead of the subscriber; the number sent."""
+    send_batch = _sender(path, phase, poses, pub, raws, raw_frames)
+    total = 0
+    stop = time.monotonic() + seconds
+    while time.monotonic() < stop:
+        reported = progress.value
+        received = reported & 0xFFFFFFFF if reported >> 32 == phase else 0
+        if total - received > WINDOW:
+            time.sleep(0.0002)
+            continue
+        send_batch()
+        total += BATCH
+    return total
+
+
+def _sender(path: str, phase: int, poses: list[Pose], pub: Publisher,
+            raws: dict[str, zmq.Socket[Any]],
+            raw_frames: Callable[[str, str, int], tuple[bytes, bytes]]) -> Callable[[], None]:
+    """A function that sends `BATCH` throughput messages of ``phase`` on ``path``."""
+    if path == "bus":
+        batch = [_with(poses[i % len(poses)], frame=phase, time_ns=0) for i in range(BATCH)]
+        publish = pub.publish
+
+        def send_poses() -> None:
+            for pose in batch:
+                publish(BUS_POSE, pose)
+
+        return send_poses
+    topic, body = raw_frames(path, "pose", phase)
+    send = raws[path].send
+    more = zmq.SNDMORE
+
+    def send_frames() -> None:
+        for _ in range(BATCH):
+            send(topic, more)
+            send(body)
+
+    return send_frames
+
+
 # ----------------------------------------------------------------------------- driver
 
 
-def _start_bus() -> tuple[subprocess.Popen[str], str]:
-    bus = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "bus", "--bus",
-         "tcp://127.0.0.1:*,tcp://127.0.0.1:*"],
-        stdout=subprocess.PIPE, text=True,
-    )
-    line = bus.stdout.readline() if bus.stdout is not None else ""
-    if not line:
-        bus.kill()
-        bus.wait(5)
-        raise RuntimeError("the bus process did not start")
-    bound = json.loads(line)
-    return bus, f"{bound['publish']},{bound['subscribe']}"
+@contextmanager
+def _bus(transport: str) -> Iterator[tuple[str, str]]:
+    """A ``torquematch bus`` process; yields its spec and the raw path's endpoint."""
+    folder = tempfile.mkdtemp(prefix="torquematch-bench-") if transport == "ipc" else None
+    if folder is None:
+        requested, raw = "tcp://127.0.0.1:*,tcp://127.0.0.1:*", "tcp://127.0.0.1:*"
+    else:
+        requested, raw = f"ipc://{folder}/pub,ipc://{folder}/sub", f"ipc://{folder}/raw"
+    bus = subprocess.Popen([sys.executable, "-m", "tools.cli", "bus", "--bus", requested],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        line = bus.stdout.readline() if bus.stdout is not None else ""
+        if not line:
+            raise RuntimeError("the bus process did not start")
+        bound = json.loads(line)
+        yield f"{bound['publish']},{bound['subscribe']}", raw
+    finally:
+        bus.terminate()
+        try:
+            bus.wait(5)
+        except subprocess.TimeoutExpired:
+            bus.kill()
+            bus.wait(5)
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
 
 
-def _measure(args: argparse.Namespace, spec: str) -> tuple[dict[str, Any], dict[str, Any]]:
+def _placement(pin: bool) -> dict[str, set[int] | None]:
+    """CPUs of the publisher and the subscriber (None: wherever the scheduler likes)."""
+    available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not pin or len(available) < 2:
+        return {"publisher": None, "subscriber": None}
+    return {"publisher": {available[0]}, "subscriber": {available[1]}}
+
+
+def _measure(args: argparse.Namespace, spec: str, raw_endpoint: str,
+             cpus: dict[str, set[int] | None]) -> tuple[dict[str, Any], dict[str, Any]]:
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
     done = ctx.Value("i", -2)
+    progress = ctx.RawValue("q", -1)
     sub_out, sub_in = ctx.Pipe(duplex=False)
     pub_out, pub_in = ctx.Pipe(duplex=False)
-    sub = ctx.Process(target=_subscriber, args=(spec, args.hwm, ready, done, sub_in),
-                      daemon=True)
+    sub = ctx.Process(target=_subscriber, args=(spec, raw_endpoint, args.hwm,
+                                                cpus["subscriber"], ready, done, progress,
+                                                sub_in), daemon=True)
     sub.start()
     processes = [sub]
     try:
         if not sub_out.poll(30):
             raise RuntimeError("the subscriber process did not start")
-        raw_endpoint = sub_out.recv()
+        bound_raw = sub_out.recv()
         pub = ctx.Process(target=_publisher, args=(
-            spec, raw_endpoint, args.joints, args.seconds, args.count, args.rate, args.rounds,
-            args.hwm, ready, done, pub_in), daemon=True)
+            spec, bound_raw, args.joints, args.seconds, args.count, args.rate, args.rounds,
+            args.hwm, cpus["publisher"], ready, done, progress, pub_in), daemon=True)
         pub.start()
         processes.append(pub)
         budget = args.rounds * (3 * args.seconds + 3 * args.count / args.rate + 10) + 30
@@ -300,6 +416,17 @@ def _measure(args: argparse.Namespace, spec: str) -> tuple[dict[str, Any], dict[
             if process.is_alive():
                 process.kill()
                 process.join(5)
+
+
+def _codec_costs(joints: int, *, number: int = 20_000, repeat: int = 5) -> dict[str, float]:
+    """µs per pose of `encode` and of `decode`, best of ``repeat`` runs of ``number``."""
+    pose = _poses(joints, 1)[0]
+    frames = encode(pose, seq=1, stamp_ns=time.time_ns(), source=SOURCE)
+    encoding = min(timeit.repeat(lambda: encode(pose, seq=1, stamp_ns=2, source=SOURCE),
+                                 number=number, repeat=repeat))
+    decoding = min(timeit.repeat(lambda: decode(frames), number=number, repeat=repeat))
+    return {"encode_us": round(encoding / number * 1e6, 2),
+            "decode_us": round(decoding / number * 1e6, 2)}
 
 
 def _percentiles(values_ns: list[int]) -> dict[str, float | int]:
@@ -323,24 +450,17 @@ def _path_figures(path: str, received: dict[str, Any], sent: dict[str, Any]) -> 
     return {"poses_per_s": round(float(np.median(rates))) if rates else 0,
             "poses_per_s_rounds": [round(r) for r in rates],
             "sent": sent_total, "received": received_total,
+            "lost": sent_total - received_total,
             "latency_us": _percentiles(received["latencies"][path])}
 
 
 def main(args: argparse.Namespace) -> int:
-    frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(),
-                    source="/bench_publisher")
+    frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE)
     sizes = [len(BUS_POSE), *(len(frame) for frame in frames)]
+    cpus = _placement(args.pin)
     try:
-        bus, spec = _start_bus()
-        try:
-            received, sent = _measure(args, spec)
-        finally:
-            bus.terminate()
-            try:
-                bus.wait(5)
-            except subprocess.TimeoutExpired:
-                bus.kill()
-                bus.wait(5)
+        with _bus(args.transport) as (spec, raw_endpoint):
+            received, sent = _measure(args, spec, raw_endpoint, cpus)
     except RuntimeError as exc:
         print(f"torquematch bench bus: error: {exc}", file=sys.stderr)
         return 1
@@ -349,18 +469,24 @@ def main(args: argparse.Namespace) -> int:
     via_bus = _path_figures("raw_via_bus", received, sent)
     bus_p50 = through_bus["latency_us"].get("p50")
     raw_p50 = raw["latency_us"].get("p50")
+    via_p50 = via_bus["latency_us"].get("p50")
     p50_ratio = round(bus_p50 / raw_p50, 2) if bus_p50 and raw_p50 else None
     report = {
         "joints": args.joints,
         "frame_bytes": sizes,
-        "transport": "tcp loopback",
+        "transport": "tcp loopback" if args.transport == "tcp" else "ipc",
+        "cpus": {**{name: sorted(value) if value is not None else "any"
+                    for name, value in cpus.items()}, "proxy": "any"},
         "rounds": args.rounds,
+        "codec": _codec_costs(args.joints),
         "bus": through_bus,
         "raw_pyzmq": raw,
         "raw_pyzmq_via_bus": via_bus,
         "throughput_ratio": round(through_bus["poses_per_s"] / raw["poses_per_s"], 2)
         if raw["poses_per_s"] else None,
         "p50_latency_ratio": p50_ratio,
+        "p50_latency_ratio_via_bus": round(bus_p50 / via_p50, 2) if bus_p50 and via_p50
+        else None,
         "targets": {
             "poses_per_s": TARGET_POSES_PER_S,
             "p50_latency_ratio_max": TARGET_P50_RATIO,

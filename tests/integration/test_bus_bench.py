@@ -7,20 +7,27 @@ import json
 import subprocess
 import sys
 
+import pytest
 
-def test_bench_bus_prints_json_figures() -> None:
+
+@pytest.mark.parametrize("options", [[], ["--transport", "ipc", "--pin"]])
+def test_bench_bus_prints_json_figures(options: list[str]) -> None:
     done = subprocess.run(
         [sys.executable, "-m", "tools.cli", "bench", "bus", "--seconds", "0.2", "--count",
-         "50", "--rate", "500", "--rounds", "1", "--joints", "5"],
+         "50", "--rate", "500", "--rounds", "1", "--joints", "5", *options],
         capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     assert report["joints"] == 5 and report["rounds"] == 1
+    assert report["transport"] == ("ipc" if options else "tcp loopback")
+    assert report["frame_bytes"][0] == len("/bench/pose") and len(report["frame_bytes"]) == 2
+    assert 0 < report["codec"]["encode_us"] < 1000 and 0 < report["codec"]["decode_us"] < 1000
     for path in ("bus", "raw_pyzmq", "raw_pyzmq_via_bus"):
         figures = report[path]
         assert figures["poses_per_s"] > 0 and figures["received"] > 0
-        assert figures["received"] <= figures["sent"]
+        assert figures["lost"] == figures["sent"] - figures["received"] >= 0
         assert figures["latency_us"]["samples"] == 50
         assert 0 < figures["latency_us"]["p50"] <= figures["latency_us"]["p99"]
+    assert report["p50_latency_ratio_via_bus"] > 0
     assert set(report["targets"]) == {"poses_per_s", "p50_latency_ratio_max",
                                       "throughput_met", "latency_met"}
