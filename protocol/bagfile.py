@@ -1,14 +1,14 @@
 """Bags: recorded bus traffic in MCAP files, frame for frame.
 
-A bag holds the wire frames of each message exactly as they travelled (the header frame
-and the payload frames, everything after the topic frame), so playing it back republishes
-identical bytes. The layout, readable by standard MCAP tools:
+A bag holds the wire frames of each message exactly as they travelled (the message frame
+and its buffer frames, everything after the topic frame; see `protocol.codec`), so
+playing it back republishes identical bytes. The layout, readable by standard MCAP tools:
 
 - profile ``torquematch``; one channel per (topic, message type, schema version), with
   message encoding ``msgpack`` and channel metadata ``message_type``, ``version`` and
   ``frames``; a schema record per message type named ``torquematch/<Type>`` with the empty
   (self-describing) schema encoding.
-- each MCAP message's data is a msgpack array of bin: ``[header, payload...]``; its
+- each MCAP message's data is a msgpack array of bin: ``[message, *buffers]``; its
   ``log_time`` is when the recorder received it (wall clock, ns), its ``publish_time`` the
   envelope stamp and its ``sequence`` the envelope sequence number (mod 2**32).
 - messages are written unchunked, in the order received, and flushed at least every
@@ -45,7 +45,7 @@ from mcap.writer import Writer
 PROFILE = "torquematch"
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_PREFIX = "torquematch/"
-FRAMES_LAYOUT = "msgpack array of bin: header frame, then payload frames"
+FRAMES_LAYOUT = "msgpack array of bin: message frame, then buffer frames"
 FLUSH_INTERVAL_S = 0.1
 MAX_FRAMES = 1024
 """More frames than this in one stored message means the bag is damaged."""
@@ -66,7 +66,7 @@ class BagMessage:
     topic: str
     message_type: str           # codec.Header.type, e.g. "Pose"
     version: int                # codec.Header.version (schema version)
-    frames: tuple[bytes, ...]   # header frame then payload frames, as on the wire
+    frames: tuple[bytes, ...]   # message frame then buffer frames, as on the wire
     log_time_ns: int            # when it was recorded, wall clock ns
     publish_time_ns: int        # envelope stamp, wall clock ns
     sequence: int               # envelope sequence number
