@@ -338,17 +338,24 @@ def _slots_of(cls: type[Any], *names: str) -> type[Any]:
     must be exactly ``names`` in order (so a changed message class fails at import
     instead of mis-coding).
 
-    A frozen dataclass's slots can only be filled through descriptor calls (its
-    ``__setattr__`` raises), which cost ~100 ns each; an instance of this class takes
-    plain attribute stores and then becomes a ``cls`` instance, identical to one made by
-    the constructor, by ``__class__`` assignment (allowed between classes of the same
-    layout, which is checked here).
+    The fast paths skip ``__post_init__`` and the cross-field checks, so a class with
+    either is refused. A frozen dataclass's slots can only be filled through descriptor
+    calls (its ``__setattr__`` raises), which cost ~100 ns each; an instance of this
+    class takes plain attribute stores and then becomes a ``cls`` instance, identical to
+    one made by the constructor, by ``__class__`` assignment (allowed between classes of
+    the same layout, which is checked here).
     """
     actual = tuple(f.name for f in dataclasses.fields(cls))
     if actual != names:
         raise TypeError(f"the codec's fast path of {cls.__name__} is written for the fields "
                         f"{names}, the class has {actual}")
-    slots = type(f"_{cls.__name__}Slots", (), {"__slots__": cls.__slots__})
+    if hasattr(cls, "__post_init__") or cls in _CHECKS:
+        raise TypeError(f"the codec's fast path of {cls.__name__} would skip its checks; "
+                        "drop it from _FAST")
+    names_in_slots = vars(cls).get("__slots__")
+    if names_in_slots is None:
+        raise TypeError(f"the codec's fast path of {cls.__name__} needs a slots dataclass")
+    slots = type(f"_{cls.__name__}Slots", (), {"__slots__": names_in_slots})
     probe: Any = _new(slots)
     try:
         probe.__class__ = cls

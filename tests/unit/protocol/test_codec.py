@@ -280,6 +280,35 @@ def test_unusual_messages_take_the_reference_path(msg: object, why: str) -> None
     assert_same(msg, decoded)
 
 
+def test_fast_paths_refuse_classes_they_cannot_fill_faithfully() -> None:
+    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+    class Checked:
+        a: int
+
+        def __post_init__(self) -> None:
+            if self.a < 0:
+                raise ValueError("a < 0")
+
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class WithDict:
+        a: int
+
+    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+    class Plain:
+        a: int
+
+    with pytest.raises(TypeError, match="would skip its checks"):
+        codec._slots_of(Checked, "a")
+    with pytest.raises(TypeError, match=r"written for the fields \('b',\)"):
+        codec._slots_of(Plain, "b")
+    with pytest.raises(TypeError, match="needs a slots dataclass"):
+        codec._slots_of(WithDict, "a")
+    built = object.__new__(codec._slots_of(Plain, "a"))
+    built.a = 3
+    built.__class__ = Plain
+    assert built == Plain(a=3)
+
+
 def test_tight_limits_bypass_the_fast_paths() -> None:
     limits = Limits(max_array_elements=12)
     with pytest.raises(ProtocolError, match=r"Features\.torques: 30 elements exceed the limit"):
