@@ -781,7 +781,7 @@ def _peek(payload: Any, path: Sequence[int]) -> object:
         value: Any = msgspec.msgpack.decode(payload)
         for index in path:
             value = value[index]
-    except (msgspec.DecodeError, IndexError, KeyError, TypeError):
+    except (msgspec.DecodeError, RecursionError, IndexError, KeyError, TypeError):
         return None
     return value
 

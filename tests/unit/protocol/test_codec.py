@@ -347,6 +347,10 @@ def test_decode_header_reads_the_header_of_a_broken_payload() -> None:
             decode([broken])
     with pytest.raises(ProtocolError, match=r"^message: not valid msgpack"):
         decode_header(frame[:12])
+    deep = PACK(["Pose", 1, 41, 7, "/sender", None])[:-1] + b"\x91" * 100_000 + b"\x90"
+    assert decode_header(deep) == expected
+    with pytest.raises(ProtocolError, match=r"^Pose payload: not valid msgpack \(nested too "):
+        decode([deep])
     with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Nope'"):
         decode_header(PACK(["Nope", 1, 0, 0, "/t", None])[:-1] + b"\x91")
     with pytest.raises(ProtocolError, match=r"expected `array` of length 6, got 7"):
