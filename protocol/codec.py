@@ -18,7 +18,7 @@ A message travels as ``[message, *buffers]`` (the bus adds the topic frame in fr
 - ``buffers``: zero or more frames of raw array bytes, sent without a copy, each
   referenced by exactly one field, in field order (the first one referenced is 0).
 
-For example a 31-joint `Pose` is a single frame of about 1,070 bytes::
+For example this 31-joint `Pose` is a single frame of 1,093 bytes::
 
     ["Pose", 1, 12, 1718000000123456789, "/streamer",
      ["0123456789abcdef", "02_01", 12, 400000000,
@@ -51,8 +51,10 @@ dtype, a big array, buffer frames, tiny limits) takes the field-by-field referen
 which converts or raises the precise error. The unit tests hold the paths to the same
 results.
 
-Decoded arrays are **read-only views** of the received buffers (no copy; ``np.array(x)``
-gives a writable copy). Strings are ``str``; ``tuple[str, ...]`` fields are tuples.
+Decoded arrays are **read-only**: an array inline in the message frame is a view of the
+bytes msgspec copies out of it (one memcpy), an array in a buffer frame a view of that
+frame itself (``np.array(x)`` gives a writable copy). Strings are ``str``;
+``tuple[str, ...]`` fields are tuples.
 """
 
 from __future__ import annotations
