@@ -71,9 +71,11 @@ STOP = -1
 TARGET_POSES_PER_S = 100_000
 TARGET_P50_RATIO = 2.0
 SOURCE = "/bench_publisher"
-WINDOW = 8192
-"""Messages the publisher may be ahead of the subscriber in a throughput phase (less
-than any queue on the way holds, so nothing is dropped)."""
+WINDOW = 4096
+"""Messages the publisher may be ahead of the subscriber in a throughput phase: well
+under any queue on the way (the proxy's high-water mark is 10000), so nothing is
+dropped, and enough that the publisher never waits while the subscriber has work
+(2048 and 8192 measured the same rates)."""
 PROGRESS_EVERY = 256
 """The subscriber reports its count of the phase every this many messages."""
 BATCH = 64
