@@ -24,7 +24,10 @@ overload, not the bus. Latency: ``--count`` messages per path at ``--rate`` per 
 overall, in turn, so that all see the same load on a shared machine; one-way latency
 on the host-wide monotonic clock from before encoding to after decoding. Figures are
 medians over rounds. ``codec`` is `protocol.codec.encode` and `decode` of one pose, in
-this process, best of several runs.
+this process, best of several runs, measured before the processes start and again
+(``codec_after``) when they are done: a machine whose CPUs slow down under sustained
+load (shared or throttled virtual machines do, by up to half) shows it there, and the
+rates of the same run are to be read at that speed.
 
 Options that were measured (2-core machine, 31-joint poses) and are not the default:
 ``--transport ipc`` puts the bus on Unix sockets in a private temporary folder instead
@@ -460,6 +463,7 @@ def main(args: argparse.Namespace) -> int:
     frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE)
     sizes = [len(BUS_POSE), *(len(frame) for frame in frames)]
     cpus = _placement(args.pin)
+    codec_before = _codec_costs(args.joints)
     try:
         with _bus(args.transport) as (spec, raw_endpoint):
             received, sent = _measure(args, spec, raw_endpoint, cpus)
@@ -480,7 +484,8 @@ def main(args: argparse.Namespace) -> int:
         "cpus": {**{name: sorted(value) if value is not None else "any"
                     for name, value in cpus.items()}, "proxy": "any"},
         "rounds": args.rounds,
-        "codec": _codec_costs(args.joints),
+        "codec": codec_before,
+        "codec_after": _codec_costs(args.joints),
         "bus": through_bus,
         "raw_pyzmq": raw,
         "raw_pyzmq_via_bus": via_bus,
