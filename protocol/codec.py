@@ -859,7 +859,7 @@ def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
 def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple[Header, Message]:
     """The header and message of ``frames = [message, *buffers]``.
 
-    Arrays in the message are read-only views of the frames (see the module docstring).
+    Arrays in the message are read-only (see the module docstring).
 
     Raises
     ------
@@ -892,19 +892,18 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         raise _envelope_error(exc) from exc
     except (msgspec.DecodeError, RecursionError) as exc:
         raise _undecodable(message, decoders, exc) from exc
-    entry = decoders.types.get(envelope[0])
-    if entry is None:
-        raise _unknown(envelope[0], envelope[1], decoders)
-    schema, version, payload, from_wire = entry
-    if envelope[1] != version:
-        raise _unknown(envelope[0], envelope[1], decoders)
+    type_name, version, seq, stamp_ns, source, raw = envelope
+    entry = decoders.types.get(type_name)
+    if entry is None or version != entry[1]:
+        raise _unknown(type_name, version, decoders)
+    schema, _, payload, from_wire = entry
     try:
-        values = payload.decode(envelope[5])
+        values = payload.decode(raw)
     except msgspec.ValidationError as exc:
-        raise _payload_error(schema, envelope[5], exc) from exc
+        raise _payload_error(schema, raw, exc) from exc
     except (msgspec.DecodeError, RecursionError) as exc:
-        raise ProtocolError(f"{schema.type_name} payload: not valid msgpack ({exc})") from exc
-    header: Header = _new_header(Header, envelope[:5])
+        raise ProtocolError(f"{type_name} payload: not valid msgpack ({exc})") from exc
+    header: Header = _new_header(Header, (type_name, version, seq, stamp_ns, source))
     if count == 1 and from_wire is not None:
         msg = from_wire(values, limits.max_array_elements)
         if msg is not None:
