@@ -5,8 +5,8 @@ of ``$TORQUEMATCH_DATA`` (default: CMU 01_01, forward jumps on a playground, 23 
 replayed in real time, and follows the graph from outside like any other subscriber:
 once a second it prints the pose and feature rates, the vertical ground reaction force
 in body weights, the ankle torques and the residual root force the contacts could not
-explain. When the clip has played (no pose for `IDLE_END_S`) it stops the graph and
-prints a summary. While it runs, the graph is on the default bus (unless that is taken),
+explain. When the clip has played and its features are out (neither a pose nor a feature
+frame for `IDLE_END_S`) it stops the graph and prints a summary. While it runs, the graph is on the default bus (unless that is taken),
 so ``torquematch topic hz /mocap/pose`` or ``topic echo /features`` in another terminal
 see it too.
 
@@ -40,7 +40,7 @@ LAUNCH_FILE = Path(__file__).resolve().parent.parent / "launch" / "demo.launch.y
 STARTUP_TIMEOUT_S = 60.0
 """How long to wait for the first pose (the estimator's first model build included)."""
 IDLE_END_S = 2.0
-"""The clip is over when no pose has arrived for this long."""
+"""The clip is over when neither a pose nor a feature frame has arrived for this long."""
 STOP_TIMEOUT_S = 5.0
 GRAVITY = 9.81
 ANKLES = (SEMANTIC_JOINTS.index("lankle"), SEMANTIC_JOINTS.index("rankle"))
@@ -64,7 +64,7 @@ class Tally:
 
     poses: int = 0
     features: int = 0
-    last_pose_s: float = 0.0
+    last_message_s: float = 0.0
     vertical_bw: list[float] = field(default_factory=list)
     ankle_torques: list[tuple[float, float]] = field(default_factory=list)
     residual_bw: list[float] = field(default_factory=list)
@@ -151,7 +151,7 @@ def _follow(sub: Subscriber, graph: subprocess.Popen[bytes], loop: bool) -> Tall
                     raise RuntimeError(
                         f"no pose on /mocap/pose within {STARTUP_TIMEOUT_S:.0f} s")
                 last_row = now
-            elif not loop and now - tally.last_pose_s > IDLE_END_S:
+            elif not loop and now - tally.last_message_s > IDLE_END_S:
                 break
             elif now - last_row >= 1.0:
                 print(_row(now - start, tally, since, now - last_row), flush=True)
@@ -164,9 +164,10 @@ def _follow(sub: Subscriber, graph: subprocess.Popen[bytes], loop: bool) -> Tall
                 continue
             if isinstance(received.message, Pose):
                 tally.poses += 1
-                tally.last_pose_s = time.monotonic()
+                tally.last_message_s = time.monotonic()
             elif isinstance(received.message, Features):
                 tally.add(received.message)
+                tally.last_message_s = time.monotonic()
     return tally
 
 

@@ -343,6 +343,13 @@ def solve_contacts(columns: np.ndarray, target: np.ndarray, rho: np.ndarray) -> 
     return out
 
 
+def compile_kernels() -> None:
+    """Compile the numba kernels (or load them from numba's cache) by solving one tiny
+    problem, so that the first real frame does not wait for the compiler (seconds on a
+    fresh clone)."""
+    solve_contacts(np.ones((1, 6, 1)), np.ones((1, 6)), np.ones((1, 1)))
+
+
 def solve_contacts_reference(
     columns: np.ndarray, target: np.ndarray, rho: np.ndarray
 ) -> np.ndarray:

@@ -3,6 +3,8 @@
 ``torquematch run torque_estimator [--param mass_kg=70] [--param body=canonical] ...``
 (parameters: `TorqueEstimatorConfig`).
 
+- The contact solver's kernels are compiled in `setup`, before the node reports "running",
+  so a streamer that waits for the estimator (``wait_for``) is not outrun by the compiler.
 - A skeleton builds the body model (`model.build_body`); the periodic re-sends of the same
   skeleton (same fingerprint) change nothing, a different one flushes the stream and
   rebuilds. A skeleton the model cannot be built for is rejected (counted malformed).
@@ -34,7 +36,7 @@ from protocol.messages import Features, Pose, Skeleton
 from protocol.node import Node
 from protocol.node import main as node_main
 
-from .contact import ContactRule
+from .contact import ContactRule, compile_kernels
 from .dynamics import EstimatorConfig
 from .estimator import StreamEstimator, StreamOutput
 from .model import BodyConfig, BodyModel, build_body
@@ -108,6 +110,8 @@ class TorqueEstimatorNode(Node):
     Config = TorqueEstimatorConfig
 
     def setup(self) -> None:
+        if self.config.ground:
+            compile_kernels()  # before the node reports "running" (`wait_for` waits on it)
         self.body: BodyModel | None = None
         self.fingerprint = ""
         self.stream: StreamEstimator | None = None
