@@ -6,9 +6,9 @@ replayed in real time, and follows the graph from outside like any other subscri
 once a second it prints the pose and feature rates, the vertical ground reaction force
 in body weights, the ankle torques and the residual root force the contacts could not
 explain. When the clip has played and its features are out (neither a pose nor a feature
-frame for `IDLE_END_S`) it stops the graph and prints a summary. While it runs, the graph is on the default bus (unless that is taken),
-so ``torquematch topic hz /mocap/pose`` or ``topic echo /features`` in another terminal
-see it too.
+frame for `IDLE_END_S`) it stops the graph and prints a summary. While it runs, the graph
+is on the default bus (unless that is taken), so ``torquematch topic hz /mocap/pose`` or
+``topic echo /features`` in another terminal see it too.
 
 The live lines go to stdout; the graph's own log lines go to stderr.
 """
