@@ -59,6 +59,26 @@ class Skeleton:
             digest.update(np.ascontiguousarray(array).tobytes())
         return digest.hexdigest()
 
+    def pose_arrays(self, root_positions: np.ndarray,
+                    rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A pose sequence of this skeleton, ``root_positions`` (T, 3) metres and
+        ``rotations`` (T, J, 4) wxyz, as C-contiguous float64 arrays; ``ValueError``
+        naming the argument and its shape if either does not fit."""
+        joints = len(self.joint_names)
+        rotations = np.ascontiguousarray(rotations, dtype=np.float64)
+        root_positions = np.ascontiguousarray(root_positions, dtype=np.float64)
+        if rotations.ndim != 3 or rotations.shape[1:] != (joints, 4):
+            raise ValueError(
+                f"`rotations` must have shape (T, {joints}, 4) for skeleton {self.name!r}, "
+                f"got {rotations.shape}"
+            )
+        if root_positions.shape != (rotations.shape[0], 3):
+            raise ValueError(
+                f"`root_positions` must have shape ({rotations.shape[0]}, 3), "
+                f"got {root_positions.shape}"
+            )
+        return root_positions, rotations
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Pose:

@@ -140,25 +140,6 @@ def depth_levels(parents: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(depth == d) for d in range(int(depth.max(initial=0)) + 1)]
 
 
-def _check_pose_arrays(
-    skeleton: Skeleton, root_positions: np.ndarray, rotations: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    joints = len(skeleton.joint_names)
-    rotations = np.ascontiguousarray(rotations, dtype=np.float64)
-    root_positions = np.ascontiguousarray(root_positions, dtype=np.float64)
-    if rotations.ndim != 3 or rotations.shape[1] != joints or rotations.shape[2] != 4:
-        raise ValueError(
-            f"`rotations` must have shape (T, {joints}, 4) for skeleton {skeleton.name!r}, "
-            f"got {rotations.shape}"
-        )
-    if root_positions.shape != (rotations.shape[0], 3):
-        raise ValueError(
-            f"`root_positions` must have shape ({rotations.shape[0]}, 3), "
-            f"got {root_positions.shape}"
-        )
-    return root_positions, rotations
-
-
 def forward_kinematics(
     skeleton: Skeleton, root_positions: np.ndarray, rotations: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -185,7 +166,7 @@ def forward_kinematics(
     ValueError
         If the shapes do not match the skeleton.
     """
-    root_positions, rotations = _check_pose_arrays(skeleton, root_positions, rotations)
+    root_positions, rotations = skeleton.pose_arrays(root_positions, rotations)
     frames, joints = rotations.shape[:2]
     parents = skeleton.parents
     local = quaternions_to_rotation(skeleton.rest_rotations[None]) * quaternions_to_rotation(

@@ -39,7 +39,7 @@ from .dynamics import (
     segment_bounds,
 )
 from .features import FrameFeatures, feature_matrix, frame_features, output_selection
-from .model import BodyModel, pose_arrays, qpos_from_poses
+from .model import BodyModel, qpos_from_poses
 
 CHUNK = 4096
 """Frames per inverse-dynamics batch (bounds memory on long clips)."""
@@ -72,7 +72,7 @@ def valid_frames(body: BodyModel, root_positions: np.ndarray, rotations: np.ndar
 
 def _check_inputs(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray,
                   rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    root_positions, rotations = pose_arrays(body, root_positions, rotations)
+    root_positions, rotations = body.skeleton.pose_arrays(root_positions, rotations)
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"`rate_hz` must be > 0, got {rate_hz}")
     return root_positions, rotations

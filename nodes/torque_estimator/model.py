@@ -725,23 +725,6 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
     )
 
 
-def pose_arrays(body: BodyModel, root_positions: np.ndarray,
-                rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``root_positions`` (T, 3) and ``rotations`` (T, J, 4) as float64 arrays, checked
-    against the body's skeleton (``ValueError`` naming the argument and shape)."""
-    root_positions = np.asarray(root_positions, dtype=np.float64)
-    rotations = np.asarray(rotations, dtype=np.float64)
-    joints = len(body.skeleton.joint_names)
-    if rotations.ndim != 3 or rotations.shape[1:] != (joints, 4):
-        raise ValueError(f"`rotations` must have shape (T, {joints}, 4), got {rotations.shape}")
-    if root_positions.shape != (rotations.shape[0], 3):
-        raise ValueError(
-            f"`root_positions` must have shape ({rotations.shape[0]}, 3), "
-            f"got {root_positions.shape}"
-        )
-    return root_positions, rotations
-
-
 def qpos_from_poses(
     body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray
 ) -> np.ndarray:
@@ -764,7 +747,7 @@ def qpos_from_poses(
     ValueError
         If the shapes do not match the skeleton.
     """
-    root_positions, rotations = pose_arrays(body, root_positions, rotations)
+    root_positions, rotations = body.skeleton.pose_arrays(root_positions, rotations)
     frames = rotations.shape[0]
     qpos = np.empty((frames, body.model.nq))
     qpos[:, 0:3] = root_positions * body.root_scale
