@@ -103,7 +103,8 @@ def test_poses_round_trip_through_qpos(actor, humanoid: Skeleton) -> None:
 
 
 @pytest.mark.parametrize(("shape", "message"), [
-    ((4, 3, 4), r"`rotations` must have shape \(T, 26, 4\) for skeleton .test humanoid., got \(4, 3, 4\)"),
+    ((4, 3, 4),
+     r"`rotations` must have shape \(T, 26, 4\) for skeleton .test humanoid., got \(4, 3, 4\)"),
 ])
 def test_qpos_shape_errors(actor, shape: tuple[int, ...], message: str) -> None:
     with pytest.raises(ValueError, match=message):
