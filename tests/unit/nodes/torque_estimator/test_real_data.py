@@ -6,9 +6,11 @@
   ankle torque (plantarflexion, about the heading frame's medio-lateral axis) is between 0.8
   and 2.5 N·m/kg and of the per-stride peak vertical ground reaction force between 1.0 and
   1.6 body weights, the ranges gait laboratories report. Bandai's "happy" and "active"
-  walks are stylised, bouncing gaits (the pelvis rises and falls by 13 cm, against 5 cm in
-  its normal walks, which the mocap shows before any physics); their peaks are reported
-  separately and only bounded.
+  walks are stylised, bouncing gaits: their centre of mass rises and falls by 13-14 cm,
+  against 4-5 cm in its normal walks, so the kinematics alone, ``m (g + z̈_com)``, demand
+  about 2 body weights at each step. For these two the test checks instead that the
+  estimated peaks are that demand (within 10%, computed here from MuJoCo's centre of mass
+  and scipy's filter, without the estimator), and bounded.
 - Over every walking frame, subject 03's uneven terrain included, the median residual root
   force is under 10% of body weight, and no frame (broken ones of 03_02 included) has a
   joint torque spike.
@@ -18,12 +20,14 @@ from __future__ import annotations
 
 import itertools
 
+import mujoco
 import numpy as np
 import pytest
+from scipy import signal
 
 from nodes.mocap_streamer import load_clip
-from nodes.torque_estimator import BodyConfig, build_body, estimate
-from nodes.torque_estimator.model import GRAVITY
+from nodes.torque_estimator import BodyConfig, BodyModel, build_body, estimate
+from nodes.torque_estimator.model import GRAVITY, qpos_from_poses
 
 pytestmark = pytest.mark.slow
 
@@ -51,6 +55,22 @@ def strides(weights_force: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
     return [(a, b) for a, b in itertools.pairwise(strikes) if (b - a) / rate_hz < 2.5]
 
 
+def vertical_demand(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray,
+                    rate_hz: float) -> np.ndarray:
+    """(T,) body weights: ``1 + z̈_com / g``, the vertical ground force the motion needs,
+    from MuJoCo's whole-body centre of mass low-passed at 6 Hz (zero phase)."""
+    data = mujoco.MjData(body.model)
+    height = np.empty(len(root_positions))
+    for t, qpos in enumerate(qpos_from_poses(body, root_positions, rotations)):
+        data.qpos[:] = qpos
+        mujoco.mj_kinematics(body.model, data)
+        mujoco.mj_comPos(body.model, data)
+        height[t] = data.subtree_com[1, 2]
+    sos = signal.butter(2, 6.0, fs=rate_hz, output="sos")
+    smooth = signal.sosfiltfilt(sos, height)
+    return 1.0 + np.gradient(np.gradient(smooth, 1 / rate_hz), 1 / rate_hz) / GRAVITY
+
+
 @pytest.fixture(scope="module")
 def walks(walking_rows, data_dir) -> dict[str, dict[str, object]]:
     results = {}
@@ -62,7 +82,8 @@ def walks(walking_rows, data_dir) -> dict[str, dict[str, object]]:
         f = track.features
         names = [c.name for c in body.contacts]
         vertical = f.contact_force[:, 2] / GRAVITY
-        peaks_grf, peaks_ankle = [], []
+        demand = vertical_demand(body, motion.root_positions, motion.rotations, motion.rate_hz)
+        peaks_grf, peaks_ankle, peaks_demand = [], [], []
         for side, prefix in enumerate("lr"):
             foot = [i for i, n in enumerate(names)
                     if n.startswith(prefix + "_") and n[2:].split("_")[0] in ("heel", "ball",
@@ -70,14 +91,15 @@ def walks(walking_rows, data_dir) -> dict[str, dict[str, object]]:
             load = f.point_forces[:, foot, 2].sum(axis=1) / GRAVITY
             for a, b in strides(load, motion.rate_hz):
                 peaks_grf.append(vertical[a:b].max())
+                peaks_demand.append(demand[a:b].max())
                 peaks_ankle.append(f.torques_heading[a:b, 2 + side, 1].max())
         results[row["clip_id"]] = {
             "subject": row["subject"],
             "grf": peaks_grf,
+            "demand": peaks_demand,
             "ankle": peaks_ankle,
             "residual": np.linalg.norm(f.residual[:, :3], axis=1) / GRAVITY,
             "torque_max": float(np.abs(f.torques).max()),
-            "pelvis_range": float(np.ptp(motion.root_positions[:, 2])),
         }
     return results
 
@@ -94,11 +116,13 @@ def test_level_walking_matches_gait_laboratories(walks) -> None:
     assert checked >= 9
 
 
-def test_stylised_walks_bounce_and_stay_bounded(walks) -> None:
+def test_stylised_walks_get_the_force_their_bounce_demands(walks) -> None:
     for clip in STYLISED:
         result = walks[clip]
-        assert result["pelvis_range"] > 0.1
-        assert 1.0 <= np.median(result["grf"]) <= 2.5
+        grf, demand = np.median(result["grf"]), np.median(result["demand"])
+        assert demand > 1.6, f"{clip}: the kinematics demand only {demand:.2f} BW"
+        assert abs(grf - demand) < 0.10 * demand, f"{clip}: {grf:.2f} BW for {demand:.2f}"
+        assert grf <= 2.5
         assert 0.8 <= np.median(result["ankle"]) <= 2.5
 
 
