@@ -1,6 +1,6 @@
 """The wire codec: typed messages to msgpack frames and back, checking everything decoded.
 
-A message travels as ``[message, *buffers]`` (the bus adds the topic frame in front):
+A message travels as ``[message, *buffers]`` (on the bus the topic goes inside, below):
 
 - ``message``: **one** msgpack array of six elements,
   ``[type, version, seq, stamp_ns, source, payload]``. The first five are the envelope,
@@ -25,6 +25,16 @@ For example this 31-joint `Pose` is a single frame of 1,093 bytes::
       ["<f8", [3], <24 bytes>], ["<f8", [31, 4], <992 bytes>]]]
 
 It is plain msgpack: any msgpack tool reads it (``msgpack.unpackb(frame)``).
+
+On the bus the topic travels inside the message frame, as a seventh element in front:
+the **bus frame** ``[topic, type, version, seq, stamp_ns, source, payload]`` (`encode`
+with ``topic=``, `decode_bus`). A message is then one ZeroMQ frame (plus its buffers), and
+since msgpack spells a string's length before its bytes, the frame of every message on a
+topic starts with the same bytes, `topic_prefix` (``\\x97`` for the array, then the
+topic as msgpack str): ZeroMQ's prefix subscriptions on it match exact topics only.
+Bags keep the message frame without the topic (`split_topic`, `join_topic` convert, by
+byte slicing). A topic is an absolute name (it starts with ``/``) of at most
+`Limits.max_string_chars` characters, and is always spelled as the shortest msgpack str.
 
 Every array field has a fixed dtype and a shape with fixed or symbolic dimensions (``J``
 joints, ``N`` queries, ...; see `ARRAY_FIELDS`); a symbol must take the same value in every
@@ -92,8 +102,12 @@ __all__ = [
     "Limits",
     "ProtocolError",
     "decode",
+    "decode_bus",
     "decode_header",
     "encode",
+    "join_topic",
+    "split_topic",
+    "topic_prefix",
 ]
 
 Frame = bytes | bytearray | memoryview
@@ -503,9 +517,11 @@ def _frame_size(frame: object, index: int) -> int:
 
 
 def encode(
-    msg: Message, *, seq: int, stamp_ns: int, source: str, limits: Limits = DEFAULT_LIMITS
+    msg: Message, *, seq: int, stamp_ns: int, source: str, topic: str | None = None,
+    limits: Limits = DEFAULT_LIMITS
 ) -> list[Frame]:
-    """The frames ``[message, *buffers]`` of ``msg`` (layout in the module docstring).
+    """The frames ``[message, *buffers]`` of ``msg`` (layout in the module docstring), or
+    with ``topic`` the bus frames ``[bus frame, *buffers]``.
 
     Parameters
     ----------
@@ -518,6 +534,8 @@ def encode(
         Wall-clock publication time, ns.
     source : str
         The sending node's fully qualified name.
+    topic : str, optional
+        Put this topic in front, for the bus (`decode_bus` reads it).
     limits : Limits
         Checked here as `decode` will check them.
 
@@ -542,23 +560,36 @@ def encode(
             or not 0 <= seq <= _INT64_MAX or not _INT64_MIN <= stamp_ns <= _INT64_MAX
             or len(source) > longest):
         raise _header_error(seq, stamp_ns, source, longest)
+    if topic is not None and (type(topic) is not str or len(topic) > longest
+                              or not topic.startswith("/")):
+        _check_topic(topic, longest)
     to_wire = schema.to_wire
     most = limits.max_array_elements
     if to_wire is not None and schema.largest_fixed <= most:
         payload = to_wire(msg, longest, most)
         if payload is not None:
-            message: bytes = _ENCODE((schema.type_name, schema.version, seq, stamp_ns,
-                                      source, payload))
+            message: bytes = _ENCODE(
+                (schema.type_name, schema.version, seq, stamp_ns, source, payload)
+                if topic is None else
+                (topic, schema.type_name, schema.version, seq, stamp_ns, source, payload))
             if len(message) > limits.max_message_bytes:
                 raise _too_big(schema, len(message), limits)
             return [message]
     buffers: list[Frame] = []
     values = _encode_fields(schema, msg, buffers, limits)
-    message = _ENCODE((schema.type_name, schema.version, seq, stamp_ns, source, values))
+    message = _ENCODE((schema.type_name, schema.version, seq, stamp_ns, source, values)
+                      if topic is None else
+                      (topic, schema.type_name, schema.version, seq, stamp_ns, source, values))
     total = len(message) + sum(memoryview(frame).nbytes for frame in buffers)
     if total > limits.max_message_bytes:
         raise _too_big(schema, total, limits)
     return [message, *buffers]
+
+
+def _check_topic(topic: object, longest: int) -> None:
+    if type(topic) is not str or not topic.startswith("/") or len(topic) > longest:
+        raise ProtocolError(f"topic: expected an absolute name (starting with /) of at most "
+                            f"{longest} chars, got {_describe(topic)}")
 
 
 def _header_error(seq: object, stamp_ns: object, source: object, longest: int) -> ProtocolError:
@@ -720,13 +751,24 @@ class _Decoders:
         envelope: Any = tuple[str, int, seq, int64, text, msgspec.Raw]
         self.envelope = msgspec.msgpack.Decoder(envelope)
         most = limits.max_array_elements
-        self.types = {
-            name: _TypeDecoder(
-                schema, schema.version,
-                msgspec.msgpack.Decoder(_wire_type(schema, text, int64, strings, dim)),
-                schema.from_wire if schema.largest_fixed <= most else None)
-            for name, schema in _SCHEMAS.items()
-        }
+        self.types: dict[str, _TypeDecoder] = {}
+        self.bus: list[tuple[bytes, msgspec.msgpack.Decoder[Any], _FromWire]] = []
+        """``(type_and_version, decoder, from_wire)`` per fast-path type: a bus frame
+        whose type and version elements are spelled ``type_and_version`` is decoded by
+        one call of ``decoder``, which checks all seven elements as `split_topic` and the
+        envelope and payload decoders would check them one after the other."""
+        literal: Any = Literal
+        fixed_tuple: Any = tuple
+        for name, schema in _SCHEMAS.items():
+            wire: Any = _wire_type(schema, text, int64, strings, dim)
+            from_wire = schema.from_wire if schema.largest_fixed <= most else None
+            self.types[name] = _TypeDecoder(schema, schema.version,
+                                            msgspec.msgpack.Decoder(wire), from_wire)
+            if from_wire is not None:
+                whole = fixed_tuple[text, literal[name], literal[schema.version], seq, int64,
+                                    text, wire]
+                self.bus.append((_ENCODE(name) + _ENCODE(schema.version),
+                                 msgspec.msgpack.Decoder(whole), from_wire))
 
 
 def _wire_type(schema: _Schema, text: Any, int64: Any, strings: Any, dim: Any) -> Any:
@@ -909,6 +951,104 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         if msg is not None:
             return header, msg
     return header, _decode_fields(schema, values, frames[1:], limits)
+
+
+# ------------------------------------------------------------------------ bus frames
+
+_BUS_ARRAY = 0x97
+_MESSAGE_ARRAY = b"\x96"
+_FIXSTR, _STR8, _STR16 = 0xA0, 0xD9, 0xDA
+
+
+def topic_prefix(topic: str) -> bytes:
+    """The bytes every bus frame on ``topic`` starts with (what a SUB socket subscribes
+    to, for exactly this topic)."""
+    result: bytes = b"\x97" + _ENCODE(topic)
+    return result
+
+
+def join_topic(topic: str, message: Frame) -> bytes:
+    """The bus frame of a message frame (from `encode` without topic, or a bag)."""
+    _check_topic(topic, DEFAULT_LIMITS.max_string_chars)
+    view = memoryview(message)
+    if view[:1] != _MESSAGE_ARRAY:
+        raise ProtocolError(f"message (expected {_ENVELOPE_TEXT}): not a msgpack array of "
+                            f"{len(_HEADER_FIELDS) + 1} elements")
+    return b"".join((topic_prefix(topic), view[1:]))
+
+
+def _topic_span(frame: bytes) -> tuple[int, int]:
+    """Where the topic's UTF-8 bytes are in a bus frame: ``(start, end)``."""
+    lead = frame[1] if len(frame) > 1 and frame[0] == _BUS_ARRAY else -1
+    if _FIXSTR <= lead < _FIXSTR + 32:
+        start, size = 2, lead - _FIXSTR
+    elif lead == _STR8 and len(frame) > 2:
+        start, size = 3, frame[2]
+    elif lead == _STR16 and len(frame) > 3:
+        start, size = 4, int.from_bytes(frame[2:4], "big")
+    else:
+        raise ProtocolError(f"bus frame (expected [topic, {_ENVELOPE_TEXT[1:]}): does not "
+                            f"start with an array of 7 and a topic str")
+    if start + size > len(frame):
+        raise ProtocolError("bus frame: cut short inside the topic")
+    return start, start + size
+
+
+def split_topic(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> tuple[str, bytes]:
+    """The topic of a bus frame and the message frame it carries (a copy).
+
+    Raises
+    ------
+    ProtocolError
+        The frame does not start with ``[topic, ...`` or the topic is not an absolute
+        name within the string limit (nothing after the topic is looked at).
+    """
+    data = frame if type(frame) is bytes else bytes(frame)
+    start, end = _topic_span(data)
+    try:
+        topic = data[start:end].decode()
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(f"topic: not UTF-8 ({exc.reason})") from exc
+    _check_topic(topic, limits.max_string_chars)
+    return topic, _MESSAGE_ARRAY + data[end:]
+
+
+def decode_bus(frames: Sequence[Frame], *,
+               limits: Limits = DEFAULT_LIMITS) -> tuple[str, Header, Message]:
+    """The topic, header and message of bus frames ``[bus frame, *buffers]``.
+
+    A lone ``bytes`` frame of a `Pose`, `Features` or `Status` is decoded in one msgspec
+    call; anything else, or anything that fails there, goes through `split_topic` and
+    `decode`, which name the error.
+
+    Raises
+    ------
+    ProtocolError
+        As `split_topic` and `decode`.
+    """
+    if type(frames) is list and len(frames) == 1:
+        data = frames[0]
+        if (type(data) is bytes and len(data) <= limits.max_message_bytes
+                and data[:1] == b"\x97" and _FIXSTR <= data[1] < _FIXSTR + 32):
+            decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
+            after_topic = data[1] - _FIXSTR + 2
+            for spelled, decoder, from_wire in decoders.bus:
+                if data.startswith(spelled, after_topic):
+                    try:
+                        values = decoder.decode(data)
+                    except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
+                        break
+                    topic = values[0]
+                    msg = from_wire(values[6], limits.max_array_elements)
+                    if msg is None or not topic.startswith("/"):
+                        break
+                    header: Header = _new_header(Header, values[1:6])
+                    return topic, header, msg
+    if not frames:
+        raise ProtocolError("bus message has no frames")
+    topic, message = split_topic(frames[0], limits=limits)
+    header, msg = decode([message, *frames[1:]], limits=limits)
+    return topic, header, msg
 
 
 def _undecodable(message: Any, decoders: _Decoders, exc: Exception) -> ProtocolError:

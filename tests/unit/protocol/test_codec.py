@@ -226,6 +226,62 @@ def test_the_wire_layout_is_plain_msgpack() -> None:
          ["<f8", [3], msg.root_position.tobytes()], ["<f8", [2, 4], msg.rotations.tobytes()]]]
 
 
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+@pytest.mark.parametrize("topic", ["/t", "/mocap/pose", "/" + "n" * 40, "/" + "é" * 200])
+def test_bus_frames_round_trip_every_type(name: str, topic: str) -> None:
+    frames = encode(EXAMPLES[name], seq=5, stamp_ns=123, source="/test", topic=topic)  # type: ignore[arg-type]
+    assert bytes(frames[0]).startswith(codec.topic_prefix(topic))
+    got_topic, header, decoded = codec.decode_bus([bytes(f) for f in frames])
+    assert got_topic == topic
+    assert header == codec.Header(name, MESSAGE_TYPES[name].VERSION, 5, 123, "/test")
+    assert_same(EXAMPLES[name], decoded)
+    plain = encode(EXAMPLES[name], seq=5, stamp_ns=123, source="/test")  # type: ignore[arg-type]
+    assert codec.split_topic(frames[0]) == (topic, bytes(plain[0]))
+    assert codec.join_topic(topic, plain[0]) == bytes(frames[0])
+
+
+def test_the_bus_frame_is_the_topic_then_the_message() -> None:
+    msg = pose(2)
+    [frame] = encode(msg, seq=12, stamp_ns=-3, source="/streamer", topic="/mocap/pose")
+    assert msgpack.unpackb(frame) == ["/mocap/pose", *msgpack.unpackb(
+        encode(msg, seq=12, stamp_ns=-3, source="/streamer")[0])]
+
+
+def test_topic_prefixes_match_exact_topics_only() -> None:
+    frames = {topic: encode(pose(), seq=0, stamp_ns=0, source="/s", topic=topic)[0]
+              for topic in ("/a", "/ab", "/a/b", "/" + "a" * 31, "/" + "a" * 32, "/b")}
+    for topic, frame in frames.items():
+        matching = [t for t in frames if bytes(frame).startswith(codec.topic_prefix(t))]
+        assert matching == [topic]
+
+
+@pytest.mark.parametrize(("frame", "expected"), [
+    (b"", "does not start with an array of 7 and a topic str"),
+    (b"\x96\xa2/t", "does not start with an array of 7"),
+    (b"\x97\x01", "does not start with an array of 7 and a topic str"),
+    (b"\x97\xa5/abc", "cut short inside the topic"),
+    (b"\x97\xd9", "does not start with"),
+    (b"\x97\xa2\xff\xfe", "topic: not UTF-8"),
+    (b"\x97\xa3abc\xa4Pose", "topic: expected an absolute name"),
+    (b"\x97\xda\x13\x89/" + b"x" * 5000, "topic: expected an absolute name"),
+])
+def test_split_topic_names_what_is_wrong(frame: bytes, expected: str) -> None:
+    with pytest.raises(ProtocolError, match=expected):
+        codec.split_topic(frame)
+    with pytest.raises(ProtocolError, match=expected):
+        codec.decode_bus([frame])
+
+
+def test_topics_are_checked_when_encoding_and_joining() -> None:
+    with pytest.raises(ProtocolError, match="topic: expected an absolute name"):
+        encode(pose(), seq=0, stamp_ns=0, source="/s", topic="relative")
+    with pytest.raises(ProtocolError, match="topic: expected an absolute name"):
+        codec.join_topic("/" + "x" * 5000, encode(pose(), seq=0, stamp_ns=0, source="/s")[0])
+    bus_frame = encode(pose(), seq=0, stamp_ns=0, source="/s", topic="/t")[0]
+    with pytest.raises(ProtocolError, match="not a msgpack array of 6 elements"):
+        codec.join_topic("/t", bus_frame)
+
+
 FAST = [pose(), features(), status(), pose(0), pose(5, clip=""), pose(200),
         dataclasses.replace(status(), uptime_s=-0.0, detail="x" * 4096)]
 

@@ -10,7 +10,16 @@ import msgspec
 import numpy as np
 import pytest
 
-from protocol.codec import Header, Limits, ProtocolError, decode, decode_header, encode
+from protocol.codec import (
+    Header,
+    Limits,
+    ProtocolError,
+    decode,
+    decode_bus,
+    decode_header,
+    encode,
+    topic_prefix,
+)
 from tests.unit.protocol.test_codec import EXAMPLES, knn_request
 
 PACK = msgspec.msgpack.Encoder().encode
@@ -310,3 +319,77 @@ def test_bit_flips_decode_or_raise_protocol_error() -> None:
         assert dataclasses.is_dataclass(message)
     assert decoded + failed == PER_KIND
     assert failed > PER_KIND // 10 and decoded > 0
+
+
+# ------------------------------------------------------------------ the bus's decoder
+
+TOPIC = "/fuzz/topic"
+
+
+def on_bus(frames: Frames) -> Frames:
+    """The bus frames of message frames: the topic spliced in as the first element (the
+    bytes after the topic are exactly what `decode` got when the frame is an array of 6)."""
+    if not frames:
+        return frames
+    body = frames[0][1:] if frames[0][:1] == b"\x96" else frames[0]
+    return [topic_prefix(TOPIC) + body, *frames[1:]]
+
+
+def outcome(call: Callable[[], tuple[object, ...]]) -> tuple[str, object]:
+    """What a decoder gave, comparable across decoders: the error text, or the header
+    and the message's fields (arrays by dtype, shape and bytes)."""
+    try:
+        *front, message = call()
+    except ProtocolError as exc:
+        return "error", str(exc)
+    fields = {}
+    for field in dataclasses.fields(message):  # type: ignore[arg-type]
+        value = getattr(message, field.name)
+        fields[field.name] = ((value.dtype.str, value.shape, value.tobytes())
+                              if isinstance(value, np.ndarray) else (type(value), value))
+    return "decoded", (tuple(front[-1]), type(message), fields)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", sorted(MUST_FAIL))
+def test_bad_bus_frames_fail_as_decode_fails(name: str) -> None:
+    """The one-call fast path of `decode_bus` is never more lenient than `decode`, and
+    its errors are `decode`'s."""
+    seed = SEED + sorted(MUST_FAIL).index(name)
+    for number, frames in enumerate(cases(MUST_FAIL[name], seed)):
+        got = outcome(lambda: decode_bus(on_bus(frames), limits=LIMITS))  # noqa: B023
+        assert got[0] == "error", (name, number)
+        if frames and frames[0][:1] == b"\x96":
+            assert got == outcome(lambda: decode(frames, limits=LIMITS)), (name, number)  # noqa: B023
+
+
+@pytest.mark.timeout(120)
+def test_bit_flipped_bus_frames_decode_as_decode_does() -> None:
+    same = 0
+    for frames in cases(bit_flips, SEED - 2):
+        got = outcome(lambda: decode_bus(on_bus(frames), limits=LIMITS))  # noqa: B023
+        if frames[0][:1] == b"\x96":
+            assert got == outcome(lambda: decode(frames, limits=LIMITS))  # noqa: B023
+            same += 1
+    assert same > PER_KIND // 2
+
+
+@pytest.mark.timeout(120)
+def test_bit_flips_in_the_topic_give_another_topic_or_protocol_error() -> None:
+    rng = np.random.default_rng(SEED - 3)
+    message = bytes(encode(EXAMPLES["Pose"], seq=1, stamp_ns=1, source="/f")[0])  # type: ignore[arg-type]
+    frame = on_bus([message])[0]
+    original = outcome(lambda: decode([message]))
+    topics: set[str] = set()
+    for _ in range(PER_KIND):
+        data = bytearray(frame)
+        data[int(rng.integers(len(topic_prefix(TOPIC))))] ^= 1 << int(rng.integers(8))
+        try:
+            topic, _, _ = decode_bus([bytes(data)], limits=LIMITS)
+        except ProtocolError as exc:
+            assert str(exc)
+            continue
+        assert topic.startswith("/") and topic != TOPIC
+        assert outcome(lambda: decode_bus([bytes(data)], limits=LIMITS)[1:]) == original  # noqa: B023
+        topics.add(topic)
+    assert len(topics) > 10
