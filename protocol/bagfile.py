@@ -1,8 +1,9 @@
 """Bags: recorded bus traffic in MCAP files, frame for frame.
 
-A bag holds the wire frames of each message exactly as they travelled (the message frame
-and its buffer frames, everything after the topic frame; see `protocol.codec`), so
-playing it back republishes identical bytes. The layout, readable by standard MCAP tools:
+A bag holds the wire frames of each message as they travelled, the topic aside (the
+message frame and its buffer frames; on the bus the topic is the first element of the
+message frame, see `protocol.codec`), so playing it back republishes identical bytes.
+The layout, readable by standard MCAP tools:
 
 - profile ``torquematch``; one channel per (topic, message type, schema version), with
   message encoding ``msgpack`` and channel metadata ``message_type``, ``version`` and

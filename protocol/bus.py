@@ -3,13 +3,16 @@
 Topology. One proxy process (``torquematch bus``) binds two endpoints: publishers connect
 a PUB socket to ``BusEndpoints.publish`` (the proxy's XSUB) and subscribers a SUB socket
 to ``BusEndpoints.subscribe`` (its XPUB); libzmq's proxy forwards messages one way and
-subscriptions the other, in C. A message on the bus is ``[topic, message, *buffers]``:
-the topic name (UTF-8) and then the frames of `protocol.codec` (one msgpack frame with the
-envelope and the payload, plus a frame per big array), so most messages are two frames.
-Receiving reads frame by frame and checks ZeroMQ's "more" flag on each, so a message with
-a missing or an extra frame is reported as malformed instead of being mis-parsed or
-desynchronising the stream. Topics are exact: a subscriber to ``/mocap/pose`` never sees
-``/mocap/pose2`` (ZeroMQ matches prefixes; `Subscriber` drops the longer names).
+subscriptions the other, in C. A message on the bus is ``[bus frame, *buffers]``, the
+frames of `protocol.codec` with the topic inside the first (``[topic, type, version, seq,
+stamp_ns, source, payload]``), so most messages are one frame: every frame costs a send
+and a receive call in each process on the way, and one msgspec call decodes the topic,
+the envelope and the payload together. Receiving checks ZeroMQ's "more" flag on every
+frame, so a message with a missing or an extra frame is reported as malformed instead of
+being mis-parsed or desynchronising the stream. Topics are exact: a SUB socket subscribes
+to `protocol.codec.topic_prefix`, which spells the topic's length before its bytes, so a
+subscriber to ``/mocap/pose`` never sees ``/mocap/pose2``, and the proxy does not even
+send it.
 
 Services (``/index/knn``) do not go through the proxy: a `ServiceServer` binds a ROUTER
 socket at its own endpoint and `ServiceClient` connects a DEALER. A request is
@@ -63,8 +66,12 @@ from protocol.codec import (
     Limits,
     ProtocolError,
     decode,
+    decode_bus,
     decode_header,
     encode,
+    join_topic,
+    split_topic,
+    topic_prefix,
 )
 from protocol.messages import Message
 
@@ -325,6 +332,11 @@ _BASE_RECV = zmq.backend.Socket.recv
 draft routing_id/group options): half the cost of a send, a fifth less for a recv."""
 
 
+def _check_topic_name(topic: str) -> None:
+    if not topic.startswith("/"):
+        raise ValueError(f"topic {topic!r}: topics are absolute names like /mocap/pose")
+
+
 def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None:
     """One whole multipart message, or None if nothing is waiting.
 
@@ -360,6 +372,8 @@ class Received(NamedTuple):
 
 
 _new_received = tuple.__new__
+_UNSET = -1.0
+"""A deadline not yet computed (deadlines are monotonic-clock seconds, never negative)."""
 
 
 class Publisher:
@@ -382,7 +396,6 @@ class Publisher:
         _connect(self._socket, endpoints.publish, "publisher")
         self._socket.linger = PUBLISHER_LINGER_MS
         self._seq: dict[str, int] = {}
-        self._topics: dict[str, bytes] = {}
 
     def publish(self, topic: str, msg: Message, *, stamp_ns: int | None = None) -> int:
         """Encode and send ``msg`` on ``topic``; returns its sequence number.
@@ -390,32 +403,31 @@ class Publisher:
         ``stamp_ns`` defaults to ``time.time_ns()``. Raises `ProtocolError` if the message
         does not encode (nothing is sent then).
         """
-        seq = self._seq.get(topic, 0)
+        seq = self._seq.get(topic)
+        if seq is None:
+            _check_topic_name(topic)
+            seq = 0
         frames = encode(msg, seq=seq, stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
-                        source=self.source, limits=self.limits)
+                        source=self.source, topic=topic, limits=self.limits)
         self._seq[topic] = seq + 1
-        self._send(topic, frames)
+        if len(frames) == 1:
+            _BASE_SEND(self._socket, frames[0], _NOBLOCK)
+        else:
+            self._send(frames)
         return seq
 
     def publish_frames(self, topic: str, frames: Sequence[Frame]) -> None:
-        """Send already encoded ``[message, *buffers]`` as they are (bag replay)."""
+        """Send already encoded ``[message, *buffers]`` (frames of `encode` without a
+        topic, as bags keep them) on ``topic`` (bag replay)."""
         if not frames:
             raise ProtocolError("publish_frames: expected a message frame (and its buffers), "
                                 "got no frames")
-        self._send(topic, frames)
+        _check_topic_name(topic)
+        self._send([join_topic(topic, frames[0]), *frames[1:]])
 
-    def _send(self, topic: str, frames: Sequence[Frame]) -> None:
-        name = self._topics.get(topic)
-        if name is None:
-            if not topic.startswith("/"):
-                raise ValueError(f"topic {topic!r}: topics are absolute names like /mocap/pose")
-            name = self._topics[topic] = topic.encode()
+    def _send(self, frames: Sequence[Frame]) -> None:
         sock = self._socket
-        _BASE_SEND(sock, name, _MORE)
         last = len(frames) - 1
-        if last == 0 and type(frames[0]) is bytes:
-            _BASE_SEND(sock, frames[0], _NOBLOCK)
-            return
         for index, frame in enumerate(frames):
             flags = _NOBLOCK if index == last else _MORE
             if type(frame) is bytes:
@@ -438,7 +450,7 @@ class Subscriber:
     """Receives messages from the bus (a SUB socket connected to the proxy's XPUB).
 
     Subscribe to exact topics, or pass ``all_topics=True`` (``topic echo``, ``bag
-    record``). `receive` decodes; `receive_raw` returns the frames untouched.
+    record``). `receive` decodes; `receive_frames` returns the frames undecoded.
     """
 
     def __init__(self, endpoints: BusEndpoints, topics: Iterable[str] = (), *,
@@ -452,8 +464,9 @@ class Subscriber:
             endpoints.keys.secure_client(self._socket)
         _connect(self._socket, endpoints.subscribe, "subscriber")
         self._all = all_topics
-        self._frame_limit = limits.max_frames + 1
-        self._topics: dict[bytes, str] = {}
+        self._frame_limit = limits.max_frames
+        self._topics: dict[str, bytes] = {}
+        """The exact topics asked for, and the prefix subscribed to for each."""
         if all_topics:
             self._socket.subscribe(b"")
         for topic in topics:
@@ -467,42 +480,43 @@ class Subscriber:
     @property
     def topics(self) -> tuple[str, ...]:
         """The exact topics subscribed to."""
-        return tuple(self._topics.values())
+        return tuple(self._topics)
 
     def subscribe(self, topic: str) -> None:
         """Receive ``topic`` (an absolute name) from now on."""
-        if not topic.startswith("/"):
-            raise ValueError(f"topic {topic!r}: topics are absolute names like /mocap/pose")
-        name = topic.encode()
-        if name not in self._topics:
-            self._topics[name] = topic
+        _check_topic_name(topic)
+        if topic not in self._topics:
+            prefix = self._topics[topic] = topic_prefix(topic)
             if not self._all:
-                self._socket.subscribe(name)
+                self._socket.subscribe(prefix)
 
     def unsubscribe(self, topic: str) -> None:
         """Stop receiving ``topic``."""
-        name = topic.encode()
-        if self._topics.pop(name, None) is not None and not self._all:
-            self._socket.unsubscribe(name)
+        prefix = self._topics.pop(topic, None)
+        if prefix is not None and not self._all:
+            self._socket.unsubscribe(prefix)
 
-    def receive_frames(self, timeout_s: float | None = 0.0) -> tuple[str, list[zmq.Frame]] | None:
-        """The next message on a subscribed topic as ``(topic, frames after the topic)``,
-        undecoded (``zmq.Frame`` objects), or None after ``timeout_s`` (None waits
-        forever, 0 does not wait).
+    def receive_frames(self, timeout_s: float | None = 0.0) -> tuple[str, list[bytes]] | None:
+        """The next message on a subscribed topic as ``(topic, [message, *buffers])``,
+        undecoded (the frames of `protocol.codec.encode` without topic, as bags keep
+        them), or None after ``timeout_s`` (None waits forever, 0 does not wait).
 
         A message with more frames than a message may have comes back with
-        ``max_frames + 1`` frames, for `decode_frames` to reject.
+        ``max_frames + 1`` frames, for `decode` to reject. Frames that do not start with
+        a topic cannot be told apart from noise and are dropped (logged at debug level).
         """
-        got = self._take()
-        return got if got is not None else self._wait(timeout_s)
-
-    def receive_raw(self, timeout_s: float | None = 0.0) -> list[bytes] | None:
-        """The next message's frames ``[topic, message, *buffers]`` as bytes, undecoded
-        (``bag record``), or None after ``timeout_s``."""
-        got = self.receive_frames(timeout_s)
-        if got is None:
-            return None
-        return [got[0].encode(), *(frame.bytes for frame in got[1])]
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            frames = self._next(deadline)
+            if frames is None:
+                return None
+            try:
+                topic, message = split_topic(frames[0], limits=self.limits)
+            except ProtocolError as exc:
+                log.debug("dropped a message without a topic: %s", exc)
+                continue
+            if topic in self._topics or self._all:
+                return topic, [message, *(bytes(frame) for frame in frames[1:])]
 
     def receive(self, timeout_s: float | None = 0.0) -> Received | None:
         """The next decoded message, or None after ``timeout_s`` (None waits forever,
@@ -514,91 +528,74 @@ class Subscriber:
             The next message does not decode (it is consumed; the next call goes on with
             the message after it).
         """
-        got = self._take()
-        if got is None:
-            got = self._wait(timeout_s)
-            if got is None:
-                return None
-        topic, frames = got
-        try:
-            header, message = decode(frames, limits=self.limits)  # type: ignore[arg-type]
-        except ProtocolError as exc:
-            raise self._malformed(topic, frames, exc) from exc
-        return _new_received(Received, (topic, header, message))
+        deadline: float | None = _UNSET
+        while True:
+            frames = self._take()           # the clock is read only when nothing waits
+            if frames is None:
+                if deadline is _UNSET:
+                    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+                frames = self._next(deadline)
+                if frames is None:
+                    return None
+            try:
+                topic, header, message = decode_bus(frames, limits=self.limits)
+            except ProtocolError as exc:
+                malformed = self._malformed(frames, exc)
+                if malformed is None:
+                    continue
+                raise malformed from exc
+            if topic in self._topics or self._all:
+                return _new_received(Received, (topic, header, message))
 
-    def decode_frames(self, topic: str, frames: Sequence[Frame | zmq.Frame]) -> Received:
-        """Decode the frames after the topic, raising `MalformedMessage` naming ``topic``."""
+    def _malformed(self, frames: list[Any], exc: ProtocolError) -> MalformedMessage | None:
+        """The error for ``frames`` that did not decode, naming their topic and header if
+        those read; None for frames without a topic of ours (dropped)."""
         try:
-            header, message = decode(frames, limits=self.limits)  # type: ignore[arg-type]
-        except ProtocolError as exc:
-            raise self._malformed(topic, frames, exc) from exc
-        return Received(topic, header, message)
-
-    def _malformed(self, topic: str, frames: Sequence[Frame | zmq.Frame],
-                   exc: ProtocolError) -> MalformedMessage:
-        """The error for ``frames`` that did not decode, with their header if it reads."""
+            topic, message = split_topic(frames[0], limits=self.limits)
+        except ProtocolError:
+            log.debug("dropped a message without a topic: %s", exc)
+            return None
+        if topic not in self._topics and not self._all:
+            return None
         try:
-            header = decode_header(frames[0], limits=self.limits)  # type: ignore[arg-type]
-        except (ProtocolError, IndexError):
+            header = decode_header(message, limits=self.limits)
+        except ProtocolError:
             return MalformedMessage(topic, None, str(exc))
         return MalformedMessage(topic, header, str(exc))
 
-    def _wait(self, timeout_s: float | None) -> tuple[str, list[zmq.Frame]] | None:
-        """`_take` once a message comes, or None after ``timeout_s``."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    def _next(self, deadline: float | None) -> list[Any] | None:
+        """`_take` once a message comes, or None after ``deadline`` (monotonic s)."""
         while True:
+            got = self._take()
+            if got is not None:
+                return got
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 return None
-            if _wait_readable(self._socket, remaining):
-                got = self._take()
-                if got is not None:
-                    return got
+            _wait_readable(self._socket, remaining)
 
-    def _take(self) -> tuple[str, list[zmq.Frame]] | None:
-        """The next waiting message on a subscribed topic, without waiting (None when
-        nothing is waiting); messages on other topics are dropped.
+    def _take(self) -> list[Any] | None:
+        """The frames of the next waiting message, without waiting (None when nothing
+        is waiting): the bus frame as bytes, then any buffer frames as ``zmq.Frame``.
 
-        Reads frame by frame and checks each frame's "more" flag, so exactly the frames
-        of one message are taken (a topic frame alone gives no frames, too many give
-        ``max_frames + 1``); the usual two-frame message takes no loop.
+        Checks each frame's "more" flag (`zmq.Frame.more`, much cheaper in pyzmq than
+        the RCVMORE socket option), so exactly the frames of one message are taken; a
+        message with too many is drained and comes back with ``max_frames + 1``.
         """
         sock = self._socket
-        while True:
-            try:
-                first = _BASE_RECV(sock, _NOBLOCK, False)
-            except zmq.Again:
-                return None
-            frames: list[zmq.Frame] = []
-            if first.more:
+        try:
+            first = _BASE_RECV(sock, _NOBLOCK, False)
+        except zmq.Again:
+            return None
+        frames: list[Any] = [first.bytes]
+        if first.more:
+            frame = _BASE_RECV(sock, 0, False)
+            frames.append(frame)
+            while frame.more:
                 frame = _BASE_RECV(sock, 0, False)
-                frames.append(frame)
-                while frame.more:
-                    frame = _BASE_RECV(sock, 0, False)
-                    if len(frames) < self._frame_limit:
-                        frames.append(frame)
-            name = first.bytes
-            topic = self._topics.get(name) or self._wanted(name)
-            if topic is not None:
-                return topic, frames
-
-    def _wanted(self, name: bytes) -> str | None:
-        """The topic ``name`` as str if it is one we asked for (exact match), else None.
-
-        With ``all_topics``, any UTF-8 name starting with ``/`` up to the string limit;
-        other names cannot be topics and are dropped (logged at debug level).
-        """
-        topic = self._topics.get(name)
-        if topic is None and self._all:
-            try:
-                topic = name.decode()
-            except UnicodeDecodeError:
-                topic = None
-            if (topic is None or not topic.startswith("/")
-                    or len(topic) > self.limits.max_string_chars):
-                log.debug("dropped a message on the non-topic %r", name[:80])
-                return None
-        return topic
+                if len(frames) <= self._frame_limit:
+                    frames.append(frame)
+        return frames
 
     def close(self) -> None:
         self._socket.close(0)

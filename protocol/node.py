@@ -402,7 +402,7 @@ class FakeBus:
         self._queue.append((topic, [bytes(frame) for frame in frames]))
 
     def inject_frames(self, topic: str, frames: Sequence[bytes]) -> None:
-        """Queue raw frames after the topic frame (garbage welcome)."""
+        """Queue raw ``[message, *buffers]`` frames on ``topic`` (garbage welcome)."""
         self._queue.append((topic, list(frames)))
 
     def messages(self, topic: str) -> list[Message]:

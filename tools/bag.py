@@ -99,7 +99,7 @@ def _record(args: argparse.Namespace) -> int:
             log_time_ns = time.time_ns()
             topic, frames = received
             try:
-                header = decode_header(frames[0].bytes)
+                header = decode_header(frames[0])
             except ProtocolError as error:
                 malformed += 1
                 print(f"bag record: skipping a malformed message on {topic}: {error}",
@@ -107,7 +107,7 @@ def _record(args: argparse.Namespace) -> int:
                 continue
             bag.write(BagMessage(
                 topic=topic, message_type=header.type, version=header.version,
-                frames=tuple(frame.bytes for frame in frames), log_time_ns=log_time_ns,
+                frames=tuple(frames), log_time_ns=log_time_ns,
                 publish_time_ns=header.stamp_ns, sequence=header.seq,
             ))
     skipped = f", {malformed} malformed skipped" if malformed else ""

@@ -5,11 +5,11 @@ Bus path: real `Pose` messages (``--joints`` joints) encoded and sent by
 `Publisher.publish` in a publisher process, forwarded by a ``torquematch bus`` proxy
 process, received (every frame's "more" flag checked) and decoded (every field checked)
 by `Subscriber.receive` in a subscriber process. Raw paths: the same two processes also
-hold plain pyzmq PUB and SUB sockets that send and receive frames of the same sizes as the
-bus's two (topic, message) with the fastest plain calls, ``send(topic, SNDMORE)``,
-``send(message)``, ``recv()``, ``recv()`` (no codec, no checks): ``raw_pyzmq`` straight
-from PUB to SUB, ``raw_pyzmq_via_bus`` through the same proxy, which tells the cost of
-the proxy hop from the cost of the codec and checks.
+hold plain pyzmq PUB and SUB sockets that send and receive one frame of the size of the
+bus's (a pose is one bus frame, topic inside) with the fastest plain calls, ``send`` and
+``recv`` (no codec, no checks): ``raw_pyzmq`` straight from PUB to SUB,
+``raw_pyzmq_via_bus`` through the same proxy, which tells the cost of the proxy hop from
+the cost of the codec and checks.
 
 Each of ``--rounds`` rounds measures throughput on each path in turn, then latency on
 all paths interleaved. Throughput: the publisher sends as fast as it can for
@@ -23,7 +23,7 @@ are then dropped is taken from the subscriber, so the figure would measure the
 overload, not the bus. Latency: ``--count`` messages per path at ``--rate`` per second
 overall, in turn, so that all see the same load on a shared machine; one-way latency
 on the host-wide monotonic clock from before encoding to after decoding. Figures are
-medians over rounds. ``codec`` is `protocol.codec.encode` and `decode` of one pose, in
+medians over rounds. ``codec`` is `protocol.codec.encode` and `decode_bus` of one pose, in
 this process, best of several runs, measured before the processes start and again
 (``codec_after``) when they are done: a machine whose CPUs slow down under sustained
 load (shared or throttled virtual machines do, by up to half) shows it there, and the
@@ -61,7 +61,7 @@ import numpy as np
 import zmq
 
 from protocol.bus import BusEndpoints, Publisher, Subscriber
-from protocol.codec import decode, encode
+from protocol.codec import decode_bus, encode
 from protocol.messages import Pose
 from tools.arguments import positive_float, positive_int
 
@@ -119,8 +119,19 @@ def _with(pose: Pose, *, frame: int, time_ns: int) -> Pose:
                 root_position=pose.root_position, rotations=pose.rotations)
 
 
-def _raw_number(message: bytes) -> int:
-    return int.from_bytes(message[:8], "little", signed=True)
+RAW_KIND = 16
+"""A raw frame is ``/<path>/`` padded to 16 bytes, a kind byte, an int64, then padding."""
+RAW_POSE, RAW_LATENCY, RAW_END = b"ple"
+
+
+def _raw_frame(path: str, kind: int, number: int, size: int) -> bytes:
+    head = f"/{path}/".encode().ljust(RAW_KIND, b"_") + bytes([kind])
+    body = head + number.to_bytes(8, "little", signed=True)
+    return body + b"\0" * (size - len(body))
+
+
+def _raw_number(frame: bytes) -> int:
+    return int.from_bytes(frame[RAW_KIND + 1:RAW_KIND + 9], "little", signed=True)
 
 
 def _pin(cpus: set[int] | None) -> None:
@@ -200,13 +211,12 @@ def _subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
             recv = sock.recv
             while True:
                 try:
-                    topic = recv(zmq.NOBLOCK)
+                    body = recv(zmq.NOBLOCK)
                 except zmq.Again:
                     break
-                body = recv()
                 now = clock()
-                kind = topic.rpartition(b"/")[2]
-                if kind == b"pose":
+                kind = body[RAW_KIND]
+                if kind == RAW_POSE:
                     phase = _raw_number(body)
                     span = spans.get(phase)
                     if span is None:
@@ -215,7 +225,7 @@ def _subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
                     span[2] = now
                     if not span[0] % PROGRESS_EVERY:
                         progress.value = _progress(phase, span[0])
-                elif kind == b"latency":
+                elif kind == RAW_LATENCY:
                     seen.add(path)
                     stamp = _raw_number(body)
                     if stamp:
@@ -246,23 +256,17 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         sock.sndhwm = hwm
         sock.connect(endpoint)
     poses = _poses(joints)
-    size = len(encode(poses[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE)[0])
+    size = len(encode(poses[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE,
+                      topic=BUS_POSE)[0])
 
-    def raw_frames(path: str, kind: str, number: int) -> tuple[bytes, bytes]:
-        """A topic and a message frame of the bus's size that starts with ``number``."""
-        return (f"/{path}/{kind}".encode(),
-                number.to_bytes(8, "little", signed=True) + b"\0" * (size - 8))
-
-    def send_raw(path: str, kind: str, number: int) -> None:
-        topic, body = raw_frames(path, kind, number)
-        raws[path].send(topic, zmq.SNDMORE)
-        raws[path].send(body)
+    def send_raw(path: str, kind: int, number: int) -> None:
+        raws[path].send(_raw_frame(path, kind, number, size))
 
     def send_latency(path: str, stamp: int) -> None:
         if path == "bus":
             pub.publish(BUS_LATENCY, _with(poses[stamp % len(poses)], frame=0, time_ns=stamp))
         else:
-            send_raw(path, "latency", stamp)
+            send_raw(path, RAW_LATENCY, stamp)
 
     paths_all = ("bus", *RAW_PATHS)
     while not ready.is_set():
@@ -275,7 +279,7 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         while done.value != phase and time.monotonic() < end:
             pub.publish(BUS_END, _with(poses[0], frame=phase, time_ns=0))
             for path in raws:
-                send_raw(path, "end", phase)
+                send_raw(path, RAW_END, phase)
             time.sleep(0.05)
 
     sent: dict[int, int] = {}
@@ -287,7 +291,7 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         for path in order:
             time.sleep(0.2)
             sent[phase], paths[phase] = _flat_out(path, phase, seconds, poses, pub, raws,
-                                                  raw_frames, progress), path
+                                                  size, progress), path
             finish(phase)
             phase += 1
         start = time.monotonic()
@@ -307,12 +311,11 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
 
 
 def _flat_out(path: str, phase: int, seconds: float, poses: list[Pose], pub: Publisher,
-              raws: dict[str, zmq.Socket[Any]],
-              raw_frames: Callable[[str, str, int], tuple[bytes, bytes]],
+              raws: dict[str, zmq.Socket[Any]], size: int,
               progress: Synchronized[int]) -> int:
     """Send as fast as possible on ``path`` for ``seconds``, at most `WINDOW` messages
-    ahead of the subscriber; the number sent."""
-    send_batch = _sender(path, phase, poses, pub, raws, raw_frames)
+    ahead of the subscriber; the number sent (raw frames are ``size`` bytes)."""
+    send_batch = _sender(path, phase, poses, pub, raws, size)
     total = 0
     stop = time.monotonic() + seconds
     while time.monotonic() < stop:
@@ -327,8 +330,7 @@ def _flat_out(path: str, phase: int, seconds: float, poses: list[Pose], pub: Pub
 
 
 def _sender(path: str, phase: int, poses: list[Pose], pub: Publisher,
-            raws: dict[str, zmq.Socket[Any]],
-            raw_frames: Callable[[str, str, int], tuple[bytes, bytes]]) -> Callable[[], None]:
+            raws: dict[str, zmq.Socket[Any]], size: int) -> Callable[[], None]:
     """A function that sends `BATCH` throughput messages of ``phase`` on ``path``."""
     if path == "bus":
         batch = [_with(poses[i % len(poses)], frame=phase, time_ns=0) for i in range(BATCH)]
@@ -339,13 +341,11 @@ def _sender(path: str, phase: int, poses: list[Pose], pub: Publisher,
                 publish(BUS_POSE, pose)
 
         return send_poses
-    topic, body = raw_frames(path, "pose", phase)
+    body = _raw_frame(path, RAW_POSE, phase, size)
     send = raws[path].send
-    more = zmq.SNDMORE
 
     def send_frames() -> None:
         for _ in range(BATCH):
-            send(topic, more)
             send(body)
 
     return send_frames
@@ -424,12 +424,14 @@ def _measure(args: argparse.Namespace, spec: str, raw_endpoint: str,
 
 
 def _codec_costs(joints: int, *, number: int = 20_000, repeat: int = 5) -> dict[str, float]:
-    """µs per pose of `encode` and of `decode`, best of ``repeat`` runs of ``number``."""
+    """µs per pose of `encode` and of `decode_bus` (the bus's calls), best of ``repeat``
+    runs of ``number``."""
     pose = _poses(joints, 1)[0]
-    frames = encode(pose, seq=1, stamp_ns=time.time_ns(), source=SOURCE)
-    encoding = min(timeit.repeat(lambda: encode(pose, seq=1, stamp_ns=2, source=SOURCE),
-                                 number=number, repeat=repeat))
-    decoding = min(timeit.repeat(lambda: decode(frames), number=number, repeat=repeat))
+    frames = encode(pose, seq=1, stamp_ns=time.time_ns(), source=SOURCE, topic=BUS_POSE)
+    encoding = min(timeit.repeat(
+        lambda: encode(pose, seq=1, stamp_ns=2, source=SOURCE, topic=BUS_POSE),
+        number=number, repeat=repeat))
+    decoding = min(timeit.repeat(lambda: decode_bus(frames), number=number, repeat=repeat))
     return {"encode_us": round(encoding / number * 1e6, 2),
             "decode_us": round(decoding / number * 1e6, 2)}
 
@@ -460,8 +462,9 @@ def _path_figures(path: str, received: dict[str, Any], sent: dict[str, Any]) -> 
 
 
 def main(args: argparse.Namespace) -> int:
-    frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE)
-    sizes = [len(BUS_POSE), *(len(frame) for frame in frames)]
+    frames = encode(_poses(args.joints)[0], seq=1, stamp_ns=time.time_ns(), source=SOURCE,
+                    topic=BUS_POSE)
+    sizes = [len(frame) for frame in frames]
     cpus = _placement(args.pin)
     codec_before = _codec_costs(args.joints)
     try:

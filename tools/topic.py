@@ -216,7 +216,7 @@ def _list(args: argparse.Namespace) -> int:
                 continue
             topic, frames = received
             try:
-                header = decode_header(frames[0].bytes)
+                header = decode_header(frames[0])
             except (ProtocolError, IndexError):
                 malformed += 1
                 continue
@@ -284,7 +284,7 @@ def _hz(args: argparse.Namespace) -> int:
             if received is not None:
                 arrival = time.monotonic()
                 try:
-                    decode_header(received[1][0].bytes)
+                    decode_header(received[1][0])
                 except (ProtocolError, IndexError):
                     malformed += 1
                 else:

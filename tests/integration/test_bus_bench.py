@@ -20,7 +20,8 @@ def test_bench_bus_prints_json_figures(options: list[str]) -> None:
     report = json.loads(done.stdout)
     assert report["joints"] == 5 and report["rounds"] == 1
     assert report["transport"] == ("ipc" if options else "tcp loopback")
-    assert report["frame_bytes"][0] == len("/bench/pose") and len(report["frame_bytes"]) == 2
+    [size] = report["frame_bytes"]          # one frame a pose: topic, envelope, arrays
+    assert size > len("/bench/pose") + (5 * 4 + 3) * 8
     for codec in (report["codec"], report["codec_after"]):
         assert 0 < codec["encode_us"] < 1000 and 0 < codec["decode_us"] < 1000
     for path in ("bus", "raw_pyzmq", "raw_pyzmq_via_bus"):

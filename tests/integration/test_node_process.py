@@ -24,6 +24,7 @@ import zmq
 
 import nodes
 from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.codec import topic_prefix
 from protocol.messages import Pose, Status
 from tools.launch_engine.testing import Command, alive, free_bus, wait_until_gone
 
@@ -152,9 +153,10 @@ def test_garbage_on_its_topic_is_counted_and_the_node_keeps_working(
         with Subscriber(endpoints, ["/status", "/echo"]) as sub, \
                 Publisher(endpoints, source="/feeder") as pub:
             heartbeat(sub, "/echo1", 20, lambda s: s.state == "running")
-            garbage = [[b"/mocap/pose", b"\xc1\xc1"], [b"/mocap/pose"],
-                       [b"/mocap/pose", b"\x95\xa4Pose\x01\x00\x00\xa1x", b"\x96"],
-                       [b"/mocap/pose", *([b"z"] * 40)]]
+            topic = topic_prefix("/mocap/pose")
+            garbage = [[topic + b"\xc1\xc1"], [topic],
+                       [topic + b"\xa4Pose\x01\x00\x00\xa1x", b"\x96"],
+                       [topic, *([b"z"] * 40)]]
             for frames in garbage * 5:
                 raw.send_multipart(frames)
             echoed = None

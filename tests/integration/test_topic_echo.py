@@ -13,6 +13,7 @@ import pytest
 import zmq
 
 from protocol.bus import BusEndpoints, Publisher
+from protocol.codec import topic_prefix
 from protocol.messages import Pose, Status
 from tools.launch_engine.testing import Command, free_bus
 
@@ -45,7 +46,8 @@ class Feed:
         frame = 0
         while not self._stop.is_set():
             if frame % 5 == 4:
-                self._raw.send_multipart([b"/mocap/pose", b"\xc1 not msgpack", b"junk"])
+                self._raw.send_multipart([topic_prefix("/mocap/pose") + b"\xc1 not msgpack",
+                                          b"junk"])
             self._publisher.publish("/mocap/pose", _pose(frame))
             if frame % 25 == 0:
                 self._publisher.publish("/status", Status(

@@ -31,9 +31,10 @@ from protocol.bus import (
     Subscriber,
     is_local_endpoint,
 )
-from protocol.codec import ProtocolError, encode
+from protocol.codec import ProtocolError, encode, join_topic, topic_prefix
 from protocol.messages import KnnReply, KnnRequest, Message, Pose
 
+PACK = msgspec.msgpack.Encoder().encode
 EPHEMERAL = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
 
 
@@ -155,22 +156,23 @@ def test_malformed_messages_raise_and_do_not_desynchronise(proxy: BusProxy) -> N
     raw = zmq.Context.instance().socket(zmq.PUB)
     raw.linger = 0
     raw.connect(proxy.endpoints.publish)
-    good = [bytes(f) for f in encode(pose(9), seq=12, stamp_ns=0, source="/raw")]
+    good = [bytes(f) for f in encode(pose(9), seq=12, stamp_ns=0, source="/raw", topic="/t")]
     try:
         with Subscriber(proxy.endpoints, ["/t"]) as sub:
-            first_message(sub, lambda: raw.send_multipart([b"/t", *good]))
-            raw.send_multipart([b"/t"])
-            raw.send_multipart([b"/t", good[0][:-1]])
-            raw.send_multipart([b"/t", good[0], b"extra"])
-            raw.send_multipart([b"/t", *([b"x"] * 30)])
-            raw.send_multipart([b"/t", *good])
+            first_message(sub, lambda: raw.send_multipart(good))
+            raw.send_multipart([topic_prefix("/t")])
+            raw.send_multipart([good[0][:-1]])
+            raw.send_multipart([good[0], b"extra"])
+            raw.send_multipart([good[0], *([b"x"] * 30)])
+            raw.send_multipart(good)
             errors = []
             for _ in range(4):
                 with pytest.raises(MalformedMessage) as info:
                     sub.receive(2.0)
                 errors.append(info.value)
             assert all(e.topic == "/t" for e in errors)
-            assert "message has 0 frame(s)" in str(errors[0])
+            assert errors[0].header is None
+            assert "message: not valid msgpack" in str(errors[0])    # the topic, no more
             assert errors[1].header is not None and errors[1].header.seq == 12
             assert "seq 12 from '/raw': Pose payload: not valid msgpack" in str(errors[1])
             assert "1 buffer frame(s) but 0 referenced" in str(errors[2])
@@ -187,12 +189,15 @@ def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
         first_message(sub, lambda: pub.publish("/x", pose()))
         frames = encode(pose(5), seq=99, stamp_ns=1, source="/bag")
         pub.publish_frames("/y", frames)
-        raw = sub.receive_raw(2.0)
-        assert raw == [b"/y", *(bytes(f) for f in frames)] and len(raw) == 2
+        assert sub.receive_frames(2.0) == ("/y", [bytes(f) for f in frames])
         big = encode(request(rows=6000), seq=1, stamp_ns=1, source="/bag")
+        assert len(big) == 2
         pub.publish_frames("/y", big)
-        raw = sub.receive_raw(2.0)
-        assert raw == [b"/y", *(bytes(f) for f in big)] and len(raw) == 3
+        assert sub.receive_frames(2.0) == ("/y", [bytes(f) for f in big])
+        pub.publish_frames("/y", big)
+        got = sub.receive(2.0)
+        assert got is not None and got.topic == "/y" and got.header.source == "/bag"
+        assert isinstance(got.message, KnnRequest) and got.message.queries.shape == (6000, 3)
         with pytest.raises(ProtocolError, match="expected a message frame"):
             pub.publish_frames("/y", [])
         with pytest.raises(ValueError, match="topics are absolute"):
@@ -355,16 +360,25 @@ def test_all_topics_drops_names_that_cannot_be_topics(proxy: BusProxy) -> None:
     raw = zmq.Context.instance().socket(zmq.PUB)
     raw.linger = 0
     raw.connect(proxy.endpoints.publish)
-    good = [bytes(f) for f in encode(pose(4), seq=0, stamp_ns=0, source="/raw")]
+    message = bytes(encode(pose(4), seq=0, stamp_ns=0, source="/raw")[0])
     try:
         with Subscriber(proxy.endpoints, all_topics=True) as sub:
-            first_message(sub, lambda: raw.send_multipart([b"/warm", *good]))
-            for name in (b"\xff\xfe", b"no-slash", b"/" + b"x" * 5000):
-                raw.send_multipart([name, *good])
-            raw.send_multipart([b"/fine", *good])
-            got = sub.receive_raw(2.0)
-            while got is not None and got[0] == b"/warm":
-                got = sub.receive_raw(2.0)
-            assert got is not None and got[0] == b"/fine"
+            first_message(sub, lambda: raw.send(join_topic("/warm", message)))
+            after_topic = message[1:]
+            for spelled in (b"\xa2\xff\xfe", PACK("no-slash"), PACK("/" + "x" * 5000),
+                            b"\xa9/cut"):
+                raw.send(b"\x97" + spelled + after_topic)
+            raw.send(b"not a bus frame")
+            raw.send(message)                 # a message frame without its topic
+            raw.send(join_topic("/fine", message))
+            got = sub.receive_frames(2.0)
+            while got is not None and got[0] == "/warm":
+                got = sub.receive_frames(2.0)
+            assert got == ("/fine", [message])
+            raw.send(b"\x97" + PACK("no-slash") + after_topic)
+            raw.send(join_topic("/fine", message))
+            while (received := sub.receive(2.0)) is not None and received.topic == "/warm":
+                pass
+            assert received is not None and received.topic == "/fine"
     finally:
         raw.close()
