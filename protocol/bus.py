@@ -532,6 +532,8 @@ class Subscriber:
         while True:
             frames = self._take()           # the clock is read only when nothing waits
             if frames is None:
+                if timeout_s == 0.0:
+                    return None
                 if deadline is _UNSET:
                     deadline = None if timeout_s is None else time.monotonic() + timeout_s
                 frames = self._next(deadline)
