@@ -332,18 +332,13 @@ _BASE_RECV = zmq.backend.Socket.recv
 draft routing_id/group options): half the cost of a send, a fifth less for a recv."""
 
 
-def _check_topic_name(topic: str) -> None:
-    if not topic.startswith("/"):
-        raise ValueError(f"topic {topic!r}: topics are absolute names like /mocap/pose")
-
-
 def _receive_frames(sock: zmq.Socket[Any], limit: int) -> list[zmq.Frame] | None:
     """One whole multipart message, or None if nothing is waiting.
 
     Reads frame by frame, checking ``Frame.more`` (ZeroMQ's RCVMORE of that frame, much
     cheaper in pyzmq than the socket option), so every frame of the message and nothing
     of the next is read; a message with too many frames is drained and comes back as
-    ``limit + 1`` frames. The common two-frame message is read without a loop.
+    ``limit + 1`` frames. Messages of one or two frames are read without a loop.
     """
     try:
         first = _BASE_RECV(sock, _NOBLOCK, False)
@@ -372,8 +367,6 @@ class Received(NamedTuple):
 
 
 _new_received = tuple.__new__
-_UNSET = -1.0
-"""A deadline not yet computed (deadlines are monotonic-clock seconds, never negative)."""
 
 
 class Publisher:
@@ -401,12 +394,9 @@ class Publisher:
         """Encode and send ``msg`` on ``topic``; returns its sequence number.
 
         ``stamp_ns`` defaults to ``time.time_ns()``. Raises `ProtocolError` if the message
-        does not encode (nothing is sent then).
+        does not encode or ``topic`` is not an absolute name (nothing is sent then).
         """
-        seq = self._seq.get(topic)
-        if seq is None:
-            _check_topic_name(topic)
-            seq = 0
+        seq = self._seq.get(topic, 0)
         frames = encode(msg, seq=seq, stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
                         source=self.source, topic=topic, limits=self.limits)
         self._seq[topic] = seq + 1
@@ -422,7 +412,6 @@ class Publisher:
         if not frames:
             raise ProtocolError("publish_frames: expected a message frame (and its buffers), "
                                 "got no frames")
-        _check_topic_name(topic)
         self._send([join_topic(topic, frames[0]), *frames[1:]])
 
     def _send(self, frames: Sequence[Frame]) -> None:
@@ -464,7 +453,6 @@ class Subscriber:
             endpoints.keys.secure_client(self._socket)
         _connect(self._socket, endpoints.subscribe, "subscriber")
         self._all = all_topics
-        self._frame_limit = limits.max_frames
         self._topics: dict[str, bytes] = {}
         """The exact topics asked for, and the prefix subscribed to for each."""
         if all_topics:
@@ -483,8 +471,7 @@ class Subscriber:
         return tuple(self._topics)
 
     def subscribe(self, topic: str) -> None:
-        """Receive ``topic`` (an absolute name) from now on."""
-        _check_topic_name(topic)
+        """Receive ``topic`` (an absolute name, else `ProtocolError`) from now on."""
         if topic not in self._topics:
             prefix = self._topics[topic] = topic_prefix(topic)
             if not self._all:
@@ -528,14 +515,14 @@ class Subscriber:
             The next message does not decode (it is consumed; the next call goes on with
             the message after it).
         """
-        deadline: float | None = _UNSET
+        deadline = None
         while True:
             frames = self._take()           # the clock is read only when nothing waits
             if frames is None:
                 if timeout_s == 0.0:
                     return None
-                if deadline is _UNSET:
-                    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+                if deadline is None and timeout_s is not None:
+                    deadline = time.monotonic() + timeout_s
                 frames = self._next(deadline)
                 if frames is None:
                     return None
@@ -577,26 +564,12 @@ class Subscriber:
             _wait_readable(self._socket, remaining)
 
     def _take(self) -> list[Any] | None:
-        """The frames of the next waiting message, without waiting (None when nothing
-        is waiting): the bus frame as bytes, then any buffer frames as ``zmq.Frame``.
-
-        Checks each frame's "more" flag (`zmq.Frame.more`, much cheaper in pyzmq than
-        the RCVMORE socket option), so exactly the frames of one message are taken; a
-        message with too many is drained and comes back with ``max_frames + 1``.
-        """
-        sock = self._socket
-        try:
-            first = _BASE_RECV(sock, _NOBLOCK, False)
-        except zmq.Again:
-            return None
-        frames: list[Any] = [first.bytes]
-        if first.more:
-            frame = _BASE_RECV(sock, 0, False)
-            frames.append(frame)
-            while frame.more:
-                frame = _BASE_RECV(sock, 0, False)
-                if len(frames) <= self._frame_limit:
-                    frames.append(frame)
+        """The frames of the next waiting message (`_receive_frames`), without waiting
+        (None when nothing is waiting): the bus frame as bytes, then any buffer frames
+        as ``zmq.Frame``."""
+        frames: list[Any] | None = _receive_frames(self._socket, self.limits.max_frames)
+        if frames is not None:
+            frames[0] = frames[0].bytes
         return frames
 
     def close(self) -> None:

@@ -560,35 +560,38 @@ def encode(
             or not 0 <= seq <= _INT64_MAX or not _INT64_MIN <= stamp_ns <= _INT64_MAX
             or len(source) > longest):
         raise _header_error(seq, stamp_ns, source, longest)
-    if topic is not None and (type(topic) is not str or len(topic) > longest
-                              or not topic.startswith("/")):
+    if topic is not None:
         _check_topic(topic, longest)
     to_wire = schema.to_wire
     most = limits.max_array_elements
     if to_wire is not None and schema.largest_fixed <= most:
         payload = to_wire(msg, longest, most)
         if payload is not None:
-            message: bytes = _ENCODE(
-                (schema.type_name, schema.version, seq, stamp_ns, source, payload)
-                if topic is None else
-                (topic, schema.type_name, schema.version, seq, stamp_ns, source, payload))
+            message = _pack(topic, schema, seq, stamp_ns, source, payload)
             if len(message) > limits.max_message_bytes:
                 raise _too_big(schema, len(message), limits)
             return [message]
     buffers: list[Frame] = []
     values = _encode_fields(schema, msg, buffers, limits)
-    message = _ENCODE((schema.type_name, schema.version, seq, stamp_ns, source, values)
-                      if topic is None else
-                      (topic, schema.type_name, schema.version, seq, stamp_ns, source, values))
+    message = _pack(topic, schema, seq, stamp_ns, source, values)
     total = len(message) + sum(memoryview(frame).nbytes for frame in buffers)
     if total > limits.max_message_bytes:
         raise _too_big(schema, total, limits)
     return [message, *buffers]
 
 
+def _pack(topic: str | None, schema: _Schema, seq: int, stamp_ns: int, source: str,
+          payload: object) -> bytes:
+    """The message frame, or with ``topic`` the bus frame."""
+    packed: bytes = _ENCODE(
+        (schema.type_name, schema.version, seq, stamp_ns, source, payload) if topic is None
+        else (topic, schema.type_name, schema.version, seq, stamp_ns, source, payload))
+    return packed
+
+
 def _check_topic(topic: object, longest: int) -> None:
     if type(topic) is not str or not topic.startswith("/") or len(topic) > longest:
-        raise ProtocolError(f"topic: expected an absolute name (starting with /) of at most "
+        raise ProtocolError(f"topic: expected an absolute name like /mocap/pose of at most "
                             f"{longest} chars, got {_describe(topic)}")
 
 
@@ -962,14 +965,14 @@ _FIXSTR, _STR8, _STR16 = 0xA0, 0xD9, 0xDA
 
 def topic_prefix(topic: str) -> bytes:
     """The bytes every bus frame on ``topic`` starts with (what a SUB socket subscribes
-    to, for exactly this topic)."""
+    to, for exactly this topic). Raises `ProtocolError` if ``topic`` is not one."""
+    _check_topic(topic, DEFAULT_LIMITS.max_string_chars)
     result: bytes = b"\x97" + _ENCODE(topic)
     return result
 
 
 def join_topic(topic: str, message: Frame) -> bytes:
     """The bus frame of a message frame (from `encode` without topic, or a bag)."""
-    _check_topic(topic, DEFAULT_LIMITS.max_string_chars)
     view = memoryview(message)
     if view[:1] != _MESSAGE_ARRAY:
         raise ProtocolError(f"message (expected {_ENVELOPE_TEXT}): not a msgpack array of "

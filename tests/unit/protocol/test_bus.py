@@ -200,7 +200,7 @@ def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
         assert isinstance(got.message, KnnRequest) and got.message.queries.shape == (6000, 3)
         with pytest.raises(ProtocolError, match="expected a message frame"):
             pub.publish_frames("/y", [])
-        with pytest.raises(ValueError, match="topics are absolute"):
+        with pytest.raises(ProtocolError, match="topic: expected an absolute name"):
             pub.publish("relative", pose())
 
 
