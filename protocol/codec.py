@@ -583,9 +583,13 @@ def encode(
 def _pack(topic: str | None, schema: _Schema, seq: int, stamp_ns: int, source: str,
           payload: object) -> bytes:
     """The message frame, or with ``topic`` the bus frame."""
-    packed: bytes = _ENCODE(
-        (schema.type_name, schema.version, seq, stamp_ns, source, payload) if topic is None
-        else (topic, schema.type_name, schema.version, seq, stamp_ns, source, payload))
+    try:
+        packed: bytes = _ENCODE(
+            (schema.type_name, schema.version, seq, stamp_ns, source, payload) if topic is None
+            else (topic, schema.type_name, schema.version, seq, stamp_ns, source, payload))
+    except UnicodeEncodeError as exc:   # a lone surrogate, as from os.fsdecode
+        raise ProtocolError(f"{schema.type_name}: a str is not valid Unicode, "
+                            f"{_describe(exc.object)}") from exc
     return packed
 
 

@@ -272,6 +272,12 @@ def test_split_topic_names_what_is_wrong(frame: bytes, expected: str) -> None:
         codec.decode_bus([frame])
 
 
+def test_strings_that_are_not_unicode_fail_at_the_sender() -> None:
+    for msg in (dataclasses.replace(status(), detail="\udc80"), match(), skeleton()):
+        with pytest.raises(ProtocolError, match=f"{type(msg).__name__}: a str is not valid"):
+            encode(msg, seq=0, stamp_ns=0, source="/s\ud800")
+
+
 def test_topics_are_checked_when_encoding_and_joining() -> None:
     with pytest.raises(ProtocolError, match="topic: expected an absolute name"):
         encode(pose(), seq=0, stamp_ns=0, source="/s", topic="relative")
