@@ -8,7 +8,7 @@ export TORQUEMATCH_DATA ?= $(abspath ../shared/data)
 
 .PHONY: demo test lint
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml setup.py protocol/_posecodec.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'

@@ -55,16 +55,18 @@ generated from the message class (one set per `Limits`), which checks in C the s
 Python types, string and sequence lengths, dtypes, fixed dimensions and the byte size of
 fixed-shape arrays. Python is left with the symbolic dimensions, element counts, byte
 sizes of the other arrays and buffers, and wraps the bytes with ``np.ndarray`` (no copy).
-`Pose`, `Features` and `Status` (the high-rate messages) have a fast path each way with
-their fields unrolled; anything unusual for them (a list instead of an array, another
-dtype, a big array, buffer frames, tiny limits) takes the field-by-field reference path,
-which converts or raises the precise error. The unit tests hold the paths to the same
-results.
+The high-rate messages have fast paths: `Pose`, the one that streams at up to 100,000
+per second, is written and read whole in C (``protocol/_posecodec.c``, 0.4 and 1 µs
+against 2 and 3 µs in Python); `Features` and `Status` have a Python path each way with
+their fields unrolled. Anything unusual for them (a list instead of an array, another
+dtype, a big array, buffer frames, tiny limits, a non-ASCII string for the C reader)
+takes the field-by-field reference path, which converts or raises the precise error.
+The unit and fuzz tests hold the paths to the same bytes and results.
 
 Decoded arrays are **read-only**: an array inline in the message frame is a view of the
-bytes msgspec copies out of it (one memcpy), an array in a buffer frame a view of that
-frame itself (``np.array(x)`` gives a writable copy). Strings are ``str``;
-``tuple[str, ...]`` fields are tuples.
+bytes msgspec copies out of it (one memcpy) or, for a `Pose`, an array of its own; an
+array in a buffer frame is a view of that frame itself (``np.array(x)`` gives a writable
+copy). Strings are ``str``; ``tuple[str, ...]`` fields are tuples.
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ import msgpack
 import msgspec
 import numpy as np
 
+from protocol import _posecodec
 from protocol.messages import (
     FEATURE_SETS,
     MESSAGE_TYPES,
@@ -332,7 +335,7 @@ _CHECKS: dict[type[Any], Callable[[Any], None]] = {
 
 # ------------------------------------------------------------------------ fast paths
 #
-# One function each way per high-rate message class, fields unrolled: ``to_wire(msg,
+# Pose: in C, below. Features and Status: one function each way, fields unrolled: ``to_wire(msg,
 # longest, most)`` returns the payload values (exactly what the reference path
 # `_encode_fields` gives) or None when anything is unusual; ``from_wire(values, most)``
 # gets the payload tuple that the msgspec decoder has already checked and returns the
@@ -349,18 +352,10 @@ _MIN = _INT64_MIN
 _MAX = _INT64_MAX
 
 
-def _slots_of(cls: type[Any], *names: str) -> type[Any]:
-    """A plain class with the slot layout of the frozen dataclass ``cls``, whose fields
-    must be exactly ``names`` in order (so a changed message class fails at import
-    instead of mis-coding).
-
-    The fast paths skip ``__post_init__`` and the cross-field checks, so a class with
-    either is refused. A frozen dataclass's slots can only be filled through descriptor
-    calls (its ``__setattr__`` raises), which cost ~100 ns each; an instance of this
-    class takes plain attribute stores and then becomes a ``cls`` instance, identical to
-    one made by the constructor, by ``__class__`` assignment (allowed between classes of
-    the same layout, which is checked here).
-    """
+def _check_fast_fields(cls: type[Any], *names: str) -> None:
+    """Refuse a fast path for ``cls`` unless its fields are exactly ``names`` in order (so
+    a changed message class fails at import instead of mis-coding) and it has no
+    ``__post_init__`` or cross-field check (which the fast paths skip)."""
     actual = tuple(f.name for f in dataclasses.fields(cls))
     if actual != names:
         raise TypeError(f"the codec's fast path of {cls.__name__} is written for the fields "
@@ -368,6 +363,19 @@ def _slots_of(cls: type[Any], *names: str) -> type[Any]:
     if hasattr(cls, "__post_init__") or cls in _CHECKS:
         raise TypeError(f"the codec's fast path of {cls.__name__} would skip its checks; "
                         "drop it from _FAST")
+
+
+def _slots_of(cls: type[Any], *names: str) -> type[Any]:
+    """A plain class with the slot layout of the frozen dataclass ``cls``, whose fields
+    must be exactly ``names`` (`_check_fast_fields`).
+
+    A frozen dataclass's slots can only be filled through descriptor calls (its
+    ``__setattr__`` raises), which cost ~100 ns each; an instance of this class takes
+    plain attribute stores and then becomes a ``cls`` instance, identical to one made by
+    the constructor, by ``__class__`` assignment (allowed between classes of the same
+    layout, which is checked here).
+    """
+    _check_fast_fields(cls, *names)
     names_in_slots = vars(cls).get("__slots__")
     if names_in_slots is None:
         raise TypeError(f"the codec's fast path of {cls.__name__} needs a slots dataclass")
@@ -381,42 +389,14 @@ def _slots_of(cls: type[Any], *names: str) -> type[Any]:
     return slots
 
 
-_POSE_SLOTS = _slots_of(Pose, "skeleton", "clip", "frame", "time_ns", "root_position",
-                        "rotations")
-
-
-def _pose_to_wire(msg: Pose, longest: int, most: int) -> tuple[Any, ...] | None:
-    skeleton, clip, frame, time_ns = msg.skeleton, msg.clip, msg.frame, msg.time_ns
-    root, rotations = msg.root_position, msg.rotations
-    if (type(skeleton) is not str or len(skeleton) > longest
-            or type(clip) is not str or len(clip) > longest
-            or type(frame) is not int or not _MIN <= frame <= _MAX
-            or type(time_ns) is not int or not _MIN <= time_ns <= _MAX
-            or type(root) is not _ndarray or root.dtype is not _F8 or root.shape != (3,)
-            or type(rotations) is not _ndarray or rotations.dtype is not _F8):
-        return None
-    shape = rotations.shape
-    if len(shape) != 2 or shape[1] != 4 or shape[0] * 4 > most or shape[0] * 32 >= ZERO_COPY_BYTES:
-        return None
-    return (skeleton, clip, frame, time_ns, ("<f8", (3,), root.tobytes()),
-            ("<f8", shape, rotations.tobytes()))
-
-
-def _pose_from_wire(values: tuple[Any, ...], most: int) -> Pose | None:
-    skeleton, clip, frame, time_ns, root, rotations = values
-    shape, data = rotations[1], rotations[2]
-    joints = shape[0]
-    if type(data) is not bytes or len(data) != joints * 32 or joints * 4 > most:
-        return None
-    msg: Any = _new(_POSE_SLOTS)
-    msg.skeleton = skeleton
-    msg.clip = clip
-    msg.frame = frame
-    msg.time_ns = time_ns
-    msg.root_position = _ndarray((3,), _F8, root[2])
-    msg.rotations = _ndarray(shape, _F8, data)
-    msg.__class__ = Pose
-    return msg  # type: ignore[no-any-return]
+_POSE_FIELDS = ("skeleton", "clip", "frame", "time_ns", "root_position", "rotations")
+_check_fast_fields(Pose, *_POSE_FIELDS)
+_posecodec.setup(Pose, Header, tuple(vars(Pose)[name] for name in _POSE_FIELDS), _F8,
+                 ZERO_COPY_BYTES)
+_pose_frame = _posecodec.pose_frame
+_read_pose = _posecodec.read_pose
+"""`Pose` frames in C (protocol/_posecodec.c): the whole message or bus frame each way,
+or None for anything unusual, which then takes the reference path."""
 
 
 _FEATURES_SLOTS = _slots_of(Features, "skeleton", "clip", "frame", "time_ns", "com",
@@ -493,7 +473,6 @@ def _status_from_wire(values: tuple[Any, ...], most: int) -> Status:
 
 
 _FAST: dict[type[Any], tuple[_ToWire, _FromWire]] = {
-    Pose: (_pose_to_wire, _pose_from_wire),
     Features: (_features_to_wire, _features_from_wire),
     Status: (_status_to_wire, _status_from_wire),
 }
@@ -564,13 +543,17 @@ def encode(
         _check_topic(topic, longest)
     to_wire = schema.to_wire
     most = limits.max_array_elements
-    if to_wire is not None and schema.largest_fixed <= most:
+    message: bytes | None = None
+    if type(msg) is Pose:
+        message = _pose_frame(topic, seq, stamp_ns, source, msg, longest, most)
+    elif to_wire is not None and schema.largest_fixed <= most:
         payload = to_wire(msg, longest, most)
         if payload is not None:
             message = _pack(topic, schema, seq, stamp_ns, source, payload)
-            if len(message) > limits.max_message_bytes:
-                raise _too_big(schema, len(message), limits)
-            return [message]
+    if message is not None:
+        if len(message) > limits.max_message_bytes:
+            raise _too_big(schema, len(message), limits)
+        return [message]
     buffers: list[Frame] = []
     values = _encode_fields(schema, msg, buffers, limits)
     message = _pack(topic, schema, seq, stamp_ns, source, values)
@@ -934,6 +917,10 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
         raise ProtocolError(
             f"message of {total} bytes exceeds the limit of {limits.max_message_bytes}"
         )
+    if count == 1 and type(message) is bytes:
+        pose = _read_pose(message, False, limits.max_string_chars, limits.max_array_elements)
+        if pose is not None:
+            return pose[1], pose[2]
     decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
     try:
         envelope = decoders.envelope.decode(message)
@@ -1024,9 +1011,9 @@ def decode_bus(frames: Sequence[Frame], *,
                limits: Limits = DEFAULT_LIMITS) -> tuple[str, Header, Message]:
     """The topic, header and message of bus frames ``[bus frame, *buffers]``.
 
-    A lone ``bytes`` frame of a `Pose`, `Features` or `Status` is decoded in one msgspec
-    call; anything else, or anything that fails there, goes through `split_topic` and
-    `decode`, which name the error.
+    A lone ``bytes`` frame of a `Pose` is read in C, one of a `Features` or `Status` in
+    one msgspec call; anything else, or anything that fails there, goes through
+    `split_topic` and `decode`, which name the error.
 
     Raises
     ------
@@ -1035,6 +1022,10 @@ def decode_bus(frames: Sequence[Frame], *,
     """
     if type(frames) is list and len(frames) == 1:
         data = frames[0]
+        if type(data) is bytes and len(data) <= limits.max_message_bytes:
+            pose = _read_pose(data, True, limits.max_string_chars, limits.max_array_elements)
+            if pose is not None:
+                return pose
         if (type(data) is bytes and len(data) <= limits.max_message_bytes
                 and data[:1] == b"\x97" and _FIXSTR <= data[1] < _FIXSTR + 32):
             decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)

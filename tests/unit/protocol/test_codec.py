@@ -288,8 +288,8 @@ def test_topics_are_checked_when_encoding_and_joining() -> None:
         codec.join_topic("/t", bus_frame)
 
 
-FAST = [pose(), features(), status(), pose(0), pose(5, clip=""), pose(200),
-        dataclasses.replace(status(), uptime_s=-0.0, detail="x" * 4096)]
+FAST = [features(), status(), dataclasses.replace(status(), uptime_s=-0.0, detail="x" * 4096)]
+"""Messages of the Python fast paths (Pose's is in C: test_posecodec.py)."""
 
 
 @pytest.mark.parametrize("msg", FAST)
@@ -325,12 +325,8 @@ def test_fast_and_reference_decoders_agree(msg: object) -> None:
 
 
 @pytest.mark.parametrize(("msg", "why"), [
-    (pose(2, rotations=[[1, 0, 0, 0], [1, 0, 0, 0]]), "a list"),
-    (pose(2, rotations=np.ones((2, 4), dtype=np.float32)), "float32"),
-    (pose(2, root_position=np.ones(3, dtype=">f8")), "big-endian"),
-    (pose(2, frame=np.int64(3)), "numpy int"),
-    (pose(3000), "a zero-copy buffer"),
     (dataclasses.replace(status(), uptime_s=3), "an int for a float"),
+    (dataclasses.replace(features(), com=np.ones(3, dtype=">f8")), "big-endian"),
     (dataclasses.replace(features(), torques=np.zeros((10, 3), dtype=np.float32)), "float32"),
 ])
 def test_unusual_messages_take_the_reference_path(msg: object, why: str) -> None:
