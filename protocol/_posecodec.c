@@ -86,39 +86,24 @@ static char *put_int(char *out, long long v) {
     return put_big_endian(out, bits, (int)size - 1);
 }
 
-static Py_ssize_t str_header_size(Py_ssize_t n) {
-    return n < 32 ? 1 : n < 256 ? 2 : n < 65536 ? 3 : 5;
+/* msgpack str and bin: a fixstr below 32 bytes (str only), else an 8, 16 or 32-bit size. */
+typedef struct {
+    int fix, size8, size16, size32;
+} bytes_kind;
+
+static const bytes_kind STR = {0xa0, 0xd9, 0xda, 0xdb}, BIN = {-1, 0xc4, 0xc5, 0xc6};
+
+static Py_ssize_t bytes_size(bytes_kind kind, Py_ssize_t n) {
+    return (kind.fix >= 0 && n < 32 ? 1 : n < 256 ? 2 : n < 65536 ? 3 : 5) + n;
 }
 
-static char *put_str(char *out, const char *s, Py_ssize_t n) {
-    if (n < 32) {
-        *out++ = (char)(0xa0 | n);
-    } else if (n < 256) {
-        *out++ = (char)0xd9;
-        out = put_big_endian(out, (uint64_t)n, 1);
-    } else if (n < 65536) {
-        *out++ = (char)0xda;
-        out = put_big_endian(out, (uint64_t)n, 2);
+static char *put_bytes(char *out, bytes_kind kind, const void *data, Py_ssize_t n) {
+    if (kind.fix >= 0 && n < 32) {
+        *out++ = (char)(kind.fix | n);
     } else {
-        *out++ = (char)0xdb;
-        out = put_big_endian(out, (uint64_t)n, 4);
-    }
-    memcpy(out, s, (size_t)n);
-    return out + n;
-}
-
-static Py_ssize_t bin_header_size(Py_ssize_t n) { return n < 256 ? 2 : n < 65536 ? 3 : 5; }
-
-static char *put_bin(char *out, const void *data, Py_ssize_t n) {
-    if (n < 256) {
-        *out++ = (char)0xc4;
-        out = put_big_endian(out, (uint64_t)n, 1);
-    } else if (n < 65536) {
-        *out++ = (char)0xc5;
-        out = put_big_endian(out, (uint64_t)n, 2);
-    } else {
-        *out++ = (char)0xc6;
-        out = put_big_endian(out, (uint64_t)n, 4);
+        int width = n < 256 ? 1 : n < 65536 ? 2 : 4;
+        *out++ = (char)(width == 1 ? kind.size8 : width == 2 ? kind.size16 : kind.size32);
+        out = put_big_endian(out, (uint64_t)n, width);
     }
     memcpy(out, data, (size_t)n);
     return out + n;
@@ -196,42 +181,40 @@ static PyObject *pose_frame(PyObject *module, PyObject *const *args, Py_ssize_t 
     if (joints * 4 > most || rotation_bytes >= zero_copy_bytes)
         goto decline;
 
-    Py_ssize_t array_part = 1 + 4 + 1 + 1 + 2 + 24 +                    /* root */
-                            1 + 4 + 1 + int_size(joints) + 1 +           /* rotations */
-                            bin_header_size(rotation_bytes) + rotation_bytes;
-    Py_ssize_t size = 1 + (topic_s ? str_header_size(topic_n) + topic_n : 0) + 5 +
-                      int_size(pose_version) + int_size(seq) + int_size(stamp_ns) +
-                      str_header_size(source_n) + source_n + 1 +
-                      str_header_size(skeleton_n) + skeleton_n + str_header_size(clip_n) +
-                      clip_n + int_size(frame) + int_size(time_ns) + array_part;
+    Py_ssize_t array_part = 1 + 4 + 1 + 1 + bytes_size(BIN, 24) +              /* root */
+                            1 + 4 + 1 + int_size(joints) + 1 + bytes_size(BIN, rotation_bytes);
+    Py_ssize_t size = 1 + (topic_s ? bytes_size(STR, topic_n) : 0) + 5 + int_size(pose_version) +
+                      int_size(seq) + int_size(stamp_ns) + bytes_size(STR, source_n) + 1 +
+                      bytes_size(STR, skeleton_n) + bytes_size(STR, clip_n) + int_size(frame) +
+                      int_size(time_ns) + array_part;
     result = PyBytes_FromStringAndSize(NULL, size);
     if (result == NULL)
         goto done;
     char *out = PyBytes_AS_STRING(result);
     *out++ = (char)(topic_s ? 0x97 : 0x96);
     if (topic_s)
-        out = put_str(out, topic_s, topic_n);
-    out = put_str(out, "Pose", 4);
+        out = put_bytes(out, STR, topic_s, topic_n);
+    out = put_bytes(out, STR, "Pose", 4);
     out = put_int(out, pose_version);
     out = put_int(out, seq);
     out = put_int(out, stamp_ns);
-    out = put_str(out, source_s, source_n);
+    out = put_bytes(out, STR, source_s, source_n);
     *out++ = (char)0x96;
-    out = put_str(out, skeleton_s, skeleton_n);
-    out = put_str(out, clip_s, clip_n);
+    out = put_bytes(out, STR, skeleton_s, skeleton_n);
+    out = put_bytes(out, STR, clip_s, clip_n);
     out = put_int(out, frame);
     out = put_int(out, time_ns);
     *out++ = (char)0x93;
-    out = put_str(out, F8, 3);
+    out = put_bytes(out, STR, F8, 3);
     *out++ = (char)0x91;
     *out++ = 3;
-    out = put_bin(out, PyArray_DATA(root), 24);
+    out = put_bytes(out, BIN, PyArray_DATA(root), 24);
     *out++ = (char)0x93;
-    out = put_str(out, F8, 3);
+    out = put_bytes(out, STR, F8, 3);
     *out++ = (char)0x92;
     out = put_int(out, joints);
     *out++ = 4;
-    out = put_bin(out, PyArray_DATA(rotations), rotation_bytes);
+    out = put_bytes(out, BIN, PyArray_DATA(rotations), rotation_bytes);
     if (out != PyBytes_AS_STRING(result) + size) {   /* the size sums above are wrong */
         Py_CLEAR(result);
         PyErr_SetString(PyExc_SystemError, "pose_frame: frame size miscounted");
