@@ -241,13 +241,20 @@ static int array_of(reader *r, int n) {
     return 1;
 }
 
-static int length_of(reader *r, int bytes, Py_ssize_t *n) {
+static int big_endian_at(reader *r, int bytes, uint64_t *v) {
     if (r->end - r->at < bytes)
         return 0;
-    uint64_t v = 0;
+    *v = 0;
     for (int i = 0; i < bytes; i++)
-        v = v << 8 | r->at[i];
+        *v = *v << 8 | r->at[i];
     r->at += bytes;
+    return 1;
+}
+
+static int length_of(reader *r, int bytes, Py_ssize_t *n) {
+    uint64_t v;
+    if (!big_endian_at(r, bytes, &v) || v > (uint64_t)PY_SSIZE_T_MAX)
+        return 0;
     *n = (Py_ssize_t)v;
     return 1;
 }
@@ -269,12 +276,9 @@ static int int_at(reader *r, long long *out) {
     case 0xcf: case 0xd3: bytes = 8; break;
     default: return 0;
     }
-    if (r->end - r->at < bytes)
+    uint64_t v;
+    if (!big_endian_at(r, bytes, &v))
         return 0;
-    uint64_t v = 0;
-    for (int i = 0; i < bytes; i++)
-        v = v << 8 | r->at[i];
-    r->at += bytes;
     if (!is_signed) {
         if (v > (uint64_t)INT64_MAX)
             return 0;
