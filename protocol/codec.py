@@ -362,7 +362,7 @@ def _check_fast_fields(cls: type[Any], *names: str) -> None:
                         f"{names}, the class has {actual}")
     if hasattr(cls, "__post_init__") or cls in _CHECKS:
         raise TypeError(f"the codec's fast path of {cls.__name__} would skip its checks; "
-                        "drop it from _FAST")
+                        "drop the fast path")
 
 
 def _slots_of(cls: type[Any], *names: str) -> type[Any]:
@@ -1026,22 +1026,21 @@ def decode_bus(frames: Sequence[Frame], *,
             pose = _read_pose(data, True, limits.max_string_chars, limits.max_array_elements)
             if pose is not None:
                 return pose
-        if (type(data) is bytes and len(data) <= limits.max_message_bytes
-                and data[:1] == b"\x97" and _FIXSTR <= data[1] < _FIXSTR + 32):
-            decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
-            after_topic = data[1] - _FIXSTR + 2
-            for spelled, decoder, from_wire in decoders.bus:
-                if data.startswith(spelled, after_topic):
-                    try:
-                        values = decoder.decode(data)
-                    except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
-                        break
-                    topic = values[0]
-                    msg = from_wire(values[6], limits.max_array_elements)
-                    if msg is None or not topic.startswith("/"):
-                        break
-                    header: Header = _new_header(Header, values[1:6])
-                    return topic, header, msg
+            if data[:1] == b"\x97" and _FIXSTR <= data[1] < _FIXSTR + 32:
+                decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
+                after_topic = data[1] - _FIXSTR + 2
+                for spelled, decoder, from_wire in decoders.bus:
+                    if data.startswith(spelled, after_topic):
+                        try:
+                            values = decoder.decode(data)
+                        except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
+                            break
+                        topic = values[0]
+                        msg = from_wire(values[6], limits.max_array_elements)
+                        if msg is None or not topic.startswith("/"):
+                            break
+                        header: Header = _new_header(Header, values[1:6])
+                        return topic, header, msg
     if not frames:
         raise ProtocolError("bus message has no frames")
     topic, message = split_topic(frames[0], limits=limits)
