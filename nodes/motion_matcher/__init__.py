@@ -2,9 +2,18 @@
 subsequence DTW, lower-bound pruning, CCA spatial alignment, the distance S), shared by the
 live node and the offline tools.
 
-Modules: `dtw` (subsequence DTW, kernel and reference).
+Modules: `dtw` (subsequence DTW, kernel and reference), `spatial` (CCA, the distance S).
 """
 
 from .dtw import Alignment, subsequence_dtw, subsequence_dtw_reference
+from .spatial import CanonicalProjection, MotionDistance, fit_cca, motion_distance
 
-__all__ = ["Alignment", "subsequence_dtw", "subsequence_dtw_reference"]
+__all__ = [
+    "Alignment",
+    "CanonicalProjection",
+    "MotionDistance",
+    "fit_cca",
+    "motion_distance",
+    "subsequence_dtw",
+    "subsequence_dtw_reference",
+]
