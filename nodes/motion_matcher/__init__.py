@@ -2,17 +2,24 @@
 subsequence DTW, lower-bound pruning, CCA spatial alignment, the distance S), shared by the
 live node and the offline tools.
 
-Modules: `dtw` (subsequence DTW, kernel and reference), `spatial` (CCA, the distance S).
+Modules: `dtw` (subsequence DTW, kernel and reference), `bounds` (lower bounds, k best
+with pruning), `spatial` (CCA, the distance S).
 """
 
+from .bounds import KBest, envelope, k_best, lb_keogh, lb_kim
 from .dtw import Alignment, subsequence_dtw, subsequence_dtw_reference
 from .spatial import CanonicalProjection, MotionDistance, fit_cca, motion_distance
 
 __all__ = [
     "Alignment",
     "CanonicalProjection",
+    "KBest",
     "MotionDistance",
+    "envelope",
     "fit_cca",
+    "k_best",
+    "lb_keogh",
+    "lb_kim",
     "motion_distance",
     "subsequence_dtw",
     "subsequence_dtw_reference",
