@@ -90,6 +90,17 @@ def test_k_best_is_the_brute_force_answer(band: int | None) -> None:
             assert visited == feasible
 
 
+def test_a_bound_equal_to_the_cutoff_is_not_pruned() -> None:
+    """Candidate 1 (bound 0) sets the cut-off to 5; candidate 0 has bound = distance = 5
+    and wins the tie by index, so it must not be pruned, by either bound or by abandoning."""
+    X = np.zeros((1, 2))
+    pool = [np.array([[3.0, 4.0]]), np.array([[5.0, 0.0], [-5.0, 0.0]])]
+    assert lb_keogh(X, *envelope(pool[1])) == 0.0
+    assert lb_keogh(X, *envelope(pool[0])) == 5.0
+    assert k_best(X, pool, 1).indices == k_best_reference(X, pool, 1).indices == (0,)
+    assert k_best(np.zeros((3, 2)), pool, 1).indices == (0,)
+
+
 def test_pruning_saves_work_on_separated_candidates() -> None:
     rng = np.random.default_rng(14)
     target = rng.normal(size=(40, 6)).cumsum(axis=0)
