@@ -3,18 +3,22 @@ subsequence DTW, lower-bound pruning, CCA spatial alignment, the distance S), sh
 live node and the offline tools.
 
 Modules: `dtw` (subsequence DTW, kernel and reference), `bounds` (lower bounds, k best
-with pruning), `spatial` (CCA, the distance S).
+with pruning), `spatial` (CCA, the distance S), `spring` (the streaming match of a fixed
+segment, and the live formulation).
 """
 
 from .bounds import KBest, envelope, k_best, lb_keogh, lb_kim
 from .dtw import Alignment, subsequence_dtw, subsequence_dtw_reference
 from .spatial import CanonicalProjection, MotionDistance, fit_cca, motion_distance
+from .spring import SpringMatch, SpringMatcher
 
 __all__ = [
     "Alignment",
     "CanonicalProjection",
     "KBest",
     "MotionDistance",
+    "SpringMatch",
+    "SpringMatcher",
     "envelope",
     "fit_cca",
     "k_best",
