@@ -36,7 +36,8 @@ import numpy as np
 
 from .arrays import as_sequence, check_band
 
-_START, _DIAGONAL, _UP, _RIGHT = 0, 1, 2, 3   # back-pointers: (i−1, j−1), (i−1, j), (i, j−1)
+# back-pointers: the path starts here; it came from (i − 1, j − 1), (i − 1, j), (i, j − 1)
+_START, _DIAGONAL, _UP, _RIGHT = 0, 1, 2, 3
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
