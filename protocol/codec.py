@@ -951,7 +951,7 @@ def decode(frames: Sequence[Frame], *, limits: Limits = DEFAULT_LIMITS) -> tuple
 
 _BUS_ARRAY = 0x97
 _MESSAGE_ARRAY = b"\x96"
-_FIXSTR, _STR8, _STR16 = 0xA0, 0xD9, 0xDA
+_FIXSTR, _STR8, _STR16, _STR32 = 0xA0, 0xD9, 0xDA, 0xDB
 
 
 def topic_prefix(topic: str) -> bytes:
@@ -980,6 +980,8 @@ def _topic_span(frame: bytes) -> tuple[int, int]:
         start, size = 3, frame[2]
     elif lead == _STR16 and len(frame) > 3:
         start, size = 4, int.from_bytes(frame[2:4], "big")
+    elif lead == _STR32 and len(frame) > 5:
+        start, size = 6, int.from_bytes(frame[2:6], "big")
     else:
         raise ProtocolError(f"bus frame (expected [topic, {_ENVELOPE_TEXT[1:]}): does not "
                             f"start with an array of 7 and a topic str")
@@ -1026,7 +1028,7 @@ def decode_bus(frames: Sequence[Frame], *,
             pose = _read_pose(data, True, limits.max_string_chars, limits.max_array_elements)
             if pose is not None:
                 return pose
-            if data[:1] == b"\x97" and _FIXSTR <= data[1] < _FIXSTR + 32:
+            if len(data) > 1 and data[0] == _BUS_ARRAY and _FIXSTR <= data[1] < _FIXSTR + 32:
                 decoders = _DEFAULT_DECODERS if limits is DEFAULT_LIMITS else _decoders(limits)
                 after_topic = data[1] - _FIXSTR + 2
                 for spelled, decoder, from_wire in decoders.bus:

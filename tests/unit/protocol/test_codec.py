@@ -264,12 +264,44 @@ def test_topic_prefixes_match_exact_topics_only() -> None:
     (b"\x97\xa2\xff\xfe", "topic: not UTF-8"),
     (b"\x97\xa3abc\xa4Pose", "topic: expected an absolute name"),
     (b"\x97\xda\x13\x89/" + b"x" * 5000, "topic: expected an absolute name"),
+    (b"\x97", "does not start with an array of 7 and a topic str"),
+    (b"\x97\xa0", "topic: expected an absolute name"),
+    (b"\x97\xdb\x00\x00", "does not start with"),
+    (b"\x97\xdb\x00\x00\x00\x05/abc", "cut short inside the topic"),
 ])
 def test_split_topic_names_what_is_wrong(frame: bytes, expected: str) -> None:
     with pytest.raises(ProtocolError, match=expected):
         codec.split_topic(frame)
     with pytest.raises(ProtocolError, match=expected):
         codec.decode_bus([frame])
+
+
+@pytest.mark.parametrize("frames", [[bytes(f)] for f in (b"\x97", b"\x97\xa2", b"\x97\xd9",
+                                                         b"\x97\xda\x00")])
+def test_a_bus_frame_cut_short_in_its_first_bytes_is_a_protocol_error(
+        frames: list[bytes]) -> None:
+    with pytest.raises(ProtocolError, match=r"^bus frame"):
+        codec.decode_bus(frames)
+    with pytest.raises(ProtocolError, match=r"^bus frame"):
+        codec.decode_bus([bytearray(frames[0])])
+
+
+@pytest.mark.parametrize("topic", ["/t", "/mocap/pose", "/" + "n" * 40])
+def test_a_topic_in_any_msgpack_str_spelling_decodes_the_same_on_every_path(topic: str) -> None:
+    """str8/16/32 are valid msgpack for a short str: every frame type and every path
+    (the C reader takes ``bytes``, Python the others) gives the same answer."""
+    plain = bytes(encode(pose(2), seq=1, stamp_ns=2, source="/s")[0])
+    expected = decode([plain])
+    data = topic.encode()
+    spellings = [bytes([0xD9, len(data)]), b"\xda" + len(data).to_bytes(2, "big"),
+                 b"\xdb" + len(data).to_bytes(4, "big")]
+    for spelling in spellings:
+        frame = b"\x97" + spelling + data + plain[1:]
+        for given in (frame, bytearray(frame), memoryview(frame)):
+            got_topic, header, msg = codec.decode_bus([given])
+            assert got_topic == topic and header == expected[0], spelling
+            assert_same(expected[1], msg)
+        assert codec.split_topic(frame) == (topic, plain)
 
 
 def test_strings_that_are_not_unicode_fail_at_the_sender() -> None:
