@@ -1,15 +1,17 @@
-/* The Pose frame in C: the one message the bus carries at up to 100,000 per second.
+/* The Pose frame in C: the message the bus carries at the highest rate.
  *
  * `pose_frame` writes the message or bus frame of a Pose, byte for byte what the codec's
- * msgspec path writes; `read_pose` reads one back. Both only accelerate: anything not in
- * the common form (another dtype, a non-contiguous array, a non-ASCII string on reading,
- * a wider msgpack array header, trailing bytes, ...) returns None and the caller takes
- * the checked Python path, which converts or names the error. So `read_pose` accepts a
- * frame only if `protocol.codec.decode` accepts it too, with the same result; the unit
- * and fuzz tests hold it to that.
+ * reference path writes; `read_pose` reads one back from any contiguous buffer. Both only
+ * accelerate: anything not in the common form (another dtype, a non-contiguous array, a
+ * non-ASCII string on reading, a wider msgpack array header, trailing bytes, ...) returns
+ * None and the caller takes the checked Python path, which converts or names the error.
+ * So `read_pose` accepts a frame only if `protocol.codec.decode_reference` accepts it too,
+ * with the same result; the unit and fuzz tests hold it to that.
  *
- * The frame (see protocol/codec.py): [topic?, "Pose", version, seq, stamp_ns, source,
+ * The frame (see protocol/schema.py): [topic?, "Pose", version, seq, stamp_ns, source,
  *   [skeleton, clip, frame, time_ns, ["<f8", [3], bin 24], ["<f8", [J, 4], bin J*32]]]
+ * LAYOUT states the fields this file is written for; protocol.codec refuses to use it
+ * unless protocol/messages.py declares the same.
  *
  * Decoded arrays own their memory and are read-only, like the Python path's views.
  * Strings that repeat from one message to the next (topic, source, skeleton, clip) are
@@ -358,23 +360,8 @@ static PyObject *read_only_float64(int ndim, npy_intp *dims, const unsigned char
     return array;
 }
 
-/* read_pose(frame, bus, longest, most) -> (topic | None, Header, Pose) | None */
-static PyObject *read_pose(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
-    (void)module;
-    if (nargs != 4 || !PyBytes_CheckExact(args[0])) {
-        PyErr_SetString(PyExc_TypeError, "read_pose takes (bytes, bool, int, int)");
-        return NULL;
-    }
-    if (!ready())
-        return NULL;
-    int bus = PyObject_IsTrue(args[1]);
-    Py_ssize_t longest = PyLong_AsSsize_t(args[2]), most = PyLong_AsSsize_t(args[3]);
-    if (bus < 0 || ((longest == -1 || most == -1) && PyErr_Occurred()))
-        return NULL;
-    if (most < 3)                                     /* the root's 3 elements */
-        Py_RETURN_NONE;
-    reader r = {(const unsigned char *)PyBytes_AS_STRING(args[0]), NULL};
-    r.end = r.at + PyBytes_GET_SIZE(args[0]);
+/* The (topic | None, Header, Pose) of the frame in `r`, or None to decline. */
+static PyObject *pose_from(reader r, int bus, Py_ssize_t longest, Py_ssize_t most) {
     const char *topic_s = NULL, *kind_s, *source_s, *skeleton_s, *clip_s;
     Py_ssize_t topic_n = 0, kind_n, source_n, skeleton_n, clip_n, joints_n;
     long long version, seq, stamp_ns, frame, time_ns, three, joints, four;
@@ -442,6 +429,33 @@ done:
     return result;
 }
 
+/* read_pose(frame, bus, longest, most) -> (topic | None, Header, Pose) | None; `frame`
+ * is any object with a contiguous buffer (bytes, zmq.Frame, memoryview, bytearray). */
+static PyObject *read_pose(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
+    (void)module;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "read_pose takes (frame, bool, int, int)");
+        return NULL;
+    }
+    if (!ready())
+        return NULL;
+    int bus = PyObject_IsTrue(args[1]);
+    Py_ssize_t longest = PyLong_AsSsize_t(args[2]), most = PyLong_AsSsize_t(args[3]);
+    if (bus < 0 || ((longest == -1 || most == -1) && PyErr_Occurred()))
+        return NULL;
+    if (most < 3)                                     /* the root's 3 elements */
+        Py_RETURN_NONE;
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0) {
+        PyErr_Clear();                                /* the Python path names it */
+        Py_RETURN_NONE;
+    }
+    reader r = {(const unsigned char *)view.buf, (const unsigned char *)view.buf + view.len};
+    PyObject *result = pose_from(r, bus, longest, most);
+    PyBuffer_Release(&view);
+    return result;
+}
+
 /* ------------------------------------------------------------------------- module */
 
 /* setup(Pose, Header, field_descriptors, float64, zero_copy_bytes): the classes and
@@ -500,10 +514,23 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module_def = {
     PyModuleDef_HEAD_INIT, "protocol._posecodec",
-    "The Pose frame in C (see protocol.codec).", -1, methods,
+    "The Pose frame in C (see protocol.codec).", -1, methods, NULL, NULL, NULL, NULL,
 };
 
 PyMODINIT_FUNC PyInit__posecodec(void) {
     import_array();
-    return PyModule_Create(&module_def);
+    PyObject *module = PyModule_Create(&module_def);
+    if (module == NULL)
+        return NULL;
+    /* The Pose fields in wire order, as protocol.schema.Field.layout spells them. */
+    PyObject *layout = Py_BuildValue("((ss)(ss)(ss)(ss)(ss(i))(ss(si)))",
+                                     "skeleton", "str", "clip", "str", "frame", "int",
+                                     "time_ns", "int", "root_position", F8, 3,
+                                     "rotations", F8, "J", 4);
+    if (layout == NULL || PyModule_AddObject(module, "LAYOUT", layout) < 0) {
+        Py_XDECREF(layout);
+        Py_DECREF(module);
+        return NULL;
+    }
+    return module;
 }

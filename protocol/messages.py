@@ -15,14 +15,16 @@ Conventions (the whole project follows them; conversions happen at the input bou
   rotations[0]``. Joints without children are end sites: their rotation is always identity.
 
 Every message class carries ``TYPE`` and ``VERSION``; bump ``VERSION`` when a field changes
-meaning or layout. Array fields state shape, dtype and unit beside them.
+meaning or layout. Array fields declare their wire dtype and shape with `Array` (the codec
+derives its tables from these declarations, `protocol.schema`), and state the unit beside
+them; ``tuple[str, ...]`` fields declare their length with `Strings`.
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Annotated, ClassVar
 
 import numpy as np
 
@@ -36,6 +38,25 @@ elbows, knees and chest."""
 END_EFFECTORS = 5
 """``SEMANTIC_JOINTS[:END_EFFECTORS]`` are the end-effectors and the head (the 5-joint sets)."""
 
+_SEMANTIC = len(SEMANTIC_JOINTS)
+
+
+@dataclass(frozen=True, slots=True)
+class Array:
+    """The wire form of an array field: a little-endian numpy dtype string (``"<f8"``) and
+    a shape whose str dimensions are symbols (``"J"`` joints) that must take one value
+    across the fields of a message."""
+
+    dtype: str
+    shape: tuple[int | str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Strings:
+    """The wire form of a ``tuple[str, ...]`` field: its length is the symbol ``length``."""
+
+    length: str
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Skeleton:
@@ -45,11 +66,11 @@ class Skeleton:
     VERSION: ClassVar[int] = 1
 
     name: str                   # where it came from, e.g. "cmu_asfamc/02/02.asf"
-    joint_names: tuple[str, ...]  # J names; parents come before their children
-    parents: np.ndarray         # (J,) int32, parent index, -1 for the root at index 0
-    offsets: np.ndarray         # (J, 3) float64, metres, joint origin in the parent's frame
-    rest_rotations: np.ndarray  # (J, 4) float64, wxyz, joint frame in the parent's frame at rest
-    semantic: np.ndarray        # (10,) int32, joint index for each of SEMANTIC_JOINTS
+    joint_names: Annotated[tuple[str, ...], Strings("J")]  # parents come before children
+    parents: Annotated[np.ndarray, Array("<i4", ("J",))]  # parent index, -1 for the root (0)
+    offsets: Annotated[np.ndarray, Array("<f8", ("J", 3))]  # metres, origin in parent's frame
+    rest_rotations: Annotated[np.ndarray, Array("<f8", ("J", 4))]  # wxyz, in parent's frame
+    semantic: Annotated[np.ndarray, Array("<i4", (_SEMANTIC,))]  # index of SEMANTIC_JOINTS[i]
 
     def fingerprint(self) -> str:
         """A short content hash; poses and features name their skeleton by it."""
@@ -91,8 +112,8 @@ class Pose:
     clip: str                   # name of the clip or live source
     frame: int                  # frame index within the clip, at the published rate
     time_ns: int                # capture time since the start of the clip, ns
-    root_position: np.ndarray   # (3,) float64, metres, world frame
-    rotations: np.ndarray       # (J, 4) float64, wxyz, local joint rotations
+    root_position: Annotated[np.ndarray, Array("<f8", (3,))]  # metres, world frame
+    rotations: Annotated[np.ndarray, Array("<f8", ("J", 4))]  # wxyz, local joint rotations
 
 
 FEATURE_SETS: dict[str, int] = {
@@ -118,12 +139,12 @@ class Features:
     clip: str
     frame: int                  # output frame index
     time_ns: int                # capture time of this frame, ns
-    com: np.ndarray             # (3,) float64, metres, centre of mass (C3)
-    torques: np.ndarray         # (10, 3) float64, N·m/kg, at SEMANTIC_JOINTS
-    positions: np.ndarray       # (10, 3) float64, metres, at SEMANTIC_JOINTS
-    rotations: np.ndarray       # (10, 3) float64, radians, rotation vectors of local rotations
-    contact_force: np.ndarray   # (3,) float64, N/kg, total ground reaction force, heading frame
-    residual: np.ndarray        # (6,) float64, root force (N/kg) and moment (N·m/kg) unexplained
+    com: Annotated[np.ndarray, Array("<f8", (3,))]  # metres, centre of mass (C3)
+    torques: Annotated[np.ndarray, Array("<f8", (_SEMANTIC, 3))]  # N·m/kg, SEMANTIC_JOINTS
+    positions: Annotated[np.ndarray, Array("<f8", (_SEMANTIC, 3))]  # metres, SEMANTIC_JOINTS
+    rotations: Annotated[np.ndarray, Array("<f8", (_SEMANTIC, 3))]  # radians, rotation vectors
+    contact_force: Annotated[np.ndarray, Array("<f8", (3,))]  # N/kg, ground force, heading frame
+    residual: Annotated[np.ndarray, Array("<f8", (6,))]  # root force N/kg, moment N·m/kg
 
 
 def feature_vector(features: Features, name: str) -> np.ndarray:
@@ -154,7 +175,7 @@ class KnnRequest:
     request_id: int
     feature_set: str            # a key of FEATURE_SETS
     k: int                      # neighbours per query, >= 1
-    queries: np.ndarray         # (N, D) float32, D = FEATURE_SETS[feature_set]
+    queries: Annotated[np.ndarray, Array("<f4", ("N", "D"))]  # D = FEATURE_SETS[feature_set]
     deadline_ns: int            # wall-clock time after which the answer is useless
 
 
@@ -166,8 +187,8 @@ class KnnReply:
     VERSION: ClassVar[int] = 1
 
     request_id: int
-    distances: np.ndarray       # (N, k) float32, inf where fewer than k poses exist
-    rows: np.ndarray            # (N, k) int64, database pose rows, -1 where missing
+    distances: Annotated[np.ndarray, Array("<f4", ("N", "k"))]  # inf where fewer than k exist
+    rows: Annotated[np.ndarray, Array("<i8", ("N", "k"))]  # database pose rows, -1 if missing
     error: str
 
 
@@ -181,10 +202,10 @@ class Match:
     clip: str                   # the query stream
     frame: int                  # last query frame of the window
     time_ns: int
-    motions: tuple[str, ...]    # M database motion names, best first
-    labels: tuple[str, ...]     # M class labels ("" when unknown)
-    scores: np.ndarray          # (M,) float32, distance S, lower is closer
-    spans: np.ndarray           # (M, 2) int32, first and last aligned database frame
+    motions: Annotated[tuple[str, ...], Strings("M")]  # database motion names, best first
+    labels: Annotated[tuple[str, ...], Strings("M")]  # class labels ("" when unknown)
+    scores: Annotated[np.ndarray, Array("<f4", ("M",))]  # distance S, lower is closer
+    spans: Annotated[np.ndarray, Array("<i4", ("M", 2))]  # first, last aligned database frame
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -192,7 +213,7 @@ class Status:
     """A node's heartbeat on ``/status``."""
 
     TYPE: ClassVar[str] = "Status"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     node: str                   # fully qualified node name
     pid: int
@@ -201,6 +222,8 @@ class Status:
     sent: int
     dropped: int
     malformed: int
+    rejected: int = 0           # refused by a callback (`protocol.node.Rejected`)
+    errors: int = 0             # exceptions raised by callbacks: bugs
     state: str                  # "starting", "running", "stopping"
     detail: str                 # free text, e.g. the last error
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 
 import msgpack
 import msgspec
@@ -87,13 +88,11 @@ EXAMPLES = {
 }
 
 
-SCALAR_TYPES = {"str": str, "int": int, "float": float, "tuple[str, ...]": tuple}
-
-
 def assert_same(a: object, b: object) -> None:
     """Field-by-field equality of ``b`` (decoded) with ``a``, arrays bitwise (so NaN ==
     NaN) with shape; ``b``'s fields must have the declared types exactly."""
     assert type(a) is type(b)
+    hints = typing.get_type_hints(type(a))
     for field in dataclasses.fields(a):  # type: ignore[arg-type]
         left, right = getattr(a, field.name), getattr(b, field.name)
         if isinstance(right, np.ndarray):
@@ -102,7 +101,8 @@ def assert_same(a: object, b: object) -> None:
             assert right.tobytes() == expected.tobytes(), field.name
         else:
             assert left == right, field.name
-            assert type(right) is SCALAR_TYPES[str(field.type)], field.name
+            declared = hints[field.name]
+            assert type(right) is (typing.get_origin(declared) or declared), field.name
 
 
 def round_trip(msg: object, **kwargs: object) -> tuple[codec.Header, object]:
@@ -320,86 +320,7 @@ def test_topics_are_checked_when_encoding_and_joining() -> None:
         codec.join_topic("/t", bus_frame)
 
 
-FAST = [features(), status(), dataclasses.replace(status(), uptime_s=-0.0, detail="x" * 4096)]
-"""Messages of the Python fast paths (Pose's is in C: test_posecodec.py)."""
-
-
-@pytest.mark.parametrize("msg", FAST)
-def test_fast_and_reference_encoders_agree(msg: object) -> None:
-    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    assert schema.to_wire is not None
-    fast = schema.to_wire(msg, DEFAULT_LIMITS.max_string_chars, DEFAULT_LIMITS.max_array_elements)
-    assert fast is not None
-    reference = codec._encode_fields(schema, msg, [], DEFAULT_LIMITS)  # type: ignore[arg-type]
-    assert PACK(fast) == PACK(reference)
-
-
-@pytest.mark.parametrize("msg", FAST)
-def test_fast_and_reference_decoders_agree(msg: object) -> None:
-    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    entry = codec._DEFAULT_DECODERS.types[schema.type_name]
-    message = encode(msg, seq=0, stamp_ns=0, source="/t")[0]  # type: ignore[arg-type]
-    values = entry.payload.decode(codec._DEFAULT_DECODERS.envelope.decode(message)[5])
-    assert entry.from_wire is not None
-    fast = entry.from_wire(values, DEFAULT_LIMITS.max_array_elements)
-    reference = codec._decode_fields(schema, values, [], DEFAULT_LIMITS)
-    assert fast is not None
-    assert_same(reference, fast)
-    assert_same(msg, fast)
-    for field in dataclasses.fields(fast):
-        value = getattr(fast, field.name)
-        if isinstance(value, np.ndarray):
-            assert not value.flags.writeable, field.name
-    first = dataclasses.fields(fast)[0].name
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        setattr(fast, first, "changed")
-    assert getattr(dataclasses.replace(fast, **{first: "x"}), first) == "x"
-
-
-@pytest.mark.parametrize(("msg", "why"), [
-    (dataclasses.replace(status(), uptime_s=3), "an int for a float"),
-    (dataclasses.replace(features(), com=np.ones(3, dtype=">f8")), "big-endian"),
-    (dataclasses.replace(features(), torques=np.zeros((10, 3), dtype=np.float32)), "float32"),
-])
-def test_unusual_messages_take_the_reference_path(msg: object, why: str) -> None:
-    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    assert schema.to_wire is not None
-    assert schema.to_wire(msg, DEFAULT_LIMITS.max_string_chars,
-                          DEFAULT_LIMITS.max_array_elements) is None, why
-    _, decoded = round_trip(msg)
-    assert_same(msg, decoded)
-
-
-def test_fast_paths_refuse_classes_they_cannot_fill_faithfully() -> None:
-    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
-    class Checked:
-        a: int
-
-        def __post_init__(self) -> None:
-            if self.a < 0:
-                raise ValueError("a < 0")
-
-    @dataclasses.dataclass(frozen=True, kw_only=True)
-    class WithDict:
-        a: int
-
-    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
-    class Plain:
-        a: int
-
-    with pytest.raises(TypeError, match="would skip its checks"):
-        codec._slots_of(Checked, "a")
-    with pytest.raises(TypeError, match=r"written for the fields \('b',\)"):
-        codec._slots_of(Plain, "b")
-    with pytest.raises(TypeError, match="needs a slots dataclass"):
-        codec._slots_of(WithDict, "a")
-    built = object.__new__(codec._slots_of(Plain, "a"))
-    built.a = 3
-    built.__class__ = Plain
-    assert built == Plain(a=3)
-
-
-def test_tight_limits_bypass_the_fast_paths() -> None:
+def test_tight_limits_hold_for_fixed_shape_arrays_and_strings() -> None:
     limits = Limits(max_array_elements=12)
     with pytest.raises(ProtocolError, match=r"Features\.torques: 30 elements exceed the limit"):
         encode(features(), seq=0, stamp_ns=0, source="/t", limits=limits)

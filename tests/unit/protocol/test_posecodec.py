@@ -1,9 +1,8 @@
 """The Pose frame in C (protocol/_posecodec.c) against the codec's reference path.
 
-`pose_frame` must write exactly the bytes of the reference encoder, and `read_pose` must
-either decline (None) or give exactly what the reference decoder gives: never accept a
-frame the reference path rejects. The reference path is the codec with the C reader
-switched off.
+`encode` must write exactly the bytes of `encode_reference` (or fail the same way), and
+`decode` and `decode_bus` must give exactly what `decode_reference` and
+`decode_bus_reference` give, results and errors, for every frame and every kind of buffer.
 """
 
 from __future__ import annotations
@@ -12,59 +11,69 @@ import dataclasses
 import gc
 import sys
 import tracemalloc
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
 
 from protocol import codec
-from protocol.codec import DEFAULT_LIMITS, Header, Limits, ProtocolError, decode, decode_bus, encode
+from protocol.codec import (
+    DEFAULT_LIMITS,
+    Header,
+    Limits,
+    ProtocolError,
+    decode,
+    decode_bus,
+    decode_bus_reference,
+    decode_reference,
+    encode,
+    encode_reference,
+)
 from protocol.messages import Pose
 from tests.unit.protocol.test_codec import assert_same, pose
 
-LONGEST, MOST = DEFAULT_LIMITS.max_string_chars, DEFAULT_LIMITS.max_array_elements
-SCHEMA = codec._SCHEMAS_BY_CLASS[Pose]
+pytestmark = pytest.mark.skipif(not codec.ACCELERATED,
+                                reason="the C Pose codec is not built or is switched off")
+
 INTS = [0, 1, 31, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1,
         -1, -32, -33, -128, -129, -32768, -32769, -(2**31), -(2**31) - 1, -(2**63)]
 TEXTS = ["", "a", "x" * 31, "x" * 32, "x" * 255, "x" * 256, "x" * 4096, "gelenk-é", "🦴" * 3]
 TOPICS = [None, "/t", "/mocap/pose", "/" + "t" * 40, "/" + "t" * 300]
 
 
-def reference_frame(msg: Pose, topic: str | None, seq: int, stamp_ns: int, source: str) -> bytes:
-    """The frame of the reference encoder (field by field, then msgspec)."""
-    values = codec._encode_fields(SCHEMA, msg, [], DEFAULT_LIMITS)
-    return codec._pack(topic, SCHEMA, seq, stamp_ns, source, values)
-
-
-def reference_decode(frame: bytes, bus: bool, limits: Limits = DEFAULT_LIMITS,
-                     ) -> tuple[str, object]:
-    """What the codec without the C reader gives: ("error", text) or ("decoded", ...)."""
-    saved = codec._read_pose
-    codec._read_pose = lambda *args: None
+def outcome(call: Callable[[], object]) -> tuple[str, object]:
+    """("error", text) or ("value", result) of ``call``."""
     try:
-        if bus:
-            topic, header, msg = decode_bus([frame], limits=limits)
-        else:
-            topic, (header, msg) = None, decode([frame], limits=limits)
+        return "value", call()
     except ProtocolError as exc:
         return "error", str(exc)
-    finally:
-        codec._read_pose = saved
-    return "decoded", (topic, header, msg)
-
-
-def c_read(frame: bytes, bus: bool, limits: Limits = DEFAULT_LIMITS) -> object:
-    return codec._read_pose(frame, bus, limits.max_string_chars, limits.max_array_elements)
 
 
 def same_result(got: object, expected: object) -> None:
-    """``got`` (from `read_pose`) is ``expected`` (from `reference_decode`), types too."""
+    """Decoded ``(topic?, Header, Pose)`` results are equal, types of every value too."""
     assert isinstance(got, tuple) and isinstance(expected, tuple)
-    topic, header, msg = got
-    assert type(topic) is type(expected[0]) and topic == expected[0]
-    assert type(header) is Header and header == expected[1]
-    assert all(type(a) is type(b) for a, b in zip(header, expected[1], strict=True))
-    assert_same(expected[2], msg)
+    assert len(got) == len(expected)
+    if len(got) == 3:
+        assert type(got[0]) is type(expected[0]) and got[0] == expected[0]
+    header, msg = got[-2:]
+    assert type(header) is Header and header == expected[-2]
+    assert all(type(a) is type(b) for a, b in zip(header, expected[-2], strict=True))
+    assert_same(expected[-1], msg)
+
+
+def assert_decoders_agree(frame: bytes, bus: bool, limits: Limits = DEFAULT_LIMITS) -> str:
+    """`decode_bus`/`decode` of ``frame``, as every kind of buffer, equals the reference;
+    returns "value" or "error"."""
+    fast, reference = (decode_bus, decode_bus_reference) if bus else (decode, decode_reference)
+    expected = outcome(lambda: reference([frame], limits=limits))
+    for given in (frame, bytearray(frame), memoryview(frame)):
+        got = outcome(lambda: fast([given], limits=limits))  # noqa: B023
+        assert got[0] == expected[0], (frame, got, expected)
+        if got[0] == "error":
+            assert got == expected
+        else:
+            same_result(got[1], expected[1])
+    return expected[0]
 
 
 def poses() -> Iterator[tuple[Pose, int, int, str]]:
@@ -81,46 +90,45 @@ def poses() -> Iterator[tuple[Pose, int, int, str]]:
 def test_pose_frames_are_the_reference_encoders_bytes(topic: str | None) -> None:
     count = 0
     for msg, seq, stamp_ns, source in poses():
-        got = codec._pose_frame(topic, seq, stamp_ns, source, msg, LONGEST, MOST)
-        assert got == reference_frame(msg, topic, seq, stamp_ns, source), (msg, seq, stamp_ns)
-        assert encode(msg, seq=seq, stamp_ns=stamp_ns, source=source, topic=topic) == [got]
+        got = encode(msg, seq=seq, stamp_ns=stamp_ns, source=source, topic=topic)
+        expected = encode_reference(msg, seq=seq, stamp_ns=stamp_ns, source=source, topic=topic)
+        assert got == expected, (msg, seq, stamp_ns)
+        assert len(got) == 1 and type(got[0]) is bytes
         count += 1
     assert count == 5 + len(INTS) + len(TEXTS)
 
 
 @pytest.mark.parametrize("topic", TOPICS)
-def test_read_pose_gives_what_the_reference_decoder_gives(topic: str | None) -> None:
-    read = declined = 0
+def test_pose_frames_read_as_the_reference_decoder_reads_them(topic: str | None) -> None:
     for msg, seq, stamp_ns, source in poses():
-        frame = reference_frame(msg, topic, seq, stamp_ns, source)
-        outcome, expected = reference_decode(frame, topic is not None)
-        assert outcome == "decoded"
-        got = c_read(frame, topic is not None)
-        if not all(text.isascii() for text in (msg.skeleton, msg.clip, source)):
-            assert got is None            # non-ASCII strings are left to msgspec
-            declined += 1
-            continue
-        same_result(got, expected)
-        read += 1
-    assert read > 30 and declined == 2
+        frame = bytes(encode_reference(msg, seq=seq, stamp_ns=stamp_ns, source=source,
+                                       topic=topic)[0])
+        assert assert_decoders_agree(frame, topic is not None) == "value"
+        if topic is None:
+            assert_same(msg, decode([frame])[1])
+        else:
+            got_topic, _, decoded = decode_bus([frame])
+            assert got_topic == topic
+            assert_same(msg, decoded)
 
 
 def test_decoded_poses_are_read_only_frozen_poses() -> None:
-    got = c_read(encode(pose(), seq=0, stamp_ns=0, source="/s", topic="/p")[0], True)
-    assert isinstance(got, tuple)
-    msg = got[2]
-    assert type(msg) is Pose and type(got[1]) is Header
-    for array in (msg.root_position, msg.rotations):
-        assert array.dtype == np.float64 and array.flags.c_contiguous
-        assert not array.flags.writeable
-        with pytest.raises(ValueError, match="read-only"):
-            array[0] = 1.0
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        msg.frame = 3  # type: ignore[misc]
-    assert dataclasses.replace(msg, frame=4).frame == 4
-    writable = np.array(msg.rotations)
-    writable[0, 0] = 5.0
-    assert msg.rotations[0, 0] != 5.0
+    frame = encode(pose(), seq=0, stamp_ns=0, source="/s", topic="/p")[0]
+    for given in (frame, bytearray(frame), memoryview(frame)):
+        topic, header, msg = decode_bus([given])
+        assert type(msg) is Pose and type(header) is Header and topic == "/p"
+        for array in (msg.root_position, msg.rotations):
+            assert array.dtype == np.float64 and array.flags.c_contiguous
+            assert not array.flags.writeable
+            with pytest.raises(ValueError, match="read-only"):
+                array[0] = 1.0
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            msg.frame = 3  # type: ignore[misc]
+        assert dataclasses.replace(msg, frame=4).frame == 4
+    data = bytearray(frame)
+    _, _, msg = decode_bus([data])
+    data[-8:] = b"\xff" * 8
+    assert msg.rotations[-1, -1] == pose().rotations[-1, -1], "a pose owns its arrays"
 
 
 @pytest.mark.parametrize(("msg", "why"), [
@@ -135,38 +143,44 @@ def test_decoded_poses_are_read_only_frozen_poses() -> None:
     (pose(2, time_ns=2**63), "beyond int64"),
     (pose(3000), "a zero-copy buffer"),
     (pose(2, clip="\udc80"), "a lone surrogate"),
+    (pose(2, rotations=np.ones((2, 3))), "a wrong shape"),
 ])
-def test_unusual_poses_take_the_reference_path(msg: Pose, why: str) -> None:
-    assert codec._pose_frame("/t", 0, 0, "/s", msg, LONGEST, MOST) is None, why
-    try:
-        expected = reference_frame(msg, "/t", 0, 0, "/s")
-    except ProtocolError as exc:
-        with pytest.raises(ProtocolError, match="Pose"):
-            encode(msg, seq=0, stamp_ns=0, source="/s", topic="/t")
-        assert str(exc)
-        return
-    assert encode(msg, seq=0, stamp_ns=0, source="/s", topic="/t")[0] == expected
+def test_unusual_poses_encode_as_the_reference_encodes_them(msg: Pose, why: str) -> None:
+    got = outcome(lambda: encode(msg, seq=0, stamp_ns=0, source="/s", topic="/t"))
+    expected = outcome(lambda: encode_reference(msg, seq=0, stamp_ns=0, source="/s",
+                                                topic="/t"))
+    assert got[0] == expected[0], why
+    if got[0] == "error":
+        assert got == expected and "Pose" in str(got[1]), why
+    else:
+        assert [bytes(f) for f in got[1]] == [bytes(f) for f in expected[1]], why  # type: ignore[attr-defined]
 
 
-def test_tight_limits_are_left_to_the_reference_path() -> None:
+@pytest.mark.parametrize("limits", [Limits(max_array_elements=2), Limits(max_array_elements=7),
+                                    Limits(max_string_chars=5), Limits(max_message_bytes=100)])
+def test_tight_limits_hold_on_both_paths(limits: Limits) -> None:
     frame = encode(pose(2), seq=0, stamp_ns=0, source="/source", topic="/t")[0]
-    for limits in (Limits(max_array_elements=2), Limits(max_array_elements=7),
-                   Limits(max_string_chars=5)):
-        assert codec._pose_frame("/t", 0, 0, "/source", pose(2), limits.max_string_chars,
-                                 limits.max_array_elements) is None
-        assert c_read(frame, True, limits) is None
-        assert reference_decode(frame, True, limits)[0] == "error"
+    assert assert_decoders_agree(frame, True, limits) == "error"
+    plain = encode(pose(2), seq=0, stamp_ns=0, source="/source")[0]
+    assert assert_decoders_agree(plain, False, limits) == "error"
+    for call in (encode, encode_reference):
         with pytest.raises(ProtocolError):
-            decode_bus([frame], limits=limits)
+            call(pose(2), seq=0, stamp_ns=0, source="/source", topic="/t", limits=limits)
 
 
-def test_header_values_are_checked_too() -> None:
-    msg = pose(2)
-    for seq, stamp_ns in ((-1, 0), (2**63, 0), (0, 2**63), (0, -(2**63) - 1)):
-        assert codec._pose_frame(None, seq, stamp_ns, "/s", msg, LONGEST, MOST) is None
-    for topic, source in ((b"/t", "/s"), ("/t", None), ("/t", "x" * (LONGEST + 1))):
-        assert codec._pose_frame(topic, 0, 0, source, msg, LONGEST, MOST) is None
-    assert codec._pose_frame("/t", 0, 0, "/s", "not a pose", LONGEST, MOST) is None
+@pytest.mark.parametrize(("seq", "stamp_ns", "topic", "source"), [
+    (-1, 0, "/t", "/s"), (2**63, 0, "/t", "/s"), (0, 2**63, "/t", "/s"),
+    (0, -(2**63) - 1, "/t", "/s"), (0, 0, b"/t", "/s"), (0, 0, "t", "/s"), (0, 0, "/t", None),
+    (0, 0, "/t", "x" * (DEFAULT_LIMITS.max_string_chars + 1)), (True, 0, "/t", "/s"),
+])
+def test_header_values_are_checked_on_both_paths(seq: object, stamp_ns: object, topic: object,
+                                                 source: object) -> None:
+    errors = []
+    for call in (encode, encode_reference):
+        with pytest.raises(ProtocolError, match=r"^(header|topic)") as caught:
+            call(pose(2), seq=seq, stamp_ns=stamp_ns, source=source, topic=topic)  # type: ignore[arg-type]
+        errors.append(str(caught.value))
+    assert errors[0] == errors[1]
 
 
 @pytest.mark.parametrize(("change", "why"), [
@@ -180,15 +194,16 @@ def test_header_values_are_checked_too() -> None:
     (lambda f: f.replace(b"\xa3<f8", b"\xa3<f4", 1), "another dtype"),
     (lambda f: f.replace(b"\xa2/t", b"\xa2xt", 1), "a relative topic"),
     (lambda f: f.replace(b"\xa2/t", b"\xa2/\xff", 1), "not UTF-8"),
+    (lambda f: f.replace(b"\xa2/t", b"\xdb\x00\x00\x00\x02/t", 1), "a str32 topic"),
+    (lambda f: f.replace(b"\xa2/s", b"\xd9\x02/s", 1), "a str8 source"),
+    (lambda f: b"\xdc\x00\x07" + f[1:], "an array16 bus frame"),
 ])
-def test_read_pose_declines_frames_it_does_not_read(change: object, why: str) -> None:
-    frame = change(encode(pose(2), seq=0, stamp_ns=0, source="/s", topic="/t")[0])  # type: ignore[operator]
-    assert frame != encode(pose(2), seq=0, stamp_ns=0, source="/s", topic="/t")[0], why
-    assert c_read(frame, True) is None, why
-    outcome = reference_decode(frame, True)
-    got = decode_bus([frame]) if outcome[0] == "decoded" else None
-    if got is not None:                   # e.g. an array16 header: valid, msgspec reads it
-        same_result(got, outcome[1])
+def test_odd_frames_read_as_the_reference_reads_them(change: Callable[[bytes], bytes],
+                                                     why: str) -> None:
+    original = encode(pose(2), seq=0, stamp_ns=0, source="/s", topic="/t")[0]
+    frame = change(original)
+    assert frame != original, why
+    assert_decoders_agree(frame, True)
 
 
 def mutations(seed: int, count: int) -> Iterator[tuple[bytes, bool]]:
@@ -216,41 +231,48 @@ def mutations(seed: int, count: int) -> Iterator[tuple[bytes, bool]]:
 
 
 @pytest.mark.timeout(120)
-def test_mutated_frames_read_as_the_reference_path_reads_them() -> None:
-    read = rejected = 0
-    for number, (frame, bus) in enumerate(mutations(20261213, 6000)):
-        got = c_read(frame, bus)
-        outcome, expected = reference_decode(frame, bus)
-        if got is None:
-            rejected += outcome == "error"
-            continue
-        assert outcome == "decoded", (number, frame, expected)
-        same_result(got, expected)
-        read += 1
-    assert read > 300 and rejected > 3000
+def test_mutated_pose_frames_read_as_the_reference_path_reads_them() -> None:
+    results = [assert_decoders_agree(frame, bus) for frame, bus in mutations(20261213, 2000)]
+    assert results.count("value") > 100 and results.count("error") > 1000
 
 
 def test_no_references_or_memory_are_leaked() -> None:
     frame = encode(pose(31), seq=1, stamp_ns=2, source="/s", topic="/t")[0]
+    plain = encode(pose(31), seq=1, stamp_ns=2, source="/s")[0]
+    view = memoryview(frame)
     bad = frame[:-1]
     msg = pose(31)
+    odd = pose(2, clip="\udc80")
 
     def work(times: int) -> None:
         for _ in range(times):
-            c_read(frame, True)
-            c_read(frame, False)
-            c_read(bad, True)
-            codec._pose_frame("/t", 1, 2, "/s", msg, LONGEST, MOST)
-            codec._pose_frame("/t", 1, 2, "/s", pose(2, clip="\udc80"), LONGEST, MOST)
+            decode_bus([frame])
+            decode_bus([view])
+            decode([plain])
+            with pytest.raises(ProtocolError):
+                decode_bus([bad])
+            encode(msg, seq=1, stamp_ns=2, source="/s", topic="/t")
+            with pytest.raises(ProtocolError):
+                encode(odd, seq=1, stamp_ns=2, source="/s", topic="/t")
 
     work(100)
     gc.collect()
-    counts = [sys.getrefcount(obj) for obj in (Pose, Header, frame, msg, msg.rotations)]
+    watched = (Pose, Header, frame, view, msg, msg.rotations)
+    counts = [sys.getrefcount(obj) for obj in watched]
     tracemalloc.start()
     before = tracemalloc.get_traced_memory()[0]
-    work(20_000)
+    work(5_000)
     gc.collect()
     grown = tracemalloc.get_traced_memory()[0] - before
     tracemalloc.stop()
-    assert [sys.getrefcount(obj) for obj in (Pose, Header, frame, msg, msg.rotations)] == counts
-    assert grown < 100_000, f"{grown} bytes kept after 20,000 rounds"
+    assert [sys.getrefcount(obj) for obj in watched] == counts
+    assert grown < 100_000, f"{grown} bytes kept after 5,000 rounds"
+
+
+def test_the_c_path_reads_common_pose_frames() -> None:
+    """The C reader's arrays own their memory; the reference path's are views of bytes
+    msgspec copied out (so this fails if `decode_bus` quietly never takes the C path)."""
+    frame = encode(pose(31), seq=1, stamp_ns=2, source="/s", topic="/t")[0]
+    for given in (frame, bytearray(frame), memoryview(frame)):
+        assert decode_bus([given])[2].rotations.flags.owndata
+    assert not decode_bus_reference([frame])[2].rotations.flags.owndata
