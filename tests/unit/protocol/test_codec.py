@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
+import os
+import subprocess
+import sys
+import textwrap
 import typing
 
 import msgpack
@@ -626,3 +631,32 @@ def test_decode_rejects_unreferenced_buffers_and_bad_frames() -> None:
         decode([frames[0][:-1]])
     with pytest.raises(ProtocolError, match=r"^message: not valid msgpack"):
         decode([b"\xc1"])
+
+
+# ------------------------------------------------------------ the C path and the switch
+
+
+def test_the_c_pose_codec_is_used_where_built_unless_switched_off() -> None:
+    built = importlib.util.find_spec("protocol._posecodec") is not None
+    switched_off = os.environ.get(codec.PURE_PYTHON_ENV, "") not in ("", "0")
+    assert codec.ACCELERATED is (built and not switched_off)
+
+
+def test_the_switch_forces_the_reference_path() -> None:
+    """With ``TORQUEMATCH_PURE_PYTHON=1`` a Pose decodes through the reference path (whose
+    arrays are views of bytes msgspec copied out; the C reader's own their memory)."""
+    script = textwrap.dedent("""
+        from protocol import codec
+        from protocol.messages import Pose
+        import numpy as np
+        pose = Pose(skeleton="s", clip="c", frame=1, time_ns=2, root_position=np.zeros(3),
+                    rotations=np.ones((3, 4)))
+        frames = codec.encode(pose, seq=0, stamp_ns=0, source="/s", topic="/t")
+        _, _, got = codec.decode_bus(frames)
+        print(codec.ACCELERATED, got.rotations.flags.owndata, got.rotations.sum())
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env={**os.environ, codec.PURE_PYTHON_ENV: "1"}, timeout=60,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "False", "12.0"]
