@@ -21,8 +21,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from protocol.bagfile import BagError, BagMessage, BagReader, BagWriter, summarize
-from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.bus import Publisher, Subscriber
 from protocol.codec import ProtocolError, decode_header
+from protocol.endpoints import BusEndpoints
 from tools.arguments import add_bus_option, non_negative_float, positive_float
 
 SPIN_NS = 600_000

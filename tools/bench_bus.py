@@ -60,8 +60,9 @@ from typing import Any
 import numpy as np
 import zmq
 
-from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.bus import Publisher, Subscriber
 from protocol.codec import decode_bus, encode
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose
 from tools.arguments import positive_float, positive_int
 

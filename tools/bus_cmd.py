@@ -4,7 +4,7 @@ The launch engine starts it as its own process::
 
     torquematch bus --bus tcp://127.0.0.1:7511,tcp://127.0.0.1:7512
 
-(``--bus`` defaults to ``$TORQUEMATCH_BUS``, else `protocol.bus.DEFAULT_BUS`; add
+(``--bus`` defaults to ``$TORQUEMATCH_BUS``, else `protocol.endpoints.DEFAULT_BUS`; add
 ``,curve=DIR`` for CURVE). Once both endpoints are bound it prints one JSON line on
 stdout, ``{"publish": ..., "subscribe": ..., "pid": ...}`` with the bound addresses (so
 ``tcp://127.0.0.1:*`` works), and runs until a signal, then exits 0. A port in use or a
@@ -27,7 +27,8 @@ import threading
 import types
 from pathlib import Path
 
-from protocol.bus import BusEndpoints, BusError, KeyDirectory, run_bus
+from protocol.bus import run_bus
+from protocol.endpoints import BusEndpoints, BusError, KeyDirectory
 from protocol.node import PARENT_CHECK_S
 from tools.arguments import positive_int
 

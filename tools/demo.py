@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.bus import BusEndpoints, Subscriber
+from protocol.bus import Subscriber
 from protocol.codec import ProtocolError
+from protocol.endpoints import BusEndpoints
 from protocol.messages import SEMANTIC_JOINTS, Features, Pose
 from tools.arguments import positive_float
 from tools.data import DataError, data_dir

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import yaml
 
-from protocol.bus import BusEndpoints
+from protocol.endpoints import BusEndpoints
 from tools.arguments import positive_float
 from tools.launch_engine import LaunchError, LaunchGraph, load
 from tools.launch_engine.supervisor import ProcessSpec, Supervisor

@@ -2,7 +2,7 @@
 [--bus PUB,SUB]``: run one node in this process.
 
 ``NODE`` is a package under ``nodes/`` that has a ``node.py``; its ``main(argv)`` gets
-every argument after ``NODE`` (see `protocol.node.main` for the options and exit codes).
+every argument after ``NODE`` (see `protocol.process.main` for the options and exit codes).
 """
 
 from __future__ import annotations

@@ -26,8 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.bus import BusEndpoints, MalformedMessage, Subscriber
+from protocol.bus import MalformedMessage, Subscriber
 from protocol.codec import ProtocolError, decode_header
+from protocol.endpoints import BusEndpoints
 from tools.arguments import add_bus_option, positive_float, positive_int
 
 SUMMARY_ITEMS = 6

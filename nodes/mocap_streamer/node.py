@@ -54,8 +54,8 @@ import numpy as np
 from protocol.bagfile import BagReader
 from protocol.codec import Header, ProtocolError, decode
 from protocol.messages import Pose, Skeleton, Status
-from protocol.node import Node
-from protocol.node import main as node_main
+from protocol.node import Node, Rejected
+from protocol.process import main as node_main
 
 from .errors import MocapFormatError
 from .loader import load_clip
@@ -177,7 +177,7 @@ class MocapStreamerNode(Node):
         self.create_timer(config.skeleton_period_s, self._republish_skeleton)
         self.waiting = set(config.awaited_nodes) if config.source in ("file", "bag") else set()
         if self.waiting:
-            self.subscribe("/status", self._on_status, message_type=Status)
+            self.subscribe(Status, "/status", self._on_status)
         if config.source == "file":
             self._setup_file(config)
         elif config.source == "bag":
@@ -418,8 +418,8 @@ class MocapStreamerNode(Node):
                 raise ValueError(
                     f"input topic {topic} is also an output topic; remap one of them"
                 )
-        self.subscribe(config.input_skeleton_topic, self.on_skeleton, message_type=Skeleton)
-        self.subscribe(config.input_pose_topic, self.on_pose, message_type=Pose)
+        self.subscribe(Skeleton, config.input_skeleton_topic, self.on_skeleton)
+        self.subscribe(Pose, config.input_pose_topic, self.on_pose)
 
     def on_skeleton(self, skeleton: Skeleton, header: Header) -> None:
         """A skeleton from the external publisher: becomes current and is republished."""
@@ -430,16 +430,20 @@ class MocapStreamerNode(Node):
 
         Raises
         ------
-        ValueError
-            For a pose of an unknown skeleton or one `validate_pose` rejects (the node base
-            counts it as malformed and logs it).
+        Rejected
+            For a pose of an unknown skeleton or one `validate_pose` refuses (the node base
+            counts it as rejected and logs it).
         """
         skeleton = self.known.get(pose.skeleton)
         if skeleton is None:
-            raise ValueError(f"pose of skeleton {pose.skeleton!r}, which has not been published")
-        self.publish(POSE_TOPIC, validate_pose(pose, skeleton))
+            raise Rejected(f"pose of skeleton {pose.skeleton!r}, which has not been published")
+        try:
+            valid = validate_pose(pose, skeleton)
+        except ValueError as exc:
+            raise Rejected(str(exc)) from exc
+        self.publish(POSE_TOPIC, valid)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``torquematch run mocap_streamer ...`` (see `protocol.node.main`)."""
+    """``torquematch run mocap_streamer ...`` (see `protocol.process.main`)."""
     return node_main(MocapStreamerNode, argv)

@@ -33,8 +33,8 @@ import numpy as np
 
 from protocol.codec import Header
 from protocol.messages import Features, Pose, Skeleton
-from protocol.node import Node
-from protocol.node import main as node_main
+from protocol.node import Node, Rejected
+from protocol.process import main as node_main
 
 from .contact import ContactRule, compile_kernels
 from .dynamics import EstimatorConfig
@@ -122,8 +122,8 @@ class TorqueEstimatorNode(Node):
         self.skipped_invalid = 0
         self.not_finite = 0
         self.restarts = 0
-        self.subscribe(SKELETON_TOPIC, self.on_skeleton, message_type=Skeleton)
-        self.subscribe(POSE_TOPIC, self.on_pose, message_type=Pose)
+        self.subscribe(Skeleton, SKELETON_TOPIC, self.on_skeleton)
+        self.subscribe(Pose, POSE_TOPIC, self.on_pose)
 
     def teardown(self) -> None:
         self._flush()
@@ -132,7 +132,10 @@ class TorqueEstimatorNode(Node):
         fingerprint = skeleton.fingerprint()
         if fingerprint == self.fingerprint:
             return
-        body = build_body(skeleton, self.config.body_config())
+        try:
+            body = build_body(skeleton, self.config.body_config())
+        except ValueError as exc:
+            raise Rejected(f"skeleton {skeleton.name!r}: {exc}") from exc
         self._flush()
         self.body = body
         self.fingerprint = fingerprint
@@ -150,7 +153,7 @@ class TorqueEstimatorNode(Node):
             return
         joints = len(body.skeleton.joint_names)
         if pose.rotations.shape != (joints, 4):
-            raise ValueError(
+            raise Rejected(
                 f"pose rotations have shape {pose.rotations.shape}, "
                 f"the skeleton has {joints} joints"
             )

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.bus import BusEndpoints, KeyDirectory, Publisher, Subscriber
+from protocol.bus import Publisher, Subscriber
+from protocol.endpoints import BusEndpoints, KeyDirectory
 from protocol.messages import Pose
 from tests.integration.test_node_process import Child
 

@@ -5,7 +5,7 @@ of SIGINT; and the streamer -> estimator graph runs end to end."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +13,10 @@ import pytest
 
 from nodes.mocap_streamer import load_clip
 from nodes.torque_estimator import BodyConfig, EstimatorConfig, build_body, estimate
-from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.bus import Publisher, Subscriber
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Features, Status
+from tests.integration.conftest import StatusWatch
 from tools.launch_engine.testing import Command, free_bus
 
 CLIP = "cmu_asfamc/02/02_01.amc"
@@ -49,7 +51,9 @@ def collect(sub: Subscriber, into: list[Features], until: int, timeout_s: float)
             into.append(got.message)
 
 
-def test_published_poses_give_the_offline_features(bus: str, data_dir: Path) -> None:
+def test_published_poses_give_the_offline_features(
+        bus: str, data_dir: Path, node_errors: Callable[[str], StatusWatch]) -> None:
+    node_errors(bus)
     motion = load_clip(data_dir / CLIP)
     track = estimate(build_body(motion.skeleton, BodyConfig()), motion.root_positions,
                      motion.rotations, motion.rate_hz, config=EstimatorConfig(causal=True))
@@ -83,7 +87,9 @@ def test_published_poses_give_the_offline_features(bus: str, data_dir: Path) -> 
                                        atol=1e-6 * np.abs(offline).max(), err_msg=name)
 
 
-def test_streamer_to_estimator_graph(bus: str, data_dir: Path) -> None:
+def test_streamer_to_estimator_graph(bus: str, data_dir: Path,
+                                     node_errors: Callable[[str], StatusWatch]) -> None:
+    node_errors(bus)
     motion = load_clip(data_dir / CLIP)
     endpoints = BusEndpoints.parse(bus)
     received: list[Features] = []

@@ -7,7 +7,8 @@ import itertools
 import textwrap
 from pathlib import Path
 
-from protocol.bus import BusEndpoints, Subscriber
+from protocol.bus import Subscriber
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose
 from tools.launch_engine.testing import Command, free_bus, wait_until_gone
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from nodes.mocap_streamer.loader import load_clip
-from protocol.bus import BusEndpoints, Subscriber
+from protocol.bus import Subscriber
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose
 from tools.launch_engine.testing import Command, alive, free_bus, wait_until_gone
 

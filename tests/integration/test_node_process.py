@@ -1,5 +1,6 @@
 """A node as a real process on a real bus: garbage on its topic is counted in its /status
-heartbeat and it keeps working; SIGINT/SIGTERM stop it within 2 s; it stops by itself
+heartbeat and it keeps working; a bug in a callback is logged with its traceback, counted
+as an error, and the node keeps serving; SIGINT/SIGTERM stop it within 2 s; it stops by itself
 when its launcher is SIGKILLed; bad start-ups exit with one line. The node class is
 defined here, in a script in the test's tmp dir."""
 
@@ -15,7 +16,7 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,17 +24,20 @@ import pytest
 import zmq
 
 import nodes
-from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.bus import Publisher, Subscriber
 from protocol.codec import topic_prefix
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose, Status
+from tests.integration.conftest import StatusWatch
 from tools.launch_engine.testing import Command, alive, free_bus, wait_until_gone
 
 NODE_SCRIPT = textwrap.dedent('''
     import dataclasses
     import sys
 
-    from protocol.node import Node, main
     from protocol.messages import Pose
+    from protocol.node import Node, Rejected
+    from protocol.process import main
 
 
     @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -50,9 +54,14 @@ NODE_SCRIPT = textwrap.dedent('''
         Config = EchoConfig
 
         def setup(self) -> None:
-            self.subscribe("/mocap/pose", self.on_pose, message_type=Pose)
+            self.subscribe(Pose, "/mocap/pose", self.on_pose)
+            self.names = {}
 
         def on_pose(self, pose, header) -> None:
+            if pose.frame < 0:
+                raise Rejected("negative frame")
+            if pose.frame == 13:
+                self.names[pose.clip]       # a bug: KeyError
             self.publish("/echo", dataclasses.replace(pose, frame=pose.frame + self.config.offset))
 
 
@@ -142,7 +151,9 @@ def pose(frame: int) -> Pose:
 
 
 def test_garbage_on_its_topic_is_counted_and_the_node_keeps_working(
-        bus: str, script: Path, children: list[Child]) -> None:
+        bus: str, script: Path, children: list[Child],
+        node_errors: Callable[[str], StatusWatch]) -> None:
+    node_errors(bus)
     node = start_node(children, script, "--bus", bus, "--param", "offset=100",
                       "--name", "echo1")
     endpoints = BusEndpoints.parse(bus)
@@ -176,6 +187,48 @@ def test_garbage_on_its_topic_is_counted_and_the_node_keeps_working(
     assert node.wait(10) == 0
     log = "".join(node.stderr)
     assert "malformed message on /mocap/pose" in log
+
+
+def echo_of(sub: Subscriber, pub: Publisher, frame: int, timeout_s: float) -> Pose:
+    """Publish ``pose(frame)`` until the node echoes a pose."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        pub.publish("/mocap/pose", pose(frame))
+        got = sub.receive(0.2)
+        if got is not None and got.topic == "/echo" and isinstance(got.message, Pose):
+            return got.message
+    pytest.fail(f"no echo of frame {frame} within {timeout_s} s")
+
+
+def test_a_bug_in_a_callback_is_logged_counted_and_the_node_keeps_serving(
+        bus: str, script: Path, children: list[Child]) -> None:
+    watch = StatusWatch(bus)
+    node = start_node(children, script, "--bus", bus, "--name", "buggy")
+    endpoints = BusEndpoints.parse(bus)
+    try:
+        with Subscriber(endpoints, ["/status", "/echo"]) as sub, \
+                Publisher(endpoints, source="/feeder") as pub:
+            heartbeat(sub, "/buggy", 20, lambda s: s.state == "running")
+            assert echo_of(sub, pub, 1, 10).frame == 1          # subscribed
+            for frame in (13, 13, -1):
+                pub.publish("/mocap/pose", pose(frame))
+            status = heartbeat(sub, "/buggy", 10, lambda s: s.errors >= 2 and s.rejected >= 1)
+            assert (status.errors, status.rejected, status.malformed) == (2, 1, 0)
+            assert status.detail.endswith("EchoNode.on_pose: negative frame")
+            assert echo_of(sub, pub, 2, 10).frame == 2          # still serving
+            assert node.process.poll() is None
+            heartbeat(sub, "/buggy", 5, lambda s: s.received >= 2)
+        assert watch.failures() == [
+            f"/buggy: 2 error(s) in callbacks; last: {watch.last['/buggy'].detail}"]
+    finally:
+        watch.close()
+    node.process.send_signal(signal.SIGTERM)
+    assert node.wait(10) == 0
+    log = "".join(node.stderr)
+    assert "error in a callback for the message on /mocap/pose seq" in log
+    assert "EchoNode.on_pose raised KeyError: 'c'" in log
+    assert "Traceback (most recent call last)" in log and "self.names[pose.clip]" in log
+    assert "rejected message on /mocap/pose" in log and "negative frame" in log
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])

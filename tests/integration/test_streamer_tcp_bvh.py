@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 from nodes.mocap_streamer import load_clip
-from protocol.bus import BusEndpoints, Subscriber
+from protocol.bus import Subscriber
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose, Skeleton, Status
 
 TORQUEMATCH = [sys.executable, "-m", "tools.cli"]

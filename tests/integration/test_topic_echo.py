@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import zmq
 
-from protocol.bus import BusEndpoints, Publisher
+from protocol.bus import Publisher
 from protocol.codec import topic_prefix
+from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose, Status
 from tools.launch_engine.testing import Command, free_bus
 

@@ -14,25 +14,23 @@ import numpy as np
 import pytest
 import zmq
 
-from protocol.bus import (
+from protocol.bus import BusProxy, MalformedMessage, Publisher, Received, Subscriber
+from protocol.codec import ProtocolError, encode, join_topic, topic_prefix
+from protocol.endpoints import (
     DEFAULT_BUS,
     BusEndpoints,
     BusError,
-    BusProxy,
     KeyDirectory,
-    MalformedMessage,
-    Publisher,
-    Received,
+    is_local_endpoint,
+)
+from protocol.messages import KnnReply, KnnRequest, Message, Pose
+from protocol.services import (
     ServiceClient,
     ServiceError,
     ServiceRequest,
     ServiceServer,
     ServiceTimeout,
-    Subscriber,
-    is_local_endpoint,
 )
-from protocol.codec import ProtocolError, encode, join_topic, topic_prefix
-from protocol.messages import KnnReply, KnnRequest, Message, Pose
 
 PACK = msgspec.msgpack.Encoder().encode
 EPHEMERAL = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*")

@@ -9,20 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.codec import Header, encode
+from protocol.codec import Header, encode, topic_prefix
 from protocol.messages import Pose, Status
-from protocol.node import (
-    HEARTBEAT_S,
-    PARENT_CHECK_S,
-    ConfigError,
-    FakeBus,
-    Node,
-    build_config,
-    main,
-    parse_param,
-    parse_remap,
-    qualified_name,
-)
+from protocol.node import HEARTBEAT_S, PARENT_CHECK_S, Node, Rejected, qualified_name
+from protocol.params import ConfigError, build_config, parse_param, parse_remap
+from protocol.process import main
+from protocol.testing import FakeBus
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -41,7 +33,8 @@ class EchoConfig:
 
 
 class EchoNode(Node):
-    """Republishes poses on ``out`` (relative); rejects negative frames; counts ticks."""
+    """Republishes poses on ``out`` (relative); rejects negative frames; frame 666 is a
+    bug; counts ticks."""
 
     NAME = "echo"
     Config = EchoConfig
@@ -50,14 +43,14 @@ class EchoNode(Node):
         self.ticks: list[int] = []
         self.headers: list[Header] = []
         self.torn_down = False
-        self.subscribe("/mocap/pose", self.on_pose, message_type=Pose)
+        self.subscribe(Pose, "/mocap/pose", self.on_pose)
         self.timer = self.create_timer(0.1, lambda: self.ticks.append(self.now_ns()))
 
     def on_pose(self, pose: Pose, header: Header) -> None:
         if pose.frame < 0:
-            raise ValueError("negative frame")
+            raise Rejected("negative frame")
         if pose.frame == 666:
-            raise RuntimeError("a bug")
+            raise KeyError("a bug")
         self.headers.append(header)
         self.publish("out", pose)
 
@@ -98,39 +91,88 @@ def test_messages_reach_the_callback_and_are_counted(bus: FakeBus, node: EchoNod
 
 
 def test_garbage_is_counted_and_skipped(bus: FakeBus, node: EchoNode) -> None:
-    bus.inject_frames("/mocap/pose", [b"\xc1garbage"])
-    bus.inject_frames("/mocap/pose", [])
-    bus.inject_frames("/mocap/pose", [b"x"] * 40)
+    prefix = topic_prefix("/mocap/pose")
+    bus.inject_frames([prefix + b"\xc1garbage"])
+    bus.inject_frames([prefix])
+    bus.inject_frames([prefix + b"x"] * 40)
+    bus.inject_frames([b"\x97"])              # not delivered: no subscribed topic
     bus.inject("/mocap/pose", pose(7))
     node.spin_once(0)
-    assert node.counters.malformed == 3
+    assert node.counters.malformed == 3 and node.counters.errors == 0
     assert [m.frame for m in bus.messages("/out")] == [7]  # type: ignore[union-attr]
     assert "malformed message on /mocap/pose" in node.detail
 
 
 def test_malformed_payload_is_logged_with_topic_and_seq(bus: FakeBus, node: EchoNode,
                                                          caplog: pytest.LogCaptureFixture) -> None:
-    good = [bytes(f) for f in encode(pose(), seq=41, stamp_ns=0, source="/sender")]
-    bus.inject_frames("/mocap/pose", [good[0][:-3]])
+    good = [bytes(f) for f in encode(pose(), seq=41, stamp_ns=0, source="/sender",
+                                     topic="/mocap/pose")]
+    bus.inject_frames([good[0][:-3]])
     node.spin_once(0)
     assert node.counters.malformed == 1
     assert "/mocap/pose seq 41 from /sender" in caplog.text
 
 
-def test_wrong_type_and_rejected_messages_count_as_malformed(bus: FakeBus,
-                                                             node: EchoNode) -> None:
+def test_a_message_of_the_wrong_type_counts_as_malformed(bus: FakeBus,
+                                                          node: EchoNode) -> None:
     bus.inject("/mocap/pose", Status(node="/x", pid=1, uptime_s=0.0, received=0, sent=0,
                                      dropped=0, malformed=0, state="running", detail=""))
-    bus.inject("/mocap/pose", pose(-1))
     node.spin_once(0)
-    assert node.counters.malformed == 2 and node.counters.received == 0
-    assert "rejected by EchoNode.on_pose: negative frame" in node.detail
+    assert node.counters.malformed == 1 and node.counters.received == 0
+    assert "expected Pose, got Status" in node.detail
 
 
-def test_a_bug_in_a_callback_is_not_swallowed(bus: FakeBus, node: EchoNode) -> None:
+def test_a_refused_message_counts_as_rejected_with_its_reason(
+        bus: FakeBus, node: EchoNode, caplog: pytest.LogCaptureFixture) -> None:
+    bus.inject("/mocap/pose", pose(-1))
+    bus.inject("/mocap/pose", pose(-2))
+    bus.inject("/mocap/pose", pose(3))
+    node.spin_once(0)
+    c = node.counters
+    assert (c.rejected, c.malformed, c.errors, c.received) == (2, 0, 0, 1)
+    assert "rejected message on /mocap/pose seq 0 from /fake_sender: EchoNode.on_pose: " \
+           "negative frame" in caplog.text
+    assert caplog.text.count("negative frame") == 1         # once a second per topic
+    bus.advance(1.0)
+    bus.inject("/mocap/pose", pose(-3))
+    node.spin_once(0)
+    assert "(1 more since the last report)" in caplog.text
+
+
+def test_a_bug_in_a_callback_is_logged_with_its_traceback_and_counted(
+        bus: FakeBus, node: EchoNode, caplog: pytest.LogCaptureFixture) -> None:
     bus.inject("/mocap/pose", pose(666))
-    with pytest.raises(RuntimeError, match="a bug"):
-        node.spin_once(0)
+    bus.inject("/mocap/pose", pose(5))
+    node.spin_once(0)
+    c = node.counters
+    assert (c.errors, c.malformed, c.rejected, c.received) == (1, 0, 0, 1)
+    assert [m.frame for m in bus.messages("/out")] == [5]  # type: ignore[union-attr]
+    assert "EchoNode.on_pose raised KeyError: 'a bug'" in caplog.text
+    assert "Traceback (most recent call last)" in caplog.text
+    assert 'raise KeyError("a bug")' in caplog.text
+    assert node.spin_until(node.now_ns() + int(1.05 * HEARTBEAT_S * 1e9))
+    assert statuses(bus)[-1].errors == 1
+
+
+def test_a_value_error_in_a_callback_is_a_bug_not_a_malformed_message(
+        bus: FakeBus) -> None:
+    class Strict(Node):
+        def setup(self) -> None:
+            self.subscribe(Pose, "/mocap/pose", self.on_pose)
+
+        def on_pose(self, pose: Pose, header: Header) -> None:
+            raise ValueError("shape bug in the core")
+
+    node = Strict(port=bus)
+    node.start()
+    bus.inject("/mocap/pose", pose())
+    node.spin_once(0)
+    assert (node.counters.errors, node.counters.malformed) == (1, 0)
+
+
+def test_subscribe_wants_a_message_class(node: EchoNode) -> None:
+    with pytest.raises(TypeError, match="expected a message class"):
+        node.subscribe("/mocap/pose", "/x", lambda m, h: None)  # type: ignore[arg-type]
 
 
 def test_sequence_gaps_count_as_dropped_per_sender(bus: FakeBus, node: EchoNode) -> None:
@@ -152,7 +194,7 @@ def test_unsubscribed_topics_are_not_delivered(bus: FakeBus, node: EchoNode) -> 
 def test_heartbeat_every_second_with_counters(bus: FakeBus, node: EchoNode) -> None:
     assert [s.state for s in statuses(bus)] == ["starting", "running"]
     bus.inject("/mocap/pose", pose())
-    bus.inject_frames("/mocap/pose", [b"junk"])
+    bus.inject_frames([topic_prefix("/mocap/pose") + b"junk"])
     assert node.spin_until(node.now_ns() + int(3.05 * HEARTBEAT_S * 1e9))
     beats = statuses(bus)
     assert len(beats) == 5

@@ -14,7 +14,8 @@ from nodes.mocap_streamer.node import MocapStreamerNode, StreamerConfig
 from protocol.bagfile import BagMessage, BagWriter
 from protocol.codec import encode
 from protocol.messages import Pose, Skeleton, Status
-from protocol.node import ConfigError, FakeBus, build_config
+from protocol.params import ConfigError, build_config
+from protocol.testing import FakeBus
 
 
 @pytest.fixture
@@ -145,7 +146,8 @@ def test_topic_source_validates_and_republishes(clip_path):
     published = poses(bus)
     assert len(published) == 1
     np.testing.assert_allclose(published[0].rotations, clip.rotations[1], atol=1e-12)
-    assert node.counters.malformed == 3
+    assert (node.counters.malformed, node.counters.rejected) == (1, 2)
+    assert node.counters.errors == 0
     assert "expected Skeleton, got Pose" in node.detail
     assert len(bus.messages("/mocap/skeleton")) == 1
 

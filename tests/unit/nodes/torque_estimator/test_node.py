@@ -12,7 +12,8 @@ from nodes.mocap_streamer import load_clip
 from nodes.torque_estimator import BodyConfig, EstimatorConfig, build_body, estimate
 from nodes.torque_estimator.node import TorqueEstimatorConfig, TorqueEstimatorNode
 from protocol.messages import Features, Pose, Skeleton
-from protocol.node import ConfigError, FakeBus, build_config
+from protocol.params import ConfigError, build_config
+from protocol.testing import FakeBus
 
 from .conftest import make_motion, make_skeleton
 
@@ -142,13 +143,13 @@ def test_a_new_skeleton_rebuilds_the_body(humanoid, humanoid_motion) -> None:
     assert features(bus)[-1].skeleton == bigger.fingerprint()
 
 
-def test_a_pose_of_the_wrong_shape_is_malformed(humanoid, humanoid_motion) -> None:
+def test_a_pose_of_the_wrong_shape_is_rejected(humanoid, humanoid_motion) -> None:
     root, rotations = humanoid_motion
     bus, node = run(humanoid, root, rotations, range(3))
     bad = dataclasses.replace(pose(humanoid, root, rotations, 3), rotations=np.ones((5, 4)))
     bus.inject("/mocap/pose", bad)
     node.spin_once(0.0)
-    assert node.counters.malformed == 1
+    assert (node.counters.rejected, node.counters.malformed, node.counters.errors) == (1, 0, 0)
     assert "the skeleton has 26 joints" in node.detail
 
 
