@@ -413,7 +413,7 @@ def decode_bus_reference(frames: Sequence[Frame], *,
     decoders = decoders_for(limits)
     message = frames[0]
     envelope = None
-    if memoryview(message)[:1] == _BUS_ARRAY:
+    if memoryview(message).cast("B")[:1] == _BUS_ARRAY:
         try:
             envelope = decoders.bus_envelope.decode(message)
         except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):

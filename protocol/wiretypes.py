@@ -108,8 +108,18 @@ def _split(exc: msgspec.ValidationError) -> tuple[str, list[int]]:
     return text, [int(i) for i in re.findall(r"\d+", path)]
 
 
+_PEEK_BYTES = 65536
+"""Payloads up to this size are decoded again to show a rejected value; a bigger one could
+hold millions of elements, so its errors give msgspec's text alone."""
+
+_NOT_SHOWN = object()
+
+
 def _peek(payload: Any, path: Sequence[int]) -> object:
-    """The raw value at ``path`` in a payload, for an error message (None if unreachable)."""
+    """The raw value at ``path`` in a payload, for an error message (None if unreachable,
+    `_NOT_SHOWN` if the payload is too big to decode again)."""
+    if len(payload) > _PEEK_BYTES:
+        return _NOT_SHOWN
     try:
         value: Any = msgspec.msgpack.decode(payload)
         for index in path:
@@ -183,6 +193,8 @@ def payload_error(schema: Schema, payload: Any, exc: msgspec.ValidationError) ->
     if field.kind is Kind.ARRAY and rest:
         part = ("dtype", "shape", "data")[rest[0]] if rest[0] < 3 else ""
         got = _peek(payload, path[:2])
+        if got is _NOT_SHOWN:
+            return ProtocolError(f"{field.label}: {part or 'entry'}: {text}")
         if part == "dtype":
             return ProtocolError(f"{field.label}: expected dtype {field.dtype.str!r} "
                                  f"({field.dtype.name}), got {describe(got)}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import dataclasses
 import importlib.util
 import math
@@ -9,12 +10,14 @@ import os
 import subprocess
 import sys
 import textwrap
+import tracemalloc
 import typing
 
 import msgpack
 import msgspec
 import numpy as np
 import pytest
+import zmq
 
 from protocol import codec
 from protocol.codec import DEFAULT_LIMITS, Limits, ProtocolError, decode, decode_header, encode
@@ -660,3 +663,50 @@ def test_the_switch_forces_the_reference_path() -> None:
                           check=False)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["False", "False", "12.0"]
+
+
+# ------------------------------------------------------- what a peer can hand a decoder
+
+
+def odd_frames() -> list[object]:
+    """Objects a frame list may hold: buffers of every shape and format, and non-buffers."""
+    frame = bytes(encode(pose(2), seq=0, stamp_ns=0, source="/s", topic="/t")[0])
+    return [np.float64(1.0), np.frombuffer(frame, np.uint8).reshape(1, -1),
+            memoryview(np.frombuffer(frame[: len(frame) // 4 * 4], np.int32)),
+            array.array("b", frame), zmq.Frame(frame), memoryview(np.zeros((4, 4))[:, ::2]),
+            memoryview(b""), 5, None, "/t", [frame], frame.hex()]
+
+
+@pytest.mark.parametrize("odd", odd_frames(), ids=lambda o: type(o).__name__)
+def test_any_object_as_a_frame_decodes_or_is_a_protocol_error(odd: object) -> None:
+    for fast, reference in ((codec.decode_bus, codec.decode_bus_reference),
+                            (decode, codec.decode_reference)):
+        outcomes = []
+        for call in (fast, reference):
+            try:
+                outcomes.append(("value", call([odd])[:-1]))  # type: ignore[list-item]
+            except ProtocolError as exc:
+                outcomes.append(("error", str(exc)))
+        assert outcomes[0] == outcomes[1]
+    for single in (decode_header, codec.split_topic):
+        try:
+            single(odd)  # type: ignore[operator]
+        except ProtocolError as exc:
+            assert str(exc)
+    if not isinstance(odd, list):
+        with pytest.raises(ProtocolError, match="expected a list of frames"):
+            codec.decode_bus(odd)  # type: ignore[arg-type]
+
+
+def test_a_big_payload_is_not_decoded_again_to_name_its_error() -> None:
+    """A shape of 4 million nils: the error names the field without building the list."""
+    frame = PACK(["KnnRequest", 1, 0, 0, "/t", [9, "T30", 16, ["<f4", None, 0], 0]])
+    assert frame.count(b"\xc0") == 1
+    nil_shape = b"\xdd" + (4 * 2**20).to_bytes(4, "big") + b"\xc0" * (4 * 2**20)
+    frame = frame.replace(b"\xc0", nil_shape)
+    tracemalloc.start()
+    with pytest.raises(ProtocolError, match=r"^KnnRequest\.queries: shape"):
+        decode([frame])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 4 * 2**20, f"{peak} bytes to name the error of a {len(frame)}-byte frame"
