@@ -1,41 +1,16 @@
-"""``torquematch bench bus``: poses per second and one-way latency through the bus, beside
-raw pyzmq measured in the same run, and the codec's cost per pose.
+"""``torquematch bench bus``: poses per second and one-way latency of a `Node` subscriber
+process (a callback per pose, the path nodes run) through a ``torquematch bus`` proxy,
+beside raw pyzmq in the same run: straight PUB -> SUB, and through the same proxy.
 
-Bus path: real `Pose` messages (``--joints`` joints) encoded and sent by
-`Publisher.publish` in a publisher process, forwarded by a ``torquematch bus`` proxy
-process, received (every frame's "more" flag checked) and decoded (every field checked)
-by `Subscriber.receive` in a subscriber process. Raw paths: the same two processes also
-hold plain pyzmq PUB and SUB sockets that send and receive one frame of the size of the
-bus's (a pose is one bus frame, topic inside) with the fastest plain calls, ``send`` and
-``recv`` (no codec, no checks): ``raw_pyzmq`` straight from PUB to SUB,
-``raw_pyzmq_via_bus`` through the same proxy, which tells the cost of the proxy hop from
-the cost of the codec and checks.
-
-Each of ``--rounds`` rounds measures throughput on each path in turn, then latency on
-all paths interleaved. Throughput: the publisher sends as fast as it can for
-``--seconds``, each pose its own message, but never more than `WINDOW` messages ahead
-of what the subscriber has received (it reports its count through shared memory every
-`PROGRESS_EVERY` messages): the rate is the subscriber's received messages over the
-span between its first and last arrival, and ``sent - received`` counts the messages
-lost. Without that window a publisher that is faster than the subscriber only fills
-queues until ZeroMQ drops, and on a small machine the CPU it spends on messages that
-are then dropped is taken from the subscriber, so the figure would measure the
-overload, not the bus. Latency: ``--count`` messages per path at ``--rate`` per second
-overall, in turn, so that all see the same load on a shared machine; one-way latency
-on the host-wide monotonic clock from before encoding to after decoding. Figures are
-medians over rounds. ``codec`` is `protocol.codec.encode` and `decode_bus` of one pose, in
-this process, best of several runs, measured before the processes start and again
-(``codec_after``) when they are done: a machine whose CPUs slow down under sustained
-load (shared or throttled virtual machines do, by up to half) shows it there, and the
-rates of the same run are to be read at that speed.
-
-Options that were measured (2-core machine, 31-joint poses) and are not the default:
-``--transport ipc`` puts the bus on Unix sockets in a private temporary folder instead
-of loopback TCP (same throughput within noise, a few per cent more CPU per message, so
-the bus keeps its loopback TCP default); ``--pin`` pins the publisher and the subscriber
-to CPUs of their own, the proxy going anywhere (slower, by a fifth to a quarter: each
-process's ZeroMQ I/O thread is then pinned to its core too and competes with it).
-Prints one JSON object on stdout.
+Each of ``--rounds`` rounds measures throughput on each path in turn, then latency on all
+paths interleaved. Throughput: the publisher sends as fast as it can for ``--seconds``, but
+never more than `WINDOW` messages ahead of what the subscriber has received (reported
+through shared memory), so the figure measures the path, not an overload that ZeroMQ ends
+by dropping; ``lost`` counts what did not arrive. Latency: ``--count`` messages per path
+at ``--rate`` per second, from before encoding to the callback (after decoding), on the
+host-wide monotonic clock. Figures are medians over rounds; ``codec`` is `encode` and
+`decode_bus` of one pose, before the processes start and (``codec_after``) after, to show
+a CPU that slowed down under load. Prints one JSON object on stdout.
 """
 
 from __future__ import annotations
@@ -60,10 +35,12 @@ from typing import Any
 import numpy as np
 import zmq
 
-from protocol.bus import Publisher, Subscriber
-from protocol.codec import decode_bus, encode
+from protocol.bus import Publisher
+from protocol.codec import Header, decode_bus, encode
 from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose
+from protocol.node import Node
+from protocol.process import ZmqPort
 from tools.arguments import positive_float, positive_int
 
 BUS_POSE = "/bench/pose"
@@ -73,7 +50,10 @@ RAW_PATHS = ("raw", "raw_via_bus")
 """Plain pyzmq paths: straight PUB -> SUB, and PUB -> the same proxy -> SUB."""
 STOP = -1
 TARGET_POSES_PER_S = 100_000
-TARGET_P50_RATIO = 2.0
+TARGET_THROUGHPUT_RATIO = 0.4
+"""The Node subscriber's poses/s over raw pyzmq's through the same proxy, at least."""
+TARGET_P50_RATIO = 1.5
+"""The Node subscriber's p50 latency over raw pyzmq's through the same proxy, at most."""
 SOURCE = "/bench_publisher"
 WINDOW = 4096
 """Messages the publisher may be ahead of the subscriber in a throughput phase: well
@@ -149,13 +129,72 @@ def _progress(phase: int, count: int) -> int:
     return phase << 32 | count
 
 
-def _subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
-                ready: Event, done: Synchronized[int], progress: Synchronized[int],
-                out: Connection) -> None:
-    """Receives all paths; counts throughput per phase, records latencies per path."""
+class _Phases:
+    """Per phase ``[count, first arrival ns, last arrival ns]``, reported to the publisher
+    through ``progress`` every `PROGRESS_EVERY` arrivals."""
+
+    def __init__(self, progress: Synchronized[int]) -> None:
+        self.spans: dict[int, list[int]] = {}
+        self._progress = progress
+
+    def arrived(self, phase: int, now: int) -> None:
+        span = self.spans.get(phase)
+        if span is None:
+            span = self.spans[phase] = [0, now, now]
+        span[0] += 1
+        span[2] = now
+        if not span[0] % PROGRESS_EVERY:
+            self._progress.value = _progress(phase, span[0])
+
+
+def _node_subscriber(spec: str, cpus: set[int] | None, ready: Event,
+                     done: Synchronized[int], progress: Synchronized[int],
+                     out: Connection) -> None:
+    """A real `Node` on a `ZmqPort`, run by `Node.spin`: one callback per pose."""
+    _pin(cpus)
+    phases = _Phases(progress)
+    latencies: list[int] = []
+    clock = time.monotonic_ns
+
+    class BenchSubscriber(Node):
+        NAME = "bench_subscriber"
+
+        def setup(self) -> None:
+            self.subscribe(Pose, BUS_POSE, self.on_pose)
+            self.subscribe(Pose, BUS_LATENCY, self.on_latency)
+            self.subscribe(Pose, BUS_END, self.on_end)
+
+        def on_pose(self, pose: Pose, header: Header) -> None:
+            phases.arrived(pose.frame, clock())
+
+        def on_latency(self, pose: Pose, header: Header) -> None:
+            now = clock()
+            ready.set()
+            if pose.time_ns:
+                latencies.append(now - pose.time_ns)
+
+        def on_end(self, pose: Pose, header: Header) -> None:
+            done.value = pose.frame
+            if pose.frame == STOP:
+                self.request_stop()
+
+    port = ZmqPort(BusEndpoints.parse(spec), source="/bench_subscriber")
+    node = BenchSubscriber(port=port)
+    out.send("started")
+    node.spin()
+    c = node.counters
+    out.send({"spans": phases.spans, "latencies": latencies,
+              "counters": {"received": c.received, "malformed": c.malformed,
+                           "rejected": c.rejected, "errors": c.errors,
+                           "dropped": c.dropped}})
+
+
+def _raw_subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
+                    ready: Event, done: Synchronized[int], progress: Synchronized[int],
+                    out: Connection) -> None:
+    """Plain pyzmq SUB sockets for both raw paths: ``recv`` and a look at a few bytes."""
     _pin(cpus)
     endpoints = BusEndpoints.parse(spec)
-    sub = Subscriber(endpoints, [BUS_POSE, BUS_LATENCY, BUS_END], hwm=hwm)
     context = zmq.Context()
     raws: dict[str, zmq.Socket[Any]] = {}
     for path in RAW_PATHS:
@@ -167,47 +206,19 @@ def _subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
     bound = raws["raw"].last_endpoint
     out.send(bound.decode() if isinstance(bound, bytes) else str(bound))
     poller = zmq.Poller()
-    poller.register(sub.socket, zmq.POLLIN)
     for sock in raws.values():
         poller.register(sock, zmq.POLLIN)
-    spans: dict[int, list[int]] = {}
-    latencies: dict[str, list[int]] = {path: [] for path in ("bus", *RAW_PATHS)}
+    phases = _Phases(progress)
+    latencies: dict[str, list[int]] = {path: [] for path in RAW_PATHS}
     seen: set[str] = set()
     clock = time.monotonic_ns
-
-    def end(phase: int) -> bool:
-        done.value = phase
-        return phase == STOP
-
-    stopping = False
-    receive = sub.receive
     paths = {sock: path for path, sock in raws.items()}
+    stopping = False
     while not stopping:
         readable = poller.poll(20_000)
         if not readable:
             break
         for sock, _ in readable:        # only these: an empty socket costs a zmq.Again
-            if sock is sub.socket:
-                while (got := receive(0)) is not None:
-                    now = clock()
-                    topic, _, message = got
-                    if type(message) is not Pose:
-                        continue
-                    if topic == BUS_POSE:
-                        span = spans.get(message.frame)
-                        if span is None:
-                            span = spans[message.frame] = [0, now, now]
-                        span[0] += 1
-                        span[2] = now
-                        if not span[0] % PROGRESS_EVERY:
-                            progress.value = _progress(message.frame, span[0])
-                    elif topic == BUS_LATENCY:
-                        seen.add("bus")
-                        if message.time_ns:
-                            latencies["bus"].append(now - message.time_ns)
-                    else:
-                        stopping = end(message.frame) or stopping
-                continue
             path = paths[sock]
             recv = sock.recv
             while True:
@@ -218,34 +229,27 @@ def _subscriber(spec: str, raw_endpoint: str, hwm: int, cpus: set[int] | None,
                 now = clock()
                 kind = body[RAW_KIND]
                 if kind == RAW_POSE:
-                    phase = _raw_number(body)
-                    span = spans.get(phase)
-                    if span is None:
-                        span = spans[phase] = [0, now, now]
-                    span[0] += 1
-                    span[2] = now
-                    if not span[0] % PROGRESS_EVERY:
-                        progress.value = _progress(phase, span[0])
+                    phases.arrived(_raw_number(body), now)
                 elif kind == RAW_LATENCY:
                     seen.add(path)
                     stamp = _raw_number(body)
                     if stamp:
                         latencies[path].append(now - stamp)
                 else:
-                    stopping = end(_raw_number(body)) or stopping
-        if len(seen) == 1 + len(RAW_PATHS):
+                    done.value = phase = _raw_number(body)
+                    stopping = stopping or phase == STOP
+        if len(seen) == len(RAW_PATHS):
             ready.set()
-    out.send({"spans": spans, "latencies": latencies})
-    sub.close()
+    out.send({"spans": phases.spans, "latencies": latencies})
     for sock in raws.values():
         sock.close(0)
     context.term()
 
 
 def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count: int,
-               rate: float, rounds: int, hwm: int, cpus: set[int] | None, ready: Event,
-               done: Synchronized[int], progress: Synchronized[int],
-               out: Connection) -> None:
+               rate: float, rounds: int, hwm: int, cpus: set[int] | None,
+               ready: list[Event], done: list[Synchronized[int]],
+               progress: Synchronized[int], out: Connection) -> None:
     """Drives the phases: per round, throughput on each path, then interleaved latency."""
     _pin(cpus)
     endpoints = BusEndpoints.parse(spec)
@@ -264,20 +268,21 @@ def _publisher(spec: str, raw_endpoint: str, joints: int, seconds: float, count:
         raws[path].send(_raw_frame(path, kind, number, size))
 
     def send_latency(path: str, stamp: int) -> None:
-        if path == "bus":
+        if path == "node":
             pub.publish(BUS_LATENCY, _with(poses[stamp % len(poses)], frame=0, time_ns=stamp))
         else:
             send_raw(path, RAW_LATENCY, stamp)
 
-    paths_all = ("bus", *RAW_PATHS)
-    while not ready.is_set():
+    paths_all = ("node", *RAW_PATHS)
+    end = time.monotonic() + 60
+    while not all(event.is_set() for event in ready) and time.monotonic() < end:
         for path in paths_all:
             send_latency(path, 0)
-        ready.wait(0.01)
+        time.sleep(0.01)
 
     def finish(phase: int) -> None:
         end = time.monotonic() + 60
-        while done.value != phase and time.monotonic() < end:
+        while any(value.value != phase for value in done) and time.monotonic() < end:
             pub.publish(BUS_END, _with(poses[0], frame=phase, time_ns=0))
             for path in raws:
                 send_raw(path, RAW_END, phase)
@@ -333,7 +338,7 @@ def _flat_out(path: str, phase: int, seconds: float, poses: list[Pose], pub: Pub
 def _sender(path: str, phase: int, poses: list[Pose], pub: Publisher,
             raws: dict[str, zmq.Socket[Any]], size: int) -> Callable[[], None]:
     """A function that sends `BATCH` throughput messages of ``phase`` on ``path``."""
-    if path == "bus":
+    if path == "node":
         batch = [_with(poses[i % len(poses)], frame=phase, time_ns=0) for i in range(BATCH)]
         publish = pub.publish
 
@@ -391,31 +396,40 @@ def _placement(pin: bool) -> dict[str, set[int] | None]:
 
 
 def _measure(args: argparse.Namespace, spec: str, raw_endpoint: str,
-             cpus: dict[str, set[int] | None]) -> tuple[dict[str, Any], dict[str, Any]]:
+             cpus: dict[str, set[int] | None]) -> tuple[dict[str, Any], dict[str, Any],
+                                                        dict[str, Any]]:
+    """Run the three processes; the node subscriber's, the raw subscriber's and the
+    publisher's reports."""
     ctx = mp.get_context("spawn")
-    ready = ctx.Event()
-    done = ctx.Value("i", -2)
+    ready = [ctx.Event(), ctx.Event()]
+    done = [ctx.Value("i", -2), ctx.Value("i", -2)]
     progress = ctx.RawValue("q", -1)
-    sub_out, sub_in = ctx.Pipe(duplex=False)
+    node_out, node_in = ctx.Pipe(duplex=False)
+    raw_out, raw_in = ctx.Pipe(duplex=False)
     pub_out, pub_in = ctx.Pipe(duplex=False)
-    sub = ctx.Process(target=_subscriber, args=(spec, raw_endpoint, args.hwm,
-                                                cpus["subscriber"], ready, done, progress,
-                                                sub_in), daemon=True)
-    sub.start()
-    processes = [sub]
+    processes = [
+        ctx.Process(target=_node_subscriber, args=(spec, cpus["subscriber"], ready[0],
+                                                   done[0], progress, node_in), daemon=True),
+        ctx.Process(target=_raw_subscriber, args=(spec, raw_endpoint, args.hwm,
+                                                  cpus["subscriber"], ready[1], done[1],
+                                                  progress, raw_in), daemon=True),
+    ]
     try:
-        if not sub_out.poll(30):
-            raise RuntimeError("the subscriber process did not start")
-        bound_raw = sub_out.recv()
+        for process in processes:
+            process.start()
+        if not node_out.poll(30) or not raw_out.poll(30):
+            raise RuntimeError("a subscriber process did not start")
+        node_out.recv()
+        bound_raw = raw_out.recv()
         pub = ctx.Process(target=_publisher, args=(
             spec, bound_raw, args.joints, args.seconds, args.count, args.rate, args.rounds,
             args.hwm, cpus["publisher"], ready, done, progress, pub_in), daemon=True)
-        pub.start()
         processes.append(pub)
+        pub.start()
         budget = args.rounds * (3 * args.seconds + 3 * args.count / args.rate + 10) + 30
-        if not pub_out.poll(budget) or not sub_out.poll(30):
+        if not pub_out.poll(budget) or not node_out.poll(30) or not raw_out.poll(30):
             raise RuntimeError("a benchmark process did not finish in time")
-        return sub_out.recv(), pub_out.recv()
+        return node_out.recv(), raw_out.recv(), pub_out.recv()
     finally:
         for process in processes:
             process.join(5)
@@ -446,12 +460,13 @@ def _percentiles(values_ns: list[int]) -> dict[str, float | int]:
             "samples": int(values.size)}
 
 
-def _path_figures(path: str, received: dict[str, Any], sent: dict[str, Any]) -> dict[str, Any]:
+def _path_figures(path: str, spans: dict[int, list[int]], latencies: list[int],
+                  sent: dict[str, Any]) -> dict[str, Any]:
     rates, sent_total, received_total = [], 0, 0
     for phase, name in sent["paths"].items():
         if name != path:
             continue
-        count, first, last = received["spans"].get(phase, [0, 0, 0])
+        count, first, last = spans.get(phase, [0, 0, 0])
         rates.append(count / ((last - first) / 1e9) if last > first else 0.0)
         sent_total += sent["sent"][phase]
         received_total += count
@@ -459,7 +474,11 @@ def _path_figures(path: str, received: dict[str, Any], sent: dict[str, Any]) -> 
             "poses_per_s_rounds": [round(r) for r in rates],
             "sent": sent_total, "received": received_total,
             "lost": sent_total - received_total,
-            "latency_us": _percentiles(received["latencies"][path])}
+            "latency_us": _percentiles(latencies)}
+
+
+def _ratio(a: float | int | None, b: float | int | None) -> float | None:
+    return round(a / b, 2) if a and b else None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -470,17 +489,16 @@ def main(args: argparse.Namespace) -> int:
     codec_before = _codec_costs(args.joints)
     try:
         with _bus(args.transport) as (spec, raw_endpoint):
-            received, sent = _measure(args, spec, raw_endpoint, cpus)
+            node_report, raw_report, sent = _measure(args, spec, raw_endpoint, cpus)
     except RuntimeError as exc:
         print(f"torquematch bench bus: error: {exc}", file=sys.stderr)
         return 1
-    through_bus = _path_figures("bus", received, sent)
-    raw = _path_figures("raw", received, sent)
-    via_bus = _path_figures("raw_via_bus", received, sent)
-    bus_p50 = through_bus["latency_us"].get("p50")
-    raw_p50 = raw["latency_us"].get("p50")
-    via_p50 = via_bus["latency_us"].get("p50")
-    p50_ratio = round(bus_p50 / raw_p50, 2) if bus_p50 and raw_p50 else None
+    node = _path_figures("node", node_report["spans"], node_report["latencies"], sent)
+    raw = _path_figures("raw", raw_report["spans"], raw_report["latencies"]["raw"], sent)
+    via_bus = _path_figures("raw_via_bus", raw_report["spans"],
+                            raw_report["latencies"]["raw_via_bus"], sent)
+    throughput_ratio = _ratio(node["poses_per_s"], via_bus["poses_per_s"])
+    p50_ratio = _ratio(node["latency_us"].get("p50"), via_bus["latency_us"].get("p50"))
     report = {
         "joints": args.joints,
         "frame_bytes": sizes,
@@ -490,19 +508,22 @@ def main(args: argparse.Namespace) -> int:
         "rounds": args.rounds,
         "codec": codec_before,
         "codec_after": _codec_costs(args.joints),
-        "bus": through_bus,
+        "node": {**node, "counters": node_report["counters"]},
         "raw_pyzmq": raw,
         "raw_pyzmq_via_bus": via_bus,
-        "throughput_ratio": round(through_bus["poses_per_s"] / raw["poses_per_s"], 2)
-        if raw["poses_per_s"] else None,
-        "p50_latency_ratio": p50_ratio,
-        "p50_latency_ratio_via_bus": round(bus_p50 / via_p50, 2) if bus_p50 and via_p50
-        else None,
+        "throughput_ratio_via_bus": throughput_ratio,
+        "p50_latency_ratio_via_bus": p50_ratio,
+        "throughput_ratio_direct": _ratio(node["poses_per_s"], raw["poses_per_s"]),
+        "p50_latency_ratio_direct": _ratio(node["latency_us"].get("p50"),
+                                           raw["latency_us"].get("p50")),
         "targets": {
             "poses_per_s": TARGET_POSES_PER_S,
-            "p50_latency_ratio_max": TARGET_P50_RATIO,
-            "throughput_met": through_bus["poses_per_s"] >= TARGET_POSES_PER_S,
+            "throughput_ratio_via_bus_min": TARGET_THROUGHPUT_RATIO,
+            "p50_latency_ratio_via_bus_max": TARGET_P50_RATIO,
+            "throughput_met": node["poses_per_s"] >= TARGET_POSES_PER_S
+            and throughput_ratio is not None and throughput_ratio >= TARGET_THROUGHPUT_RATIO,
             "latency_met": p50_ratio is not None and p50_ratio <= TARGET_P50_RATIO,
+            "nothing_lost": all(f["lost"] == 0 for f in (node, raw, via_bus)),
         },
     }
     print(json.dumps(report, indent=2))

@@ -1,5 +1,6 @@
-"""``torquematch bench bus`` runs its processes and prints the figures as JSON (a smoke
-test with tiny phases; the figures themselves are for people to read, not asserted)."""
+"""``torquematch bench bus`` runs its processes (a `Node` subscriber among them) and prints
+the figures as JSON (a smoke test with tiny phases; the figures themselves are for people
+to read, not asserted)."""
 
 from __future__ import annotations
 
@@ -24,12 +25,16 @@ def test_bench_bus_prints_json_figures(options: list[str]) -> None:
     assert size > len("/bench/pose") + (5 * 4 + 3) * 8
     for codec in (report["codec"], report["codec_after"]):
         assert 0 < codec["encode_us"] < 1000 and 0 < codec["decode_us"] < 1000
-    for path in ("bus", "raw_pyzmq", "raw_pyzmq_via_bus"):
+    for path in ("node", "raw_pyzmq", "raw_pyzmq_via_bus"):
         figures = report[path]
         assert figures["poses_per_s"] > 0 and figures["received"] > 0
         assert figures["lost"] == figures["sent"] - figures["received"] >= 0
         assert figures["latency_us"]["samples"] == 50
         assert 0 < figures["latency_us"]["p50"] <= figures["latency_us"]["p99"]
-    assert report["p50_latency_ratio_via_bus"] > 0
-    assert set(report["targets"]) == {"poses_per_s", "p50_latency_ratio_max",
-                                      "throughput_met", "latency_met"}
+    counters = report["node"]["counters"]           # a real Node's callbacks got them
+    assert counters["received"] >= report["node"]["received"] + 50
+    assert counters["malformed"] == counters["errors"] == counters["rejected"] == 0
+    assert report["p50_latency_ratio_via_bus"] > 0 and report["throughput_ratio_via_bus"] > 0
+    assert set(report["targets"]) == {"poses_per_s", "throughput_ratio_via_bus_min",
+                                      "p50_latency_ratio_via_bus_max", "throughput_met",
+                                      "latency_met", "nothing_lost"}
