@@ -1,5 +1,6 @@
 """Random and mutated frames: the decoder raises ProtocolError for every bad one, never
-anything else, and never hangs (seeded, so a failure reproduces)."""
+anything else, and never hangs; on the bus the C path and the reference path give the
+same answer for every frame (seeded, so a failure reproduces)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from collections.abc import Callable, Iterator
 import msgspec
 import numpy as np
 import pytest
+import zmq
 
 from protocol.codec import (
     Header,
@@ -16,11 +18,12 @@ from protocol.codec import (
     ProtocolError,
     decode,
     decode_bus,
+    decode_bus_reference,
     decode_header,
     encode,
     topic_prefix,
 )
-from tests.unit.protocol.test_codec import EXAMPLES, knn_request
+from tests.unit.protocol.test_codec import EXAMPLES, knn_request, pose
 
 PACK = msgspec.msgpack.Encoder().encode
 SEED = 20240611
@@ -393,3 +396,99 @@ def test_bit_flips_in_the_topic_give_another_topic_or_protocol_error() -> None:
         assert outcome(lambda: decode_bus([bytes(data)], limits=LIMITS)[1:]) == original  # noqa: B023
         topics.add(topic)
     assert len(topics) > 10
+
+
+# ------------------------------------------------- the C path against the reference path
+
+
+def pose_bus_frames() -> list[bytes]:
+    """Bus frames of poses the C reader takes: joint counts, int widths, topics, strings."""
+    frames = []
+    for number, (joints, topic, text) in enumerate([
+            (0, "/t", "/s"), (1, "/mocap/pose", "/streamer"), (31, "/" + "p" * 40, "x" * 40),
+            (2, "/" + "q" * 300, "é"), (5, "/t", "")]):
+        msg = pose(joints, frame=number * 1_000_003, time_ns=-(number * 2**40), clip=text)
+        frames.append(bytes(encode(msg, seq=number * 2**33, stamp_ns=-number, source=text,
+                                   topic=topic)[0]))
+    return frames
+
+
+def mutated(rng: np.random.Generator, frame: bytes) -> bytes:
+    """1 to 3 bit flips, byte changes, cuts or insertions."""
+    data = bytearray(frame)
+    for _ in range(int(rng.integers(1, 4))):
+        position = int(rng.integers(max(1, len(data))))
+        choice = int(rng.integers(4))
+        if choice == 0 and data:
+            data[position] ^= 1 << int(rng.integers(8))
+        elif choice == 1 and data:
+            data[position] = int(rng.integers(256))
+        elif choice == 2:
+            del data[position:position + int(rng.integers(1, 40))]
+        else:
+            data[position:position] = random_bytes(rng, 9)
+    return bytes(data)
+
+
+def as_received(rng: np.random.Generator, frames: Frames) -> list[object]:
+    """The frames as a socket or a caller may hand them over."""
+    kinds = (bytes, bytearray, memoryview, zmq.Frame)
+    return [kinds[int(rng.integers(len(kinds)))](frame) for frame in frames]
+
+
+def bus_cases(seed: int, count: int) -> Iterator[list[object]]:
+    """Bus frames: half mutated Pose frames (what the C reader sees most), half every kind
+    of bad input above with the topic spliced in, some with the topic's spelling widened."""
+    rng = np.random.default_rng(seed)
+    valid = valid_encodings()
+    poses = pose_bus_frames()
+    kinds = [*MUST_FAIL.values(), bit_flips]
+    for _ in range(count):
+        if rng.integers(2):
+            frames = [mutated(rng, poses[int(rng.integers(len(poses)))])]
+        else:
+            frames = on_bus(kinds[int(rng.integers(len(kinds)))](rng, valid))
+        lead = frames[0][1] if frames and len(frames[0]) > 1 else 0
+        if 0xA0 <= lead < 0xC0 and rng.integers(4) == 0:   # a fixstr topic, spelled wider
+            size = lead - 0xA0
+            spelling = (b"\xd9", b"\xda\x00", b"\xdb\x00\x00\x00")[int(rng.integers(3))]
+            frames[0] = frames[0][:1] + spelling + bytes([size]) + frames[0][2:]
+        yield as_received(rng, frames)
+
+
+def bus_outcome(call: Callable[[], tuple[object, ...]]) -> tuple[str, object]:
+    """`outcome` with the topic too."""
+    topic: list[object] = []
+
+    def decoded() -> tuple[object, ...]:
+        result = call()
+        topic.append((type(result[0]), result[0]))
+        return result
+
+    got = outcome(decoded)
+    return got[0], (topic, got[1])
+
+
+def assert_bus_paths_agree(seed: int, count: int) -> tuple[int, int]:
+    """Every case decodes the same or fails with the same text on both paths; returns
+    the counts of decoded and failed cases."""
+    decoded = failed = 0
+    for number, frames in enumerate(bus_cases(seed, count)):
+        got = bus_outcome(lambda: decode_bus(frames, limits=LIMITS))  # type: ignore[arg-type]  # noqa: B023
+        expected = bus_outcome(lambda: decode_bus_reference(frames, limits=LIMITS))  # type: ignore[arg-type]  # noqa: B023
+        assert got == expected, (number, [bytes(f) for f in frames])  # type: ignore[call-overload]
+        decoded += got[0] == "decoded"
+        failed += got[0] == "error"
+    return decoded, failed
+
+
+def test_bus_frames_decode_the_same_on_the_c_and_the_reference_path() -> None:
+    decoded, failed = assert_bus_paths_agree(SEED + 100, 400)
+    assert decoded > 20 and failed > 200
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_ten_thousand_bus_frames_decode_the_same_on_both_paths() -> None:
+    decoded, failed = assert_bus_paths_agree(SEED + 101, 10_000)
+    assert decoded > 500 and failed > 5_000
