@@ -10,6 +10,7 @@ import contextlib
 import json
 import os
 import queue
+import shlex
 import signal
 import subprocess
 import sys
@@ -246,6 +247,28 @@ def test_signals_stop_the_node_within_two_seconds(
     assert code == 0
     assert elapsed < 2.0, f"stopping took {elapsed:.2f} s"
     assert last.state == "stopping"
+
+
+def test_a_node_started_with_sigint_ignored_still_stops_on_sigint(
+        bus: str, script: Path, children: list[Child]) -> None:
+    """As a background job of a script (or under nohup) inherits SIGINT ignored."""
+    ignoring = f"trap '' INT; exec {shlex.quote(sys.executable)}"
+    probe = subprocess.run(["/bin/sh", "-c", f"{ignoring} -c 'import signal; "
+                            "print(signal.getsignal(signal.SIGINT) == signal.SIG_IGN)'"],
+                           capture_output=True, text=True, timeout=20, check=True)
+    assert probe.stdout.strip() == "True"                   # what the node inherits
+    node = Child(["/bin/sh", "-c", f"{ignoring} {shlex.quote(str(script))} "
+                  f"--bus {shlex.quote(bus)} --name ignoring"])
+    children.append(node)
+    with Subscriber(BusEndpoints.parse(bus), ["/status"]) as sub:
+        heartbeat(sub, "/ignoring", 20, lambda s: s.state == "running")
+        start = time.monotonic()
+        node.process.send_signal(signal.SIGINT)
+        code = node.wait(10)
+        elapsed = time.monotonic() - start
+    assert code == 0, "".join(node.stderr)
+    assert elapsed < 2.0, f"stopping took {elapsed:.2f} s"
+    assert "stopping on SIGINT" in "".join(node.stderr)
 
 
 LAUNCHER_SCRIPT = textwrap.dedent('''
