@@ -116,11 +116,19 @@ class Pose:
     rotations: Annotated[np.ndarray, Array("<f8", ("J", 4))]  # wxyz, local joint rotations
 
 
-FEATURE_SETS: dict[str, int] = {
-    "C3": 3, "T5": 5, "T10": 10, "T15": 15, "T30": 30,
-    "P15": 15, "P30": 30, "J15": 15, "J30": 30,
+FEATURE_JOINTS: dict[str, int] = {
+    "C3": 0, "T5": END_EFFECTORS, "T10": _SEMANTIC, "T15": END_EFFECTORS, "T30": _SEMANTIC,
+    "P15": END_EFFECTORS, "P30": _SEMANTIC, "J15": END_EFFECTORS, "J30": _SEMANTIC,
 }
-"""Feature set name -> dimension, as the paper names them (see ``feature_vector``)."""
+"""Feature set name (as the paper names them) -> how many of ``SEMANTIC_JOINTS`` it covers,
+the first ones (0 for ``C3``, the centre of mass)."""
+
+FEATURE_SETS: dict[str, int] = {
+    name: 3 if joints == 0 else joints if name in ("T5", "T10") else 3 * joints
+    for name, joints in FEATURE_JOINTS.items()
+}
+"""Feature set name -> dimension: ``C3`` is x, y, z; ``T5``/``T10`` one torque magnitude
+per joint; the others x, y, z per joint, joint-major (see ``feature_vector``)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -159,10 +167,11 @@ def feature_vector(features: Features, name: str) -> np.ndarray:
     kind, size = name[:1], FEATURE_SETS.get(name)
     if size is None:
         raise ValueError(f"unknown feature set {name!r}; known: {', '.join(FEATURE_SETS)}")
+    joints = FEATURE_JOINTS[name]
     if name in ("T5", "T10"):
-        return np.asarray(np.linalg.norm(features.torques[:size], axis=1), dtype=np.float64)
+        return np.asarray(np.linalg.norm(features.torques[:joints], axis=1), dtype=np.float64)
     source = {"T": features.torques, "P": features.positions, "J": features.rotations}[kind]
-    return np.asarray(source[: size // 3], dtype=np.float64).reshape(size)
+    return np.asarray(source[:joints], dtype=np.float64).reshape(size)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from protocol.messages import END_EFFECTORS, FEATURE_SETS
+from protocol.messages import FEATURE_JOINTS, FEATURE_SETS
 
 from .dynamics import FrameDynamics, heading_yaw
 from .model import BodyModel
@@ -160,5 +160,5 @@ def feature_matrix(features: FrameFeatures, name: str) -> np.ndarray:
     if name in ("T5", "T10"):
         return np.asarray(np.linalg.norm(features.torques[:, :size], axis=2))
     source = {"T": features.torques, "P": features.positions, "J": features.rotations}[name[0]]
-    joints = END_EFFECTORS if size == 15 else 10
+    joints = FEATURE_JOINTS[name]
     return source[:, :joints].reshape(frames, size).copy()

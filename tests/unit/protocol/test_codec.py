@@ -22,6 +22,8 @@ import zmq
 from protocol import codec
 from protocol.codec import DEFAULT_LIMITS, Limits, ProtocolError, decode, decode_header, encode
 from protocol.messages import (
+    FEATURE_JOINTS,
+    FEATURE_SETS,
     MESSAGE_TYPES,
     SEMANTIC_JOINTS,
     Features,
@@ -31,7 +33,9 @@ from protocol.messages import (
     Pose,
     Skeleton,
     Status,
+    feature_vector,
 )
+from protocol.schema import ARRAY_FIELDS
 
 PACK = msgspec.msgpack.Encoder().encode
 
@@ -710,3 +714,18 @@ def test_a_big_payload_is_not_decoded_again_to_name_its_error() -> None:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert peak < 4 * 2**20, f"{peak} bytes to name the error of a {len(frame)}-byte frame"
+
+
+def test_the_feature_layout_fits_the_features_message() -> None:
+    """Every feature set reads the first FEATURE_JOINTS[name] rows of arrays that the
+    schema declares with one row per SEMANTIC_JOINTS entry."""
+    rows = {dims[0] for (type_name, name), (_, dims) in ARRAY_FIELDS.items()
+            if type_name == "Features" and name in ("torques", "positions", "rotations")}
+    assert rows == {len(SEMANTIC_JOINTS)}
+    msg = features()
+    for name, width in FEATURE_SETS.items():
+        assert 0 <= FEATURE_JOINTS[name] <= len(SEMANTIC_JOINTS)
+        vector = feature_vector(msg, name)
+        assert vector.shape == (width,), name
+    assert np.array_equal(feature_vector(msg, "T15"), msg.torques[:5].reshape(15))
+    assert np.array_equal(feature_vector(msg, "T10"), np.linalg.norm(msg.torques, axis=1))
