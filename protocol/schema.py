@@ -1,10 +1,14 @@
 """The wire schema of every message, derived from the declarations in `protocol.messages`.
 
-A message frame is ``[type, version, seq, stamp_ns, source, payload]``: the `Header`, then
-one payload entry per dataclass field in declaration order. Each field has one wire form
-(`Field.kind`): str, int (int64), float (float64), a tuple of str of length `Strings.length`,
-or an array ``[dtype, shape, data]`` as its `Array` declares. The few rules that span fields
-(a skeleton's parent indices, a kNN query's width) are `Schema.check`.
+A message frame is one msgpack array ``[type, version, seq, stamp_ns, source, payload]``:
+the `Header`, then ``payload``, one entry per dataclass field in declaration order. Each
+field has one wire form (`Field.kind`): str, int (int64), float (float64), an array of str
+of length `Strings.length`, or an array field ``[dtype, shape, data]`` as its `Array`
+declares, ``data`` being the C-order bytes as msgpack bin or, for arrays of at least
+`ZERO_COPY_BYTES`, the index of the buffer frame after the message frame that carries them.
+A symbol (``J``) takes one value in all fields of a message; the few rules that span fields
+(a skeleton's parent indices, a kNN query's width) are `Schema.check`. On the bus the topic
+is a seventh element in front: ``[topic, type, version, seq, stamp_ns, source, payload]``.
 """
 
 from __future__ import annotations
