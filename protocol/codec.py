@@ -71,6 +71,8 @@ _ENCODE = msgspec.msgpack.Encoder().encode
 _KNOWN_TYPES = ", ".join(SCHEMAS)
 _BUS_ARRAY, _MESSAGE_ARRAY = b"\x97", b"\x96"
 _FIXSTR, _STR8, _STR16, _STR32 = 0xA0, 0xD9, 0xDA, 0xDB
+_STR, _INT, _FLOAT, _STRINGS, _ARRAY = Kind.STR, Kind.INT, Kind.FLOAT, Kind.STRINGS, Kind.ARRAY
+"""The kinds as module globals: looking an Enum member up for every field is slow."""
 
 
 def _load_pose_codec() -> Any:
@@ -125,7 +127,9 @@ def _check_frames(frames: object, limits: Limits) -> Sequence[Any]:
             f"message has {count} frame(s), expected a message frame and at most "
             f"{limits.max_frames - 1} buffers"
         )
-    total = sum(_frame_size(frame, index) for index, frame in enumerate(frames))
+    total = 0
+    for index, frame in enumerate(frames):
+        total += _frame_size(frame, index)
     if total > limits.max_message_bytes:
         raise ProtocolError(
             f"message of {total} bytes exceeds the limit of {limits.max_message_bytes}"
@@ -236,22 +240,22 @@ def _encode_fields(schema: Schema, msg: Message, buffers: list[Frame],
     dims: dict[str, tuple[int, str]] = {}
     for field, value in zip(schema.fields, schema.getter(msg), strict=True):
         kind = field.kind
-        if kind is Kind.STR:
+        if kind is _STR:
             if type(value) is not str:
                 raise ProtocolError(f"{field.label}: expected str, got {describe(value)}")
             if len(value) > limits.max_string_chars:
                 raise _too_long(field.label, len(value), limits.max_string_chars)
-        elif kind is Kind.INT:
+        elif kind is _INT:
             if type(value) is not int and not isinstance(value, np.integer):
                 raise ProtocolError(f"{field.label}: expected int, got {describe(value)}")
             value = int(value)
             if not INT64_MIN <= value <= INT64_MAX:
                 raise ProtocolError(f"{field.label}: {value} is outside the int64 range")
-        elif kind is Kind.FLOAT:
+        elif kind is _FLOAT:
             if type(value) is bool or not isinstance(value, int | float | np.floating):
                 raise ProtocolError(f"{field.label}: expected float, got {describe(value)}")
             value = float(value)
-        elif kind is Kind.STRINGS:
+        elif kind is _STRINGS:
             value = _check_strings(field, value, dims, limits)
         else:
             array = _as_array(field, value, dims, limits)
@@ -279,7 +283,7 @@ def _bind(field: Field, symbol: str, size: int, dims: dict[str, tuple[int, str]]
     bound = dims.setdefault(symbol, (size, field.label))
     if bound[0] != size:
         raise ProtocolError(
-            f"{field.label}: expected {field.shape_text if field.kind is Kind.ARRAY else symbol}"
+            f"{field.label}: expected {field.shape_text if field.kind is _ARRAY else symbol}"
             f" with {symbol}={bound[0]} (from {bound[1]}), got {got}"
         )
 
@@ -480,11 +484,11 @@ def _decode_fields(schema: Schema, wire: Sequence[Any], buffers: Sequence[Frame]
     values = list(wire)
     used = 0
     dims: dict[str, tuple[int, str]] = {}
-    for position, field in enumerate(schema.fields):
+    for position, field in schema.sized_fields:
         value = values[position]
-        if field.kind is Kind.STRINGS:
+        if field.kind is _STRINGS:
             _bind(field, field.symbol, len(value), dims, f"{len(value)} entries")
-        elif field.kind is Kind.ARRAY:
+        else:
             values[position], taken = _array(field, value[1], value[2], dims, buffers, used,
                                              limits)
             used += taken

@@ -128,8 +128,8 @@ class Field:
 class Schema:
     """Per message class: its fields in wire order and its cross-field check."""
 
-    __slots__ = ("check", "cls", "fields", "getter", "names", "setters", "type_name",
-                 "version")
+    __slots__ = ("check", "cls", "fields", "getter", "names", "post_init", "setters",
+                 "sized_fields", "type_name", "version")
 
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
@@ -139,6 +139,11 @@ class Schema:
         self.fields = tuple(Field(cls.TYPE, f.name, hints[f.name])
                             for f in dataclasses.fields(cls))
         self.names = tuple(f.name for f in self.fields)
+        self.sized_fields = tuple((i, f) for i, f in enumerate(self.fields)
+                                  if f.kind in (Kind.ARRAY, Kind.STRINGS))
+        """``(position, field)`` of the array and tuple-of-str fields, whose sizes bind
+        symbols."""
+        self.post_init: Callable[[Any], None] | None = getattr(cls, "__post_init__", None)
         self.getter = operator.attrgetter(*self.names)
         self.setters = tuple(getattr(cls, name).__set__ for name in self.names)
         self.check: Callable[[Any], None] | None = _CHECKS.get(cls)
@@ -149,9 +154,8 @@ class Schema:
         msg = object.__new__(self.cls)
         for setter, value in zip(self.setters, values, strict=True):
             setter(msg, value)
-        post_init = getattr(self.cls, "__post_init__", None)
-        if post_init is not None:
-            post_init(msg)
+        if self.post_init is not None:
+            self.post_init(msg)
         return msg
 
 
