@@ -356,8 +356,7 @@ def outcome(call: Callable[[], tuple[object, ...]]) -> tuple[str, object]:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("name", sorted(MUST_FAIL))
 def test_bad_bus_frames_fail_as_decode_fails(name: str) -> None:
-    """The one-call fast path of `decode_bus` is never more lenient than `decode`, and
-    its errors are `decode`'s."""
+    """`decode_bus` is never more lenient than `decode`, and its errors are `decode`'s."""
     seed = SEED + sorted(MUST_FAIL).index(name)
     for number, frames in enumerate(cases(MUST_FAIL[name], seed)):
         got = outcome(lambda: decode_bus(on_bus(frames), limits=LIMITS))  # noqa: B023
