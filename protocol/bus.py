@@ -43,7 +43,9 @@ from protocol.sockets import (
 )
 
 __all__ = [
+    "BUS_FRAME_BYTES",
     "DEFAULT_HWM",
+    "QUEUE_BYTES",
     "BusProxy",
     "MalformedMessage",
     "Publisher",
@@ -55,8 +57,19 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-DEFAULT_HWM = 10000
-"""Messages queued per socket before ZeroMQ drops (PUB, XPUB) or stops reading."""
+BUS_FRAME_BYTES = 128 * 2**10
+"""Largest frame the proxy takes: ZeroMQ refuses a larger one (and drops the connection of
+the publisher that sent it, which reconnects). Arrays over `protocol.codec.ZERO_COPY_BYTES`
+travel as frames of their own, so this bounds the largest array, not the message."""
+
+QUEUE_BYTES = 512 * 2**20
+"""What the proxy may hold for one subscriber that stops reading (and each socket for one
+peer), for messages of one frame: see `DEFAULT_HWM`."""
+
+DEFAULT_HWM = QUEUE_BYTES // BUS_FRAME_BYTES
+"""Messages queued per peer before ZeroMQ drops (PUB, XPUB) or stops reading (SUB, XSUB):
+the byte budget `QUEUE_BYTES` over the largest frame `BUS_FRAME_BYTES`. ZeroMQ counts
+whole messages, so a message of n frames can hold up to n times its share."""
 
 PUBLISHER_LINGER_MS = 500
 """How long a closing publisher keeps trying to deliver queued messages."""
@@ -321,15 +334,26 @@ class Subscriber:
 class BusProxy:
     """The XSUB/XPUB proxy (``zmq.proxy_steerable``, in C) on a background thread.
 
+    Memory: each of its sockets queues at most ``queue_bytes // max_frame_bytes``
+    messages per peer and takes no frame over ``max_frame_bytes``, so a subscriber that
+    stops reading costs it at most ``queue_bytes`` of one-frame messages (a message of n
+    frames counts once, so at most n times that; codec messages have at most
+    `protocol.codec.Limits.max_frames`).
+
     `start` binds in the calling thread, so a taken port raises `BusError` right there;
     `endpoints` then holds the bound addresses (useful with ``tcp://127.0.0.1:*``).
     """
 
-    def __init__(self, endpoints: BusEndpoints, *, hwm: int = DEFAULT_HWM,
-                 limits: Limits = DEFAULT_LIMITS) -> None:
+    def __init__(self, endpoints: BusEndpoints, *, max_frame_bytes: int = BUS_FRAME_BYTES,
+                 queue_bytes: int = QUEUE_BYTES, limits: Limits = DEFAULT_LIMITS) -> None:
+        if not 0 < max_frame_bytes <= queue_bytes:
+            raise ValueError(f"bus: need 0 < max_frame_bytes <= queue_bytes, got "
+                             f"{max_frame_bytes} and {queue_bytes}")
         self.requested = endpoints
         self.endpoints = endpoints
-        self._hwm = hwm
+        self.max_frame_bytes = max_frame_bytes
+        self.queue_bytes = queue_bytes
+        self.hwm = queue_bytes // max_frame_bytes
         self._limits = limits
         self._context: zmq.Context[Any] | None = None
         self._thread: threading.Thread | None = None
@@ -345,11 +369,12 @@ class BusProxy:
         try:
             if keys is not None:
                 self._auth = keys.authenticator(context)
-            xsub = make_socket(context, zmq.XSUB, limits=self._limits, hwm=self._hwm,
-                           receiving=True)
+            xsub = make_socket(context, zmq.XSUB, limits=self._limits, hwm=self.hwm,
+                               receiving=True)
             sockets.append(xsub)
-            xpub = make_socket(context, zmq.XPUB, limits=self._limits, hwm=self._hwm,
-                           receiving=True)
+            xsub.setsockopt(zmq.MAXMSGSIZE, self.max_frame_bytes)
+            xpub = make_socket(context, zmq.XPUB, limits=self._limits, hwm=self.hwm,
+                               receiving=True)
             sockets.append(xpub)
             xpub.setsockopt(zmq.MAXMSGSIZE, _CONTROL_FRAME_BYTES)
             if keys is not None:
@@ -372,8 +397,9 @@ class BusProxy:
         self._thread = threading.Thread(target=self._run, args=(xsub, xpub, steer),
                                         name="bus-proxy", daemon=True)
         self._thread.start()
-        log.info("bus: publishers -> %s, subscribers <- %s%s", publish, subscribe,
-                 " (CURVE)" if keys is not None else "")
+        log.info("bus: publishers -> %s, subscribers <- %s%s; frames up to %d bytes, "
+                 "%d messages queued per peer", publish, subscribe,
+                 " (CURVE)" if keys is not None else "", self.max_frame_bytes, self.hwm)
         return self
 
     def _run(self, xsub: zmq.Socket[Any], xpub: zmq.Socket[Any],
@@ -422,11 +448,13 @@ class BusProxy:
 
 
 def run_bus(endpoints: BusEndpoints, *, stop: threading.Event,
-            ready: Callable[[BusEndpoints], None] | None = None, hwm: int = DEFAULT_HWM,
+            ready: Callable[[BusEndpoints], None] | None = None,
+            max_frame_bytes: int = BUS_FRAME_BYTES, queue_bytes: int = QUEUE_BYTES,
             limits: Limits = DEFAULT_LIMITS) -> None:
-    """Run the bus proxy until ``stop`` is set (``torquematch bus`` sets it on
-    SIGINT/SIGTERM); ``ready`` is called with the bound endpoints once listening."""
-    proxy = BusProxy(endpoints, hwm=hwm, limits=limits).start()
+    """Run the bus proxy (`BusProxy`) until ``stop`` is set (``torquematch bus`` sets it
+    on SIGINT/SIGTERM); ``ready`` is called with the bound endpoints once listening."""
+    proxy = BusProxy(endpoints, max_frame_bytes=max_frame_bytes, queue_bytes=queue_bytes,
+                     limits=limits).start()
     try:
         if ready is not None:
             ready(proxy.endpoints)

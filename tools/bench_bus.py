@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from protocol.bus import Publisher
+from protocol.bus import DEFAULT_HWM, Publisher
 from protocol.codec import Header, decode_bus, encode
 from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose
@@ -55,13 +55,13 @@ TARGET_THROUGHPUT_RATIO = 0.4
 TARGET_P50_RATIO = 1.5
 """The Node subscriber's p50 latency over raw pyzmq's through the same proxy, at most."""
 SOURCE = "/bench_publisher"
-WINDOW = 4096
-"""Messages the publisher may be ahead of the subscriber in a throughput phase: well
-under any queue on the way (the proxy's high-water mark is 10000), so nothing is
-dropped, and enough that the publisher never waits while the subscriber has work
-(2048 and 8192 measured the same rates)."""
-PROGRESS_EVERY = 256
+PROGRESS_EVERY = 64
 """The subscriber reports its count of the phase every this many messages."""
+WINDOW = DEFAULT_HWM // 2 - PROGRESS_EVERY - 2 * 64
+"""Messages the publisher may be ahead of the subscriber in a throughput phase: with the
+subscriber's report up to `PROGRESS_EVERY` late and a `BATCH` sent past it, still under
+half of any one queue on the way (`protocol.bus.DEFAULT_HWM`, the bus's too; ZeroMQ
+tells a writer of room only every half queue), so nothing is dropped."""
 BATCH = 64
 """Messages the publisher sends between looks at the clock and the subscriber's count."""
 

@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zmq
 
 from protocol.bus import Publisher, Subscriber
+from protocol.codec import topic_prefix
 from protocol.endpoints import BusEndpoints, KeyDirectory
 from protocol.messages import Pose
 from tests.integration.test_node_process import Child
@@ -114,3 +116,53 @@ def test_curve_bus_from_generated_keys(children: list[Child], tmp_path: Path) ->
     assert len(relay(secure)) == 3
     child.process.send_signal(signal.SIGTERM)
     assert child.wait(10) == 0
+
+
+def memory_mb(pid: int) -> tuple[float, float]:
+    """Resident and peak resident memory of ``pid``, MiB (Linux)."""
+    with open(f"/proc/{pid}/status") as status:
+        fields = dict(line.split(":", 1) for line in status)
+    return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_subscriber_that_never_reads_costs_the_proxy_at_most_its_queue_bytes(
+        children: list[Child]) -> None:
+    """The flood that took the proxy to 3.1 GB (2 MB frames to a subscriber that never
+    reads) is refused, and one of frames under the limit stays within ``--queue-bytes``."""
+    queue_mib, frame_bytes = 16, 128 * 1024
+    bus = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
+                      "--queue-bytes", str(queue_mib * 2**20),
+                      "--max-frame-bytes", str(frame_bytes))
+    endpoints = ready(bus)
+    _, before = memory_mb(bus.process.pid)
+    context = zmq.Context()
+    stalled = context.socket(zmq.SUB)                # subscribes to everything, never reads
+    stalled.rcvhwm = 1
+    stalled.setsockopt(zmq.RCVBUF, 65536)
+    stalled.subscribe(b"")
+    stalled.connect(endpoints.subscribe)
+    flood = context.socket(zmq.PUB)
+    flood.sndhwm = 0
+    try:
+        relay(endpoints, 1)                              # the proxy forwards
+        time.sleep(0.5)                                  # the stalled subscription too
+        flood.connect(endpoints.publish)
+        time.sleep(0.2)
+        for _ in range(100):                             # 200 MB, never taken
+            flood.send(topic_prefix("/flood") + b"\0" * 2_000_000, copy=False)
+        time.sleep(0.5)                                  # reconnected after the refusals
+        under = topic_prefix("/flood") + b"\0" * (frame_bytes - 64)
+        for _ in range(1000):                            # 125 MiB, 8 x the budget
+            flood.send(under, copy=False)
+        time.sleep(2.0)
+        _, peak = memory_mb(bus.process.pid)
+        assert len(relay(endpoints, 3)) == 3             # the proxy still serves
+    finally:
+        stalled.close(0)
+        flood.close(0)
+        context.term()
+    slack_mib = 24            # kernel socket buffers and ZeroMQ's batching; measured ~10
+    assert peak - before < queue_mib + slack_mib, (before, peak)
+    bus.process.send_signal(signal.SIGTERM)
+    assert bus.wait(10) == 0

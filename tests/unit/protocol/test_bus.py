@@ -202,6 +202,29 @@ def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
             pub.publish("relative", pose())
 
 
+def test_the_proxy_takes_no_frame_over_its_limit_and_goes_on() -> None:
+    with BusProxy(EPHEMERAL, max_frame_bytes=4096, queue_bytes=4096 * 100) as small:
+        assert small.hwm == 100
+        raw = zmq.Context.instance().socket(zmq.PUB)
+        raw.linger = 0
+        raw.connect(small.endpoints.publish)
+        good = [bytes(f) for f in encode(pose(3), seq=1, stamp_ns=0, source="/raw",
+                                         topic="/t")]
+        too_big = [good[0] + b"x" * 5000]
+        try:
+            with Subscriber(small.endpoints, ["/t"]) as sub:
+                first_message(sub, lambda: raw.send_multipart(good))
+                raw.send_multipart(too_big)         # ZeroMQ drops this connection
+                got = first_message(sub, lambda: raw.send_multipart(good))  # reconnected
+                assert got.message.frame == 3  # type: ignore[union-attr]
+                while (late := sub.receive(0.2)) is not None:
+                    assert late.message.frame == 3  # type: ignore[union-attr]
+        finally:
+            raw.close()
+    with pytest.raises(ValueError, match="need 0 < max_frame_bytes <= queue_bytes"):
+        BusProxy(EPHEMERAL, max_frame_bytes=10, queue_bytes=5)
+
+
 def test_proxy_bind_conflict_is_a_bus_error(proxy: BusProxy) -> None:
     taken = BusEndpoints(proxy.endpoints.publish, "tcp://127.0.0.1:*")
     with pytest.raises(BusError, match="cannot bind"):
