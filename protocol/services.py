@@ -11,7 +11,7 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Annotated, Any
 
 import msgspec
@@ -85,6 +85,7 @@ class ServiceServer:
         self.limits = limits
         self.malformed = 0
         self.expired = 0
+        self.errors = 0
         self._auth: ThreadAuthenticator | None = None
         self._own_context = keys is not None and context is None
         self._context = zmq.Context() if self._own_context else (
@@ -106,15 +107,18 @@ class ServiceServer:
         """The ROUTER socket, to register in a ``zmq.Poller`` for ``POLLIN``."""
         return self._socket
 
-    def receive(self, timeout_s: float | None = 0.0) -> ServiceRequest | None:
-        """The next live, well-formed request, or None after ``timeout_s``."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    def receive(self, timeout_s: float = 0.0) -> ServiceRequest | None:
+        """The next live, well-formed request, or None after ``timeout_s`` (>= 0; a
+        server loop that waits forever could not be stopped)."""
+        if not timeout_s >= 0:
+            raise ValueError(f"`timeout_s` must be >= 0, got {timeout_s}")
+        deadline = time.monotonic() + timeout_s
         limit = self.limits.max_frames + 2
         while True:
             frames = receive_frames(self._socket, limit)
             if frames is None:
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
                     return None
                 wait_readable(self._socket, remaining)
                 continue
@@ -142,7 +146,8 @@ class ServiceServer:
         except ProtocolError as exc:
             self.malformed += 1
             log.warning("service %s: malformed request %d: %s", self.endpoint, request_id, exc)
-            self._send(client, request_id, f"malformed request: {exc}", None)
+            text = f"malformed request: {exc}"[:self.limits.max_string_chars]
+            self._send(client, request_id, text, [])
             return None
         if deadline_ns < time.time_ns():
             self.expired += 1
@@ -152,19 +157,24 @@ class ServiceServer:
         return ServiceRequest(request_id, deadline_ns, header, message, client)
 
     def reply(self, request: ServiceRequest, msg: Message) -> None:
-        """Send ``msg`` as the answer to ``request``."""
-        self._send(request.client, request.request_id, "", msg)
+        """Send ``msg`` as the answer to ``request``; `ProtocolError` if it does not
+        encode (nothing is sent then)."""
+        self._send(request.client, request.request_id, "", self._encode(msg))
 
     def reply_error(self, request: ServiceRequest, error: str) -> None:
         """Answer ``request`` with an error (the client raises `ServiceError`)."""
-        self._send(request.client, request.request_id, error or "error", None)
+        text = (error or "error")[:self.limits.max_string_chars]
+        self._send(request.client, request.request_id, text, [])
 
-    def _send(self, client: bytes, request_id: int, error: str, msg: Message | None) -> None:
-        frames: list[Frame] = [client, _encode_envelope((request_id, error))]
-        if msg is not None:
-            frames += encode(msg, seq=self._seq, stamp_ns=time.time_ns(), source=self.source,
-                             limits=self.limits)
-            self._seq += 1
+    def _encode(self, msg: Message) -> list[Frame]:
+        frames = encode(msg, seq=self._seq, stamp_ns=time.time_ns(), source=self.source,
+                        limits=self.limits)
+        self._seq += 1
+        return frames
+
+    def _send(self, client: bytes, request_id: int, error: str,
+              message: Sequence[Frame]) -> None:
+        frames: list[Frame] = [client, _encode_envelope((request_id, error)), *message]
         try:
             self._socket.send_multipart(frames, zmq.NOBLOCK, copy=False)
         except zmq.Again:
@@ -172,20 +182,29 @@ class ServiceServer:
                         request_id)
 
     def serve(self, handler: Callable[[ServiceRequest], Message], *,
-              timeout_s: float | None = 0.0) -> bool:
+              timeout_s: float = 0.0) -> bool:
         """Receive one request, answer it with ``handler(request)``; False if none came.
 
-        A `ValueError` (incl. `ProtocolError`) from the handler becomes an error reply.
+        A `ValueError` (incl. `ProtocolError`) from the handler, or an answer that does
+        not encode, becomes an error reply. Any other exception is a bug in the handler:
+        logged with its traceback, counted in ``errors``, answered with an error reply
+        naming only its type, and the server goes on.
         """
         request = self.receive(timeout_s)
         if request is None:
             return False
         try:
             answer = handler(request)
+            frames = self._encode(answer)
         except ValueError as exc:
             self.reply_error(request, str(exc))
+        except Exception as exc:
+            self.errors += 1
+            log.error("service %s: handler failed on request %d from %s", self.endpoint,
+                      request.request_id, request.header.source, exc_info=exc)
+            self.reply_error(request, f"internal error ({type(exc).__name__}) in the service")
         else:
-            self.reply(request, answer)
+            self._send(request.client, request.request_id, "", frames)
         return True
 
     def close(self) -> None:

@@ -235,7 +235,8 @@ def test_proxy_bind_conflict_is_a_bus_error(proxy: BusProxy) -> None:
 
 
 class EchoService:
-    """A tiny kNN stand-in on a thread: replies with zeros; k=99 answers late, k=98 errors."""
+    """A tiny kNN stand-in on a thread: replies with zeros; k=99 answers late, k=98 errors,
+    k=97 is a bug (KeyError), k=96 answers with something that is not a message."""
 
     def __init__(self, keys: KeyDirectory | None = None) -> None:
         self.server = ServiceServer("tcp://127.0.0.1:*", source="/echo", keys=keys)
@@ -250,6 +251,10 @@ class EchoService:
             time.sleep(0.3)
         if msg.k == 98:
             raise ValueError("k = 98 is not served")
+        if msg.k == 97:
+            return {}["k"]  # type: ignore[no-any-return]
+        if msg.k == 96:
+            return "zeros"  # type: ignore[return-value]
         rows = len(msg.queries)
         return KnnReply(request_id=req.request_id, distances=np.zeros((rows, msg.k), np.float32),
                         rows=np.arange(rows * msg.k, dtype=np.int64).reshape(rows, msg.k),
@@ -294,6 +299,27 @@ def test_service_error_reply(echo: EchoService) -> None:
     with ServiceClient(echo.server.endpoint, source="/client") as client, \
             pytest.raises(ServiceError, match="k = 98 is not served"):
         client.call(request(k=98), timeout_s=5)
+
+
+def test_a_bug_in_the_handler_gets_an_error_reply_and_the_server_goes_on(
+        echo: EchoService, caplog: pytest.LogCaptureFixture) -> None:
+    with ServiceClient(echo.server.endpoint, source="/client") as client:
+        with pytest.raises(ServiceError, match=r"internal error \(KeyError\) in the service"):
+            client.call(request(k=97), timeout_s=5)
+        with pytest.raises(ServiceError, match="cannot encode str: not a message type"):
+            client.call(request(k=96), timeout_s=5)
+        _, reply = client.call(request(k=2), timeout_s=5)
+    assert isinstance(reply, KnnReply) and reply.rows.shape == (3, 2)
+    assert echo.server.errors == 1
+    assert "handler failed on request 1 from /client" in caplog.text
+    assert 'return {}["k"]' in caplog.text                      # with its traceback
+
+
+def test_service_receive_needs_a_timeout() -> None:
+    with ServiceServer("tcp://127.0.0.1:*", source="/s") as server:
+        for bad in (-1.0, float("nan")):
+            with pytest.raises(ValueError, match="`timeout_s` must be >= 0"):
+                server.receive(bad)
 
 
 def test_malformed_requests_get_an_error_and_are_counted(echo: EchoService) -> None:
