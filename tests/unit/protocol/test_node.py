@@ -103,6 +103,31 @@ def test_garbage_is_counted_and_skipped(bus: FakeBus, node: EchoNode) -> None:
     assert "malformed message on /mocap/pose" in node.detail
 
 
+def test_no_damaged_frame_stops_the_loop(bus: FakeBus, node: EchoNode) -> None:
+    """Bit flips, cuts and extra buffer frames of a valid pose: each is received or counted
+    as malformed (or rejected, for a frame flipped to a negative number), never an error,
+    and the loop keeps going."""
+    rng = np.random.default_rng(9)
+    frame = bytes(encode(pose(2), seq=0, stamp_ns=0, source="/s", topic="/mocap/pose")[0])
+    prefix = len(topic_prefix("/mocap/pose"))
+    cases = 600
+    for _ in range(cases):
+        damaged = bytearray(frame)
+        for index in rng.integers(prefix, len(damaged), size=rng.integers(1, 4)):
+            damaged[index] ^= 1 << int(rng.integers(8))
+        if rng.random() < 0.3:
+            damaged = damaged[:int(rng.integers(prefix, len(damaged)))]
+        extra = [b"\0" * int(rng.integers(1, 64))] if rng.random() < 0.2 else []
+        bus.inject_frames([bytes(damaged), *extra])
+    bus.inject("/mocap/pose", pose(5))
+    for _ in range(cases // 256 + 2):           # MAX_BATCH messages per spin
+        node.spin_once(0)
+    c = node.counters
+    assert c.errors == 0 and c.received + c.malformed + c.rejected == cases + 1
+    assert c.malformed > cases // 2
+    assert bus.messages("/out")[-1].frame == 5  # type: ignore[union-attr]
+
+
 def test_malformed_payload_is_logged_with_topic_and_seq(bus: FakeBus, node: EchoNode,
                                                          caplog: pytest.LogCaptureFixture) -> None:
     good = [bytes(f) for f in encode(pose(), seq=41, stamp_ns=0, source="/sender",
