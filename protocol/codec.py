@@ -31,9 +31,10 @@ from protocol.wiretypes import (
     INT64_MAX,
     INT64_MIN,
     Decoders,
+    TypeDecoder,
     decoders_for,
     envelope_error,
-    payload_error,
+    frame_error,
     salvage_header,
     undecodable,
     unknown_type,
@@ -380,13 +381,15 @@ def decode_reference(frames: Sequence[Frame], *,
     frames = _check_frames(frames, limits)
     decoders = decoders_for(limits)
     message = frames[0]
+    size = _frame_size(message, 0)
+    entry = decoders.types[_peek_type(message, False) or _read_type(message, size, decoders)]
     try:
-        envelope = decoders.envelope.decode(message)
+        values = entry.message.decode(message)
     except msgspec.ValidationError as exc:
-        raise envelope_error(exc) from exc
+        raise frame_error(message, size, decoders, entry.schema, exc) from exc
     except (msgspec.DecodeError, RecursionError) as exc:
-        raise undecodable(message, _frame_size(message, 0), decoders, exc) from exc
-    return _decode_payload(decoders, envelope, frames[1:], limits)
+        raise undecodable(message, size, decoders, exc) from exc
+    return _message(entry, values, frames[1:], limits)
 
 
 def decode_bus(frames: Sequence[Frame], *,
@@ -414,22 +417,21 @@ def decode_bus_reference(frames: Sequence[Frame], *,
                          limits: Limits = DEFAULT_LIMITS) -> tuple[str, Header, Message]:
     """`decode_bus` in Python: the checked reference of the C `Pose` reader."""
     frames = _check_frames(frames, limits)
-    decoders = decoders_for(limits)
     message = frames[0]
-    envelope = None
-    if memoryview(message).cast("B")[:1] == _BUS_ARRAY:
+    type_name = _peek_type(message, True)
+    values = None
+    if type_name is not None:
+        entry = decoders_for(limits).types[type_name]
         try:
-            envelope = decoders.bus_envelope.decode(message)
+            values = entry.bus.decode(message)
         except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
-            envelope = None
-    if envelope is None:            # split the frame, to name what is wrong where it is
+            values = None
+    if values is None or not values[0].startswith("/"):   # name what is wrong, where
         topic, plain = split_topic(message, limits=limits)
         header, msg = decode_reference([plain, *frames[1:]], limits=limits)
         return topic, header, msg
-    topic = envelope[0]
-    _check_topic(topic, limits.max_string_chars)
-    header, msg = _decode_payload(decoders, envelope[1:], frames[1:], limits)
-    return topic, header, msg
+    header, msg = _message(entry, values[1:], frames[1:], limits)
+    return values[0], header, msg
 
 
 def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
@@ -460,21 +462,64 @@ def decode_header(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> Header:
     return Header(*envelope[:5])
 
 
-def _decode_payload(decoders: Decoders, envelope: Sequence[Any], buffers: Sequence[Frame],
-                    limits: Limits) -> tuple[Header, Message]:
-    """The message of a checked envelope ``(type, version, seq, stamp_ns, source, raw)``."""
-    type_name, version, seq, stamp_ns, source, raw = envelope
-    entry = decoders.types.get(type_name)
-    if entry is None or version != entry.version:
-        raise unknown_type(type_name, version)
+_TYPE_NAMES = {name.encode(): name for name in SCHEMAS}
+
+
+def _str_span(frame: Any, at: int) -> tuple[int, int] | None:
+    """Where the bytes of the msgpack str at ``frame[at]`` are, ``(start, end)``; None if
+    there is no whole str header there (its bytes may still be cut short)."""
+    lead = frame[at] if len(frame) > at else -1
+    if _FIXSTR <= lead < _FIXSTR + 32:
+        start, size = at + 1, lead - _FIXSTR
+    elif lead == _STR8 and len(frame) > at + 1:
+        start, size = at + 2, frame[at + 1]
+    elif lead == _STR16 and len(frame) > at + 2:
+        start, size = at + 3, int.from_bytes(frame[at + 1:at + 3], "big")
+    elif lead == _STR32 and len(frame) > at + 4:
+        start, size = at + 5, int.from_bytes(frame[at + 1:at + 5], "big")
+    else:
+        return None
+    return start, start + size
+
+
+def _peek_type(frame: Any, bus: bool) -> str | None:
+    """The known type name of a message (or bus) frame whose array header is the usual
+    one byte, read from its first bytes; None otherwise (the decoders then tell)."""
+    data = frame if type(frame) is bytes else memoryview(frame).cast("B")
+    if data[:1] != (_BUS_ARRAY if bus else _MESSAGE_ARRAY):
+        return None
+    at = 1
+    if bus:
+        topic = _str_span(data, 1)
+        if topic is None:
+            return None
+        at = topic[1]
+    span = _str_span(data, at)
+    return None if span is None else _TYPE_NAMES.get(bytes(data[span[0]:span[1]]))
+
+
+def _read_type(message: Any, size: int, decoders: Decoders) -> str:
+    """The type of a message frame whose type `_peek_type` could not read, or the error
+    naming what is wrong with its header."""
     try:
-        values = entry.payload.decode(raw)
+        envelope = decoders.envelope.decode(message)
     except msgspec.ValidationError as exc:
-        raise payload_error(entry.schema, raw, exc) from exc
-    except (msgspec.DecodeError, RecursionError) as exc:
-        raise ProtocolError(f"{type_name} payload: not valid msgpack ({exc})") from exc
-    header = Header(type_name, version, seq, stamp_ns, source)
-    return header, _decode_fields(entry.schema, values, buffers, limits)
+        raise envelope_error(exc) from exc
+    except (msgspec.DecodeError, RecursionError):
+        return salvage_header(message, size, decoders).type   # or what is wrong with it
+    entry = decoders.types.get(envelope[0])
+    if entry is None or envelope[1] != entry.version:
+        raise unknown_type(envelope[0], envelope[1])
+    type_name: str = envelope[0]
+    return type_name
+
+
+def _message(entry: TypeDecoder, values: Sequence[Any], buffers: Sequence[Frame],
+             limits: Limits) -> tuple[Header, Message]:
+    """The header and message of a frame's checked values ``(type, version, seq,
+    stamp_ns, source, payload)``."""
+    header = Header(*values[:5])
+    return header, _decode_fields(entry.schema, values[5], buffers, limits)
 
 
 def _decode_fields(schema: Schema, wire: Sequence[Any], buffers: Sequence[Frame],
@@ -563,21 +608,13 @@ def join_topic(topic: str, message: Frame) -> bytes:
 def _topic_span(frame: bytes) -> tuple[int, int]:
     """Where the topic's UTF-8 bytes are in a bus frame, ``(start, end)``; any msgpack
     str spelling is read (fixstr, str8, str16, str32), as msgpack readers do."""
-    lead = frame[1] if len(frame) > 1 and frame[:1] == _BUS_ARRAY else -1
-    if _FIXSTR <= lead < _FIXSTR + 32:
-        start, size = 2, lead - _FIXSTR
-    elif lead == _STR8 and len(frame) > 2:
-        start, size = 3, frame[2]
-    elif lead == _STR16 and len(frame) > 3:
-        start, size = 4, int.from_bytes(frame[2:4], "big")
-    elif lead == _STR32 and len(frame) > 5:
-        start, size = 6, int.from_bytes(frame[2:6], "big")
-    else:
+    span = _str_span(frame, 1) if frame[:1] == _BUS_ARRAY else None
+    if span is None:
         raise ProtocolError(f"bus frame (expected [topic, {ENVELOPE_TEXT[1:]}): does not "
                             f"start with an array of 7 and a topic str")
-    if start + size > len(frame):
+    if span[1] > len(frame):
         raise ProtocolError("bus frame: cut short inside the topic")
-    return start, start + size
+    return span
 
 
 def split_topic(frame: Frame, *, limits: Limits = DEFAULT_LIMITS) -> tuple[str, bytes]:

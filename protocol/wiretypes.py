@@ -1,9 +1,12 @@
 """msgspec types of the wire form, generated from `protocol.schema` for one `Limits`, and
 msgspec's errors translated into `ProtocolError`\\ s that name the message field.
 
-The decoders check in C what msgspec can: the envelope, structure, Python types, string and
-sequence lengths, dtypes, fixed dimensions and the byte size of fixed-shape arrays; the codec
-checks the rest (symbolic dimensions, element counts, buffers, cross-field rules).
+Per message type, one decoder reads a whole message (or bus) frame and checks in C what
+msgspec can: the header, structure, Python types, string and sequence lengths, dtypes, fixed
+dimensions and the byte size of fixed-shape arrays; the codec checks the rest (symbolic
+dimensions, element counts, buffers, cross-field rules). Being typed all the way down, it
+refuses a deeply nested frame at the first level that is wrong, so what it says does not
+depend on how much Python stack the caller has left.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import msgspec
 from protocol.errors import Limits, ProtocolError, describe, shape_text
 from protocol.schema import SCHEMAS, Header, Kind, Schema
 
-__all__ = ["ENVELOPE_TEXT", "Decoders", "decoders_for", "envelope_error", "payload_error",
+__all__ = ["ENVELOPE_TEXT", "Decoders", "decoders_for", "envelope_error", "frame_error",
            "salvage_header", "undecodable", "unknown_type"]
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
@@ -28,11 +31,12 @@ _KNOWN_TYPES = ", ".join(SCHEMAS)
 
 
 class TypeDecoder(NamedTuple):
-    """The payload decoder of one message type."""
+    """The decoders of one message type's message frame and bus frame."""
 
     schema: Schema
     version: int
-    payload: msgspec.msgpack.Decoder[Any]
+    message: msgspec.msgpack.Decoder[Any]
+    bus: msgspec.msgpack.Decoder[Any]
 
 
 class Decoders:
@@ -49,16 +53,17 @@ class Decoders:
         """The five header elements, for `msgspec.convert`."""
         envelope: Any = tuple[str, int, seq, int64, text, msgspec.Raw]
         self.envelope = msgspec.msgpack.Decoder(envelope)
-        """A message frame: the header checked, the payload kept as a view."""
-        bus_envelope: Any = tuple[text, str, int, seq, int64, text, msgspec.Raw]
-        self.bus_envelope = msgspec.msgpack.Decoder(bus_envelope)
-        """A bus frame: the topic (a str within the string limit) and the envelope."""
-        self.types: dict[str, TypeDecoder] = {
-            name: TypeDecoder(schema, schema.version,
-                              msgspec.msgpack.Decoder(_wire_type(schema, text, int64, strings,
-                                                                 dim)))
-            for name, schema in SCHEMAS.items()
-        }
+        """A message frame of any type: the header checked, the payload kept as a view."""
+        literal: Any = Literal
+        fixed_tuple: Any = tuple
+        self.types: dict[str, TypeDecoder] = {}
+        for name, schema in SCHEMAS.items():
+            header = (literal[name], literal[schema.version], seq, int64, text)
+            payload = _wire_type(schema, text, int64, strings, dim)
+            self.types[name] = TypeDecoder(
+                schema, schema.version,
+                msgspec.msgpack.Decoder(fixed_tuple[(*header, payload)]),
+                msgspec.msgpack.Decoder(fixed_tuple[(text, *header, payload)]))
 
 
 def _wire_type(schema: Schema, text: Any, int64: Any, strings: Any, dim: Any) -> Any:
@@ -109,19 +114,19 @@ def _split(exc: msgspec.ValidationError) -> tuple[str, list[int]]:
 
 
 _PEEK_BYTES = 65536
-"""Payloads up to this size are decoded again to show a rejected value; a bigger one could
+"""Frames up to this size are decoded again to show a rejected value; a bigger one could
 hold millions of elements, so its errors give msgspec's text alone."""
 
 _NOT_SHOWN = object()
 
 
-def _peek(payload: Any, path: Sequence[int]) -> object:
-    """The raw value at ``path`` in a payload, for an error message (None if unreachable,
-    `_NOT_SHOWN` if the payload is too big to decode again)."""
-    if len(payload) > _PEEK_BYTES:
+def _peek(frame: Any, size: int, path: Sequence[int]) -> object:
+    """The raw value at ``path`` in a frame of ``size`` bytes, for an error message (None
+    if unreachable, `_NOT_SHOWN` if the frame is too big to decode again)."""
+    if size > _PEEK_BYTES:
         return _NOT_SHOWN
     try:
-        value: Any = msgspec.msgpack.decode(payload)
+        value: Any = msgspec.msgpack.decode(frame)
         for index in path:
             value = value[index]
     except (msgspec.DecodeError, RecursionError, IndexError, KeyError, TypeError):
@@ -181,9 +186,21 @@ def undecodable(frame: Any, size: int, decoders: Decoders, exc: Exception) -> Pr
     return ProtocolError(f"{header.type} payload: not valid msgpack ({reason})")
 
 
-def payload_error(schema: Schema, payload: Any, exc: msgspec.ValidationError) -> ProtocolError:
-    """A ProtocolError naming the field that msgspec rejected, with the offending value."""
+def frame_error(frame: Any, size: int, decoders: Decoders, schema: Schema,
+                exc: msgspec.ValidationError) -> ProtocolError:
+    """The error for a message frame of ``size`` bytes whose `TypeDecoder.message`
+    rejected it: the header element or the payload field, with the offending value."""
     text, path = _split(exc)
+    if path and path[0] < len(_HEADER_FIELDS):
+        salvage_header(frame, size, decoders)       # raises what is wrong with the header
+    if not path or path[0] < len(_HEADER_FIELDS):
+        return envelope_error(exc)
+    return _payload_error(schema, frame, size, text, path[1:])
+
+
+def _payload_error(schema: Schema, frame: Any, size: int, text: str,
+                   path: list[int]) -> ProtocolError:
+    """A ProtocolError naming the field at ``path`` in the payload that msgspec rejected."""
     type_name = schema.type_name
     if not path:
         return ProtocolError(f"{type_name}: expected an array of {len(schema.fields)} fields "
@@ -192,7 +209,7 @@ def payload_error(schema: Schema, payload: Any, exc: msgspec.ValidationError) ->
     rest = path[1:]
     if field.kind is Kind.ARRAY and rest:
         part = ("dtype", "shape", "data")[rest[0]] if rest[0] < 3 else ""
-        got = _peek(payload, path[:2])
+        got = _peek(frame, size, [len(_HEADER_FIELDS), *path[:2]])
         if got is _NOT_SHOWN:
             return ProtocolError(f"{field.label}: {part or 'entry'}: {text}")
         if part == "dtype":

@@ -12,6 +12,7 @@ import sys
 import textwrap
 import tracemalloc
 import typing
+from collections.abc import Callable
 
 import msgpack
 import msgspec
@@ -372,7 +373,7 @@ def test_decode_header_reads_the_header_of_a_broken_payload() -> None:
         decode_header(frame[:12])
     deep = PACK(["Pose", 1, 41, 7, "/sender", None])[:-1] + b"\x91" * 100_000 + b"\x90"
     assert decode_header(deep) == expected
-    with pytest.raises(ProtocolError, match=r"^Pose payload: not valid msgpack \(nested too "):
+    with pytest.raises(ProtocolError, match=r"^Pose: expected an array of 6 fields"):
         decode([deep])
     with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Nope'"):
         decode_header(PACK(["Nope", 1, 0, 0, "/t", None])[:-1] + b"\x91")
@@ -729,3 +730,33 @@ def test_the_feature_layout_fits_the_features_message() -> None:
         assert vector.shape == (width,), name
     assert np.array_equal(feature_vector(msg, "T15"), msg.torques[:5].reshape(15))
     assert np.array_equal(feature_vector(msg, "T10"), np.linalg.norm(msg.torques, axis=1))
+
+
+def at_stack_depth(depth: int, call: Callable[[], object]) -> object:
+    """``call()`` with ``depth`` more Python frames on the stack, its error text if any."""
+    if depth:
+        return at_stack_depth(depth - 1, call)
+    try:
+        return call()
+    except ProtocolError as exc:
+        return str(exc)
+
+
+@pytest.mark.parametrize("nesting", [10, 500, 900, 950, 990, 1000, 1100, 5000])
+def test_what_a_deeply_nested_frame_gets_does_not_depend_on_the_callers_stack(
+        nesting: int) -> None:
+    """msgspec gives up at Python's recursion limit, counting the caller's frames too; the
+    error must not change with them (nor differ between `decode` and `decode_bus`)."""
+    header = PACK(["Status", 1, 0, 0, "/s", None])[:-1]
+    for frame in (header + b"\x91" * nesting + b"\x90",
+                  PACK(["Nope", 1, 0, 0, "/s", None])[:-1] + b"\x91" * nesting + b"\x90",
+                  b"\xdc\x00\x06" + header[1:] + b"\x91" * nesting + b"\x90"):
+        bus_frame = codec.join_topic("/t", frame) if frame[:1] == b"\x96" else None
+        seen = set()
+        for depth in (0, 200, 400, 600, 800):
+            seen.add(at_stack_depth(depth, lambda: decode([frame])))  # noqa: B023
+            if bus_frame is not None:
+                got = at_stack_depth(depth, lambda: codec.decode_bus([bus_frame]))  # noqa: B023
+                seen.add(got)
+        assert len(seen) == 1, seen
+        assert isinstance(seen.pop(), str)
