@@ -42,7 +42,6 @@ class BusError(RuntimeError):
     """The bus cannot be set up or used (bad endpoint, missing keys, bind failure)."""
 
 
-
 def is_local_endpoint(endpoint: str) -> bool:
     """Whether ``endpoint`` stays on this host (ipc, inproc, or tcp on a loopback address).
 

@@ -125,7 +125,6 @@ class Timer:
         self.cancelled = True
 
 
-
 @dataclasses.dataclass(slots=True)
 class _Subscription:
     message_type: type[Any]

@@ -28,7 +28,6 @@ class NoConfig:
     """The Config of a node without parameters."""
 
 
-
 def parse_param(text: str) -> tuple[str, str]:
     """``"name=value"`` -> ``("name", "value")`` (the value stays text until typed)."""
     name, sep, value = text.partition("=")
@@ -127,7 +126,6 @@ def build_config(config_class: type[Any], params: Mapping[str, object], *,
         return config_class(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{node}: {exc}") from exc
-
 
 
 def parameters_help(config_class: type[Any]) -> str:

@@ -124,7 +124,6 @@ def _package_name(node_class: type[Node]) -> str:
     return parts[1] if len(parts) >= 3 and parts[0] == "nodes" else node_class.NAME
 
 
-
 def _parser(prog: str, config_class: type[Any]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description="Run one torquematch node.",
                                      epilog=parameters_help(config_class),
@@ -157,8 +156,6 @@ def _pid(text: str) -> int:
 def _fail(prog: str, code: int, text: str) -> int:
     print(f"{prog}: error: {text}", file=sys.stderr)
     return code
-
-
 
 
 class _Stop:

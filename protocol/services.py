@@ -37,7 +37,6 @@ class ServiceError(BusError):
     """The service answered a request with an error."""
 
 
-
 _ENVELOPE_TEXT = Annotated[str, msgspec.Meta(max_length=DEFAULT_LIMITS.max_string_chars)]
 _REQUEST_ENVELOPE = msgspec.msgpack.Decoder(tuple[int, int])
 _REPLY_ENVELOPE = msgspec.msgpack.Decoder(tuple[int, _ENVELOPE_TEXT])
