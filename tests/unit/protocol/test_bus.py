@@ -14,25 +14,23 @@ import numpy as np
 import pytest
 import zmq
 
-from protocol.bus import (
+from protocol.bus import BusProxy, MalformedMessage, Publisher, Received, Subscriber
+from protocol.codec import ProtocolError, encode, join_topic, topic_prefix
+from protocol.endpoints import (
     DEFAULT_BUS,
     BusEndpoints,
     BusError,
-    BusProxy,
     KeyDirectory,
-    MalformedMessage,
-    Publisher,
-    Received,
+    is_local_endpoint,
+)
+from protocol.messages import KnnReply, KnnRequest, Message, Pose
+from protocol.services import (
     ServiceClient,
     ServiceError,
     ServiceRequest,
     ServiceServer,
     ServiceTimeout,
-    Subscriber,
-    is_local_endpoint,
 )
-from protocol.codec import ProtocolError, encode, join_topic, topic_prefix
-from protocol.messages import KnnReply, KnnRequest, Message, Pose
 
 PACK = msgspec.msgpack.Encoder().encode
 EPHEMERAL = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
@@ -204,6 +202,29 @@ def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
             pub.publish("relative", pose())
 
 
+def test_the_proxy_takes_no_frame_over_its_limit_and_goes_on() -> None:
+    with BusProxy(EPHEMERAL, max_frame_bytes=4096, queue_bytes=4096 * 100) as small:
+        assert small.hwm == 100
+        raw = zmq.Context.instance().socket(zmq.PUB)
+        raw.linger = 0
+        raw.connect(small.endpoints.publish)
+        good = [bytes(f) for f in encode(pose(3), seq=1, stamp_ns=0, source="/raw",
+                                         topic="/t")]
+        too_big = [good[0] + b"x" * 5000]
+        try:
+            with Subscriber(small.endpoints, ["/t"]) as sub:
+                first_message(sub, lambda: raw.send_multipart(good))
+                raw.send_multipart(too_big)         # ZeroMQ drops this connection
+                got = first_message(sub, lambda: raw.send_multipart(good))  # reconnected
+                assert got.message.frame == 3  # type: ignore[union-attr]
+                while (late := sub.receive(0.2)) is not None:
+                    assert late.message.frame == 3  # type: ignore[union-attr]
+        finally:
+            raw.close()
+    with pytest.raises(ValueError, match="need 0 < max_frame_bytes <= queue_bytes"):
+        BusProxy(EPHEMERAL, max_frame_bytes=10, queue_bytes=5)
+
+
 def test_proxy_bind_conflict_is_a_bus_error(proxy: BusProxy) -> None:
     taken = BusEndpoints(proxy.endpoints.publish, "tcp://127.0.0.1:*")
     with pytest.raises(BusError, match="cannot bind"):
@@ -214,7 +235,8 @@ def test_proxy_bind_conflict_is_a_bus_error(proxy: BusProxy) -> None:
 
 
 class EchoService:
-    """A tiny kNN stand-in on a thread: replies with zeros; k=99 answers late, k=98 errors."""
+    """A tiny kNN stand-in on a thread: replies with zeros; k=99 answers late, k=98 errors,
+    k=97 is a bug (KeyError), k=96 answers with something that is not a message."""
 
     def __init__(self, keys: KeyDirectory | None = None) -> None:
         self.server = ServiceServer("tcp://127.0.0.1:*", source="/echo", keys=keys)
@@ -229,6 +251,10 @@ class EchoService:
             time.sleep(0.3)
         if msg.k == 98:
             raise ValueError("k = 98 is not served")
+        if msg.k == 97:
+            return {}["k"]  # type: ignore[no-any-return]
+        if msg.k == 96:
+            return "zeros"  # type: ignore[return-value]
         rows = len(msg.queries)
         return KnnReply(request_id=req.request_id, distances=np.zeros((rows, msg.k), np.float32),
                         rows=np.arange(rows * msg.k, dtype=np.int64).reshape(rows, msg.k),
@@ -273,6 +299,27 @@ def test_service_error_reply(echo: EchoService) -> None:
     with ServiceClient(echo.server.endpoint, source="/client") as client, \
             pytest.raises(ServiceError, match="k = 98 is not served"):
         client.call(request(k=98), timeout_s=5)
+
+
+def test_a_bug_in_the_handler_gets_an_error_reply_and_the_server_goes_on(
+        echo: EchoService, caplog: pytest.LogCaptureFixture) -> None:
+    with ServiceClient(echo.server.endpoint, source="/client") as client:
+        with pytest.raises(ServiceError, match=r"internal error \(KeyError\) in the service"):
+            client.call(request(k=97), timeout_s=5)
+        with pytest.raises(ServiceError, match="cannot encode str: not a message type"):
+            client.call(request(k=96), timeout_s=5)
+        _, reply = client.call(request(k=2), timeout_s=5)
+    assert isinstance(reply, KnnReply) and reply.rows.shape == (3, 2)
+    assert echo.server.errors == 1
+    assert "handler failed on request 1 from /client" in caplog.text
+    assert 'return {}["k"]' in caplog.text                      # with its traceback
+
+
+def test_service_receive_needs_a_timeout() -> None:
+    with ServiceServer("tcp://127.0.0.1:*", source="/s") as server:
+        for bad in (-1.0, float("nan")):
+            with pytest.raises(ValueError, match="`timeout_s` must be >= 0"):
+                server.receive(bad)
 
 
 def test_malformed_requests_get_an_error_and_are_counted(echo: EchoService) -> None:

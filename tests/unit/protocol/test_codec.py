@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import array
 import dataclasses
+import importlib.util
 import math
+import os
+import subprocess
+import sys
+import textwrap
+import tracemalloc
+import typing
+from collections.abc import Callable
 
 import msgpack
 import msgspec
 import numpy as np
 import pytest
+import zmq
 
 from protocol import codec
 from protocol.codec import DEFAULT_LIMITS, Limits, ProtocolError, decode, decode_header, encode
 from protocol.messages import (
+    FEATURE_JOINTS,
+    FEATURE_SETS,
     MESSAGE_TYPES,
     SEMANTIC_JOINTS,
     Features,
@@ -22,7 +34,9 @@ from protocol.messages import (
     Pose,
     Skeleton,
     Status,
+    feature_vector,
 )
+from protocol.schema import ARRAY_FIELDS
 
 PACK = msgspec.msgpack.Encoder().encode
 
@@ -87,13 +101,11 @@ EXAMPLES = {
 }
 
 
-SCALAR_TYPES = {"str": str, "int": int, "float": float, "tuple[str, ...]": tuple}
-
-
 def assert_same(a: object, b: object) -> None:
     """Field-by-field equality of ``b`` (decoded) with ``a``, arrays bitwise (so NaN ==
     NaN) with shape; ``b``'s fields must have the declared types exactly."""
     assert type(a) is type(b)
+    hints = typing.get_type_hints(type(a))
     for field in dataclasses.fields(a):  # type: ignore[arg-type]
         left, right = getattr(a, field.name), getattr(b, field.name)
         if isinstance(right, np.ndarray):
@@ -102,7 +114,8 @@ def assert_same(a: object, b: object) -> None:
             assert right.tobytes() == expected.tobytes(), field.name
         else:
             assert left == right, field.name
-            assert type(right) is SCALAR_TYPES[str(field.type)], field.name
+            declared = hints[field.name]
+            assert type(right) is (typing.get_origin(declared) or declared), field.name
 
 
 def round_trip(msg: object, **kwargs: object) -> tuple[codec.Header, object]:
@@ -264,12 +277,44 @@ def test_topic_prefixes_match_exact_topics_only() -> None:
     (b"\x97\xa2\xff\xfe", "topic: not UTF-8"),
     (b"\x97\xa3abc\xa4Pose", "topic: expected an absolute name"),
     (b"\x97\xda\x13\x89/" + b"x" * 5000, "topic: expected an absolute name"),
+    (b"\x97", "does not start with an array of 7 and a topic str"),
+    (b"\x97\xa0", "topic: expected an absolute name"),
+    (b"\x97\xdb\x00\x00", "does not start with"),
+    (b"\x97\xdb\x00\x00\x00\x05/abc", "cut short inside the topic"),
 ])
 def test_split_topic_names_what_is_wrong(frame: bytes, expected: str) -> None:
     with pytest.raises(ProtocolError, match=expected):
         codec.split_topic(frame)
     with pytest.raises(ProtocolError, match=expected):
         codec.decode_bus([frame])
+
+
+@pytest.mark.parametrize("frames", [[bytes(f)] for f in (b"\x97", b"\x97\xa2", b"\x97\xd9",
+                                                         b"\x97\xda\x00")])
+def test_a_bus_frame_cut_short_in_its_first_bytes_is_a_protocol_error(
+        frames: list[bytes]) -> None:
+    with pytest.raises(ProtocolError, match=r"^bus frame"):
+        codec.decode_bus(frames)
+    with pytest.raises(ProtocolError, match=r"^bus frame"):
+        codec.decode_bus([bytearray(frames[0])])
+
+
+@pytest.mark.parametrize("topic", ["/t", "/mocap/pose", "/" + "n" * 40])
+def test_a_topic_in_any_msgpack_str_spelling_decodes_the_same_on_every_path(topic: str) -> None:
+    """str8/16/32 are valid msgpack for a short str: every frame type and every path
+    (the C reader takes ``bytes``, Python the others) gives the same answer."""
+    plain = bytes(encode(pose(2), seq=1, stamp_ns=2, source="/s")[0])
+    expected = decode([plain])
+    data = topic.encode()
+    spellings = [bytes([0xD9, len(data)]), b"\xda" + len(data).to_bytes(2, "big"),
+                 b"\xdb" + len(data).to_bytes(4, "big")]
+    for spelling in spellings:
+        frame = b"\x97" + spelling + data + plain[1:]
+        for given in (frame, bytearray(frame), memoryview(frame)):
+            got_topic, header, msg = codec.decode_bus([given])
+            assert got_topic == topic and header == expected[0], spelling
+            assert_same(expected[1], msg)
+        assert codec.split_topic(frame) == (topic, plain)
 
 
 def test_strings_that_are_not_unicode_fail_at_the_sender() -> None:
@@ -288,86 +333,7 @@ def test_topics_are_checked_when_encoding_and_joining() -> None:
         codec.join_topic("/t", bus_frame)
 
 
-FAST = [features(), status(), dataclasses.replace(status(), uptime_s=-0.0, detail="x" * 4096)]
-"""Messages of the Python fast paths (Pose's is in C: test_posecodec.py)."""
-
-
-@pytest.mark.parametrize("msg", FAST)
-def test_fast_and_reference_encoders_agree(msg: object) -> None:
-    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    assert schema.to_wire is not None
-    fast = schema.to_wire(msg, DEFAULT_LIMITS.max_string_chars, DEFAULT_LIMITS.max_array_elements)
-    assert fast is not None
-    reference = codec._encode_fields(schema, msg, [], DEFAULT_LIMITS)  # type: ignore[arg-type]
-    assert PACK(fast) == PACK(reference)
-
-
-@pytest.mark.parametrize("msg", FAST)
-def test_fast_and_reference_decoders_agree(msg: object) -> None:
-    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    entry = codec._DEFAULT_DECODERS.types[schema.type_name]
-    message = encode(msg, seq=0, stamp_ns=0, source="/t")[0]  # type: ignore[arg-type]
-    values = entry.payload.decode(codec._DEFAULT_DECODERS.envelope.decode(message)[5])
-    assert entry.from_wire is not None
-    fast = entry.from_wire(values, DEFAULT_LIMITS.max_array_elements)
-    reference = codec._decode_fields(schema, values, [], DEFAULT_LIMITS)
-    assert fast is not None
-    assert_same(reference, fast)
-    assert_same(msg, fast)
-    for field in dataclasses.fields(fast):
-        value = getattr(fast, field.name)
-        if isinstance(value, np.ndarray):
-            assert not value.flags.writeable, field.name
-    first = dataclasses.fields(fast)[0].name
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        setattr(fast, first, "changed")
-    assert getattr(dataclasses.replace(fast, **{first: "x"}), first) == "x"
-
-
-@pytest.mark.parametrize(("msg", "why"), [
-    (dataclasses.replace(status(), uptime_s=3), "an int for a float"),
-    (dataclasses.replace(features(), com=np.ones(3, dtype=">f8")), "big-endian"),
-    (dataclasses.replace(features(), torques=np.zeros((10, 3), dtype=np.float32)), "float32"),
-])
-def test_unusual_messages_take_the_reference_path(msg: object, why: str) -> None:
-    schema = codec._SCHEMAS_BY_CLASS[type(msg)]
-    assert schema.to_wire is not None
-    assert schema.to_wire(msg, DEFAULT_LIMITS.max_string_chars,
-                          DEFAULT_LIMITS.max_array_elements) is None, why
-    _, decoded = round_trip(msg)
-    assert_same(msg, decoded)
-
-
-def test_fast_paths_refuse_classes_they_cannot_fill_faithfully() -> None:
-    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
-    class Checked:
-        a: int
-
-        def __post_init__(self) -> None:
-            if self.a < 0:
-                raise ValueError("a < 0")
-
-    @dataclasses.dataclass(frozen=True, kw_only=True)
-    class WithDict:
-        a: int
-
-    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
-    class Plain:
-        a: int
-
-    with pytest.raises(TypeError, match="would skip its checks"):
-        codec._slots_of(Checked, "a")
-    with pytest.raises(TypeError, match=r"written for the fields \('b',\)"):
-        codec._slots_of(Plain, "b")
-    with pytest.raises(TypeError, match="needs a slots dataclass"):
-        codec._slots_of(WithDict, "a")
-    built = object.__new__(codec._slots_of(Plain, "a"))
-    built.a = 3
-    built.__class__ = Plain
-    assert built == Plain(a=3)
-
-
-def test_tight_limits_bypass_the_fast_paths() -> None:
+def test_tight_limits_hold_for_fixed_shape_arrays_and_strings() -> None:
     limits = Limits(max_array_elements=12)
     with pytest.raises(ProtocolError, match=r"Features\.torques: 30 elements exceed the limit"):
         encode(features(), seq=0, stamp_ns=0, source="/t", limits=limits)
@@ -407,7 +373,7 @@ def test_decode_header_reads_the_header_of_a_broken_payload() -> None:
         decode_header(frame[:12])
     deep = PACK(["Pose", 1, 41, 7, "/sender", None])[:-1] + b"\x91" * 100_000 + b"\x90"
     assert decode_header(deep) == expected
-    with pytest.raises(ProtocolError, match=r"^Pose payload: not valid msgpack \(nested too "):
+    with pytest.raises(ProtocolError, match=r"^Pose: expected an array of 6 fields"):
         decode([deep])
     with pytest.raises(ProtocolError, match=r"header\.type: unknown message type 'Nope'"):
         decode_header(PACK(["Nope", 1, 0, 0, "/t", None])[:-1] + b"\x91")
@@ -673,3 +639,124 @@ def test_decode_rejects_unreferenced_buffers_and_bad_frames() -> None:
         decode([frames[0][:-1]])
     with pytest.raises(ProtocolError, match=r"^message: not valid msgpack"):
         decode([b"\xc1"])
+
+
+# ------------------------------------------------------------ the C path and the switch
+
+
+def test_the_c_pose_codec_is_used_where_built_unless_switched_off() -> None:
+    built = importlib.util.find_spec("protocol._posecodec") is not None
+    switched_off = os.environ.get(codec.PURE_PYTHON_ENV, "") not in ("", "0")
+    assert codec.ACCELERATED is (built and not switched_off)
+
+
+def test_the_switch_forces_the_reference_path() -> None:
+    """With ``TORQUEMATCH_PURE_PYTHON=1`` a Pose decodes through the reference path (whose
+    arrays are views of bytes msgspec copied out; the C reader's own their memory)."""
+    script = textwrap.dedent("""
+        from protocol import codec
+        from protocol.messages import Pose
+        import numpy as np
+        pose = Pose(skeleton="s", clip="c", frame=1, time_ns=2, root_position=np.zeros(3),
+                    rotations=np.ones((3, 4)))
+        frames = codec.encode(pose, seq=0, stamp_ns=0, source="/s", topic="/t")
+        _, _, got = codec.decode_bus(frames)
+        print(codec.ACCELERATED, got.rotations.flags.owndata, got.rotations.sum())
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env={**os.environ, codec.PURE_PYTHON_ENV: "1"}, timeout=60,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "False", "12.0"]
+
+
+# ------------------------------------------------------- what a peer can hand a decoder
+
+
+def odd_frames() -> list[object]:
+    """Objects a frame list may hold: buffers of every shape and format, and non-buffers."""
+    frame = bytes(encode(pose(2), seq=0, stamp_ns=0, source="/s", topic="/t")[0])
+    return [np.float64(1.0), np.frombuffer(frame, np.uint8).reshape(1, -1),
+            memoryview(np.frombuffer(frame[: len(frame) // 4 * 4], np.int32)),
+            array.array("b", frame), zmq.Frame(frame), memoryview(np.zeros((4, 4))[:, ::2]),
+            memoryview(b""), 5, None, "/t", [frame], frame.hex()]
+
+
+@pytest.mark.parametrize("odd", odd_frames(), ids=lambda o: type(o).__name__)
+def test_any_object_as_a_frame_decodes_or_is_a_protocol_error(odd: object) -> None:
+    for fast, reference in ((codec.decode_bus, codec.decode_bus_reference),
+                            (decode, codec.decode_reference)):
+        outcomes = []
+        for call in (fast, reference):
+            try:
+                outcomes.append(("value", call([odd])[:-1]))  # type: ignore[list-item]
+            except ProtocolError as exc:
+                outcomes.append(("error", str(exc)))
+        assert outcomes[0] == outcomes[1]
+    for single in (decode_header, codec.split_topic):
+        try:
+            single(odd)  # type: ignore[operator]
+        except ProtocolError as exc:
+            assert str(exc)
+    if not isinstance(odd, list):
+        with pytest.raises(ProtocolError, match="expected a list of frames"):
+            codec.decode_bus(odd)  # type: ignore[arg-type]
+
+
+def test_a_big_payload_is_not_decoded_again_to_name_its_error() -> None:
+    """A shape of 4 million nils: the error names the field without building the list."""
+    frame = PACK(["KnnRequest", 1, 0, 0, "/t", [9, "T30", 16, ["<f4", None, 0], 0]])
+    assert frame.count(b"\xc0") == 1
+    nil_shape = b"\xdd" + (4 * 2**20).to_bytes(4, "big") + b"\xc0" * (4 * 2**20)
+    frame = frame.replace(b"\xc0", nil_shape)
+    tracemalloc.start()
+    with pytest.raises(ProtocolError, match=r"^KnnRequest\.queries: shape"):
+        decode([frame])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 4 * 2**20, f"{peak} bytes to name the error of a {len(frame)}-byte frame"
+
+
+def test_the_feature_layout_fits_the_features_message() -> None:
+    """Every feature set reads the first FEATURE_JOINTS[name] rows of arrays that the
+    schema declares with one row per SEMANTIC_JOINTS entry."""
+    rows = {dims[0] for (type_name, name), (_, dims) in ARRAY_FIELDS.items()
+            if type_name == "Features" and name in ("torques", "positions", "rotations")}
+    assert rows == {len(SEMANTIC_JOINTS)}
+    msg = features()
+    for name, width in FEATURE_SETS.items():
+        assert 0 <= FEATURE_JOINTS[name] <= len(SEMANTIC_JOINTS)
+        vector = feature_vector(msg, name)
+        assert vector.shape == (width,), name
+    assert np.array_equal(feature_vector(msg, "T15"), msg.torques[:5].reshape(15))
+    assert np.array_equal(feature_vector(msg, "T10"), np.linalg.norm(msg.torques, axis=1))
+
+
+def at_stack_depth(depth: int, call: Callable[[], object]) -> object:
+    """``call()`` with ``depth`` more Python frames on the stack, its error text if any."""
+    if depth:
+        return at_stack_depth(depth - 1, call)
+    try:
+        return call()
+    except ProtocolError as exc:
+        return str(exc)
+
+
+@pytest.mark.parametrize("nesting", [10, 500, 900, 950, 990, 1000, 1100, 5000])
+def test_what_a_deeply_nested_frame_gets_does_not_depend_on_the_callers_stack(
+        nesting: int) -> None:
+    """msgspec gives up at Python's recursion limit, counting the caller's frames too; the
+    error must not change with them (nor differ between `decode` and `decode_bus`)."""
+    header = PACK(["Status", 1, 0, 0, "/s", None])[:-1]
+    for frame in (header + b"\x91" * nesting + b"\x90",
+                  PACK(["Nope", 1, 0, 0, "/s", None])[:-1] + b"\x91" * nesting + b"\x90",
+                  b"\xdc\x00\x06" + header[1:] + b"\x91" * nesting + b"\x90"):
+        bus_frame = codec.join_topic("/t", frame) if frame[:1] == b"\x96" else None
+        seen = set()
+        for depth in (0, 200, 400, 600, 800):
+            seen.add(at_stack_depth(depth, lambda: decode([frame])))  # noqa: B023
+            if bus_frame is not None:
+                got = at_stack_depth(depth, lambda: codec.decode_bus([bus_frame]))  # noqa: B023
+                seen.add(got)
+        assert len(seen) == 1, seen
+        assert isinstance(seen.pop(), str)
