@@ -79,6 +79,89 @@ class Skeleton:
             )
         return root_positions, rotations
 
+    # Tree geometry. Every walk is a loop, never a recursion: skeletons come from other
+    # people. The walks rely on ``parents[j] < j`` for j > 0 (the codec checks it on decode;
+    # `ancestors` refuses a chain that breaks it). Frozen with slots, the class has nowhere
+    # to cache: each method costs O(J), and a caller that needs a result often keeps it.
+
+    def children(self) -> tuple[tuple[int, ...], ...]:
+        """Each joint's children in index order: J tuples of joint indices."""
+        kids: list[list[int]] = [[] for _ in range(len(self.parents))]
+        for j, parent in enumerate(np.asarray(self.parents).tolist()):
+            if parent >= 0:
+                kids[parent].append(j)
+        return tuple(tuple(k) for k in kids)
+
+    def ancestors(self, joint: int) -> tuple[int, ...]:
+        """The path to the root: ``joint``, its parent, ..., 0."""
+        parents = np.asarray(self.parents).tolist()
+        chain = [int(joint)]
+        while (parent := parents[chain[-1]]) >= 0:
+            if parent >= chain[-1]:
+                raise ValueError(
+                    f"Skeleton.parents: joint {chain[-1]} has parent {parent}, "
+                    "parents must come before their children"
+                )
+            chain.append(parent)
+        return tuple(chain)
+
+    def common_ancestor(self, a: int, b: int) -> int:
+        """The lowest joint that is an ancestor of (or equal to) both ``a`` and ``b``."""
+        above_a = set(self.ancestors(a))
+        return next(j for j in self.ancestors(b) if j in above_a)
+
+    def descendants(self, joint: int) -> tuple[int, ...]:
+        """``joint`` and every joint below it, breadth first (parents before children)."""
+        kids = self.children()
+        result = [int(joint)]
+        for j in result:
+            result.extend(kids[j])
+        return tuple(result)
+
+    def preorder(self) -> tuple[int, ...]:
+        """Every joint depth first from the root, children in index order (nesting order)."""
+        kids = self.children()
+        order: list[int] = []
+        stack = [0] if len(kids) else []
+        while stack:
+            j = stack.pop()
+            order.append(j)
+            stack.extend(reversed(kids[j]))
+        return tuple(order)
+
+    def depths(self) -> np.ndarray:
+        """``(J,)`` int64, bones between each joint and the root (the root's is 0)."""
+        depth = np.zeros(len(self.parents), dtype=np.int64)
+        for j, parent in enumerate(np.asarray(self.parents).tolist()):
+            if parent >= 0:
+                depth[j] = depth[parent] + 1
+        return depth
+
+    def levels(self) -> tuple[np.ndarray, ...]:
+        """Joint indices (int64, ascending) grouped by depth, root first: one array per depth
+        level, so that level-wise kinematics only ever reads joints already computed."""
+        depth = self.depths()
+        order = np.argsort(depth, kind="stable")
+        counts = np.bincount(depth)
+        return tuple(np.split(order, np.cumsum(counts)[:-1]))
+
+    def root_distances(self, offsets: np.ndarray | None = None) -> np.ndarray:
+        """``(J,)`` float64, metres along the bones from the root to each joint.
+
+        ``offsets`` (J, 3), metres, replaces the skeleton's own rest offsets (e.g. a body
+        scaled to other bone lengths)."""
+        bones = np.asarray(self.offsets if offsets is None else offsets, dtype=np.float64)
+        if bones.shape != (len(self.parents), 3):
+            raise ValueError(
+                f"`offsets` must have shape ({len(self.parents)}, 3), got {bones.shape}"
+            )
+        lengths = np.linalg.norm(bones, axis=1).tolist()
+        distance = [0.0] * len(lengths)
+        for j, parent in enumerate(np.asarray(self.parents).tolist()):
+            if parent >= 0:
+                distance[j] = distance[parent] + lengths[j]
+        return np.array(distance, dtype=np.float64)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Pose:

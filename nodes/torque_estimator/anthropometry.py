@@ -137,37 +137,6 @@ class Anatomy:
     spine: tuple[int, ...]       # root ... the wrists' common ancestor (trunk carriers)
 
 
-def children_of(parents: np.ndarray) -> list[list[int]]:
-    """Children of every joint, in index order."""
-    children: list[list[int]] = [[] for _ in range(len(parents))]
-    for j, parent in enumerate(np.asarray(parents).tolist()):
-        if parent >= 0:
-            children[parent].append(j)
-    return children
-
-
-def ancestors(parents: np.ndarray, joint: int) -> list[int]:
-    """``joint``, its parent, ... the root."""
-    chain = [int(joint)]
-    while parents[chain[-1]] >= 0:
-        chain.append(int(parents[chain[-1]]))
-    return chain
-
-
-def descendants(children: list[list[int]], joint: int) -> list[int]:
-    """``joint`` and every joint below it, parents first."""
-    result = [joint]
-    for j in result:
-        result.extend(children[j])
-    return result
-
-
-def common_ancestor(parents: np.ndarray, a: int, b: int) -> int:
-    """The lowest common ancestor of joints ``a`` and ``b``."""
-    above_a = set(ancestors(parents, a))
-    return next(j for j in ancestors(parents, b) if j in above_a)
-
-
 def zero_pose(skeleton: Skeleton, offsets: np.ndarray | None = None) -> tuple[np.ndarray, Rotation]:
     """Joint positions and frames of the zero pose (every local rotation identity).
 
@@ -196,11 +165,10 @@ def zero_pose(skeleton: Skeleton, offsets: np.ndarray | None = None) -> tuple[np
     return positions, Rotation.from_quat(quats, scalar_first=True)
 
 
-def _branch(parents: np.ndarray, top: int, joint: int) -> list[int]:
+def _branch(skeleton: Skeleton, top: int, joint: int) -> list[int]:
     """Joints strictly below ``top`` on the path down to ``joint`` (excluding ``joint``)."""
-    path = ancestors(parents, joint)
-    path = path[1 : path.index(top)]
-    return path[::-1]
+    path = skeleton.ancestors(joint)
+    return list(path[1 : path.index(top)][::-1])
 
 
 def _proximal(names: tuple[str, ...], branch: list[int], what: str) -> int:
@@ -219,56 +187,55 @@ def analyse(skeleton: Skeleton) -> Anatomy:
         If the semantic joints do not form two legs, two arms and a head on the tree (for
         example a knee that is not an ancestor of its ankle).
     """
-    parents = np.asarray(skeleton.parents)
     names = tuple(skeleton.joint_names)
     count = len(names)
-    children = children_of(parents)
+    children = skeleton.children()
     index = dict(zip(SEMANTIC_JOINTS, np.asarray(skeleton.semantic).tolist(), strict=True))
     for upper, lower in (("lknee", "lankle"), ("rknee", "rankle"),
                          ("lelbow", "lwrist"), ("relbow", "rwrist")):
-        if index[upper] not in ancestors(parents, index[lower])[1:]:
+        if index[upper] not in skeleton.ancestors(index[lower])[1:]:
             raise ValueError(
                 f"skeleton {skeleton.name!r}: semantic {upper} ({names[index[upper]]}) is not "
                 f"an ancestor of {lower} ({names[index[lower]]})"
             )
-    legs_top = common_ancestor(parents, index["lknee"], index["rknee"])
-    arms_top = common_ancestor(parents, index["lwrist"], index["rwrist"])
+    legs_top = skeleton.common_ancestor(index["lknee"], index["rknee"])
+    arms_top = skeleton.common_ancestor(index["lwrist"], index["rwrist"])
     head = index["head"]
-    if arms_top not in ancestors(parents, head)[1:]:
+    if arms_top not in skeleton.ancestors(head)[1:]:
         raise ValueError(
             f"skeleton {skeleton.name!r}: the head ({names[head]}) is not below the joint where "
             f"the arms branch ({names[arms_top]})"
         )
-    cervicale = [*_branch(parents, arms_top, head), head][0]
+    cervicale = [*_branch(skeleton, arms_top, head), head][0]
 
     segment = ["trunk"] * count
     hips, shoulders = [], []
     for side in "lr":
         knee, ankle = index[f"{side}knee"], index[f"{side}ankle"]
         elbow, wrist = index[f"{side}elbow"], index[f"{side}wrist"]
-        branch = _branch(parents, legs_top, knee)
+        branch = _branch(skeleton, legs_top, knee)
         hip = _proximal(names, branch, f"{side} hip joint")
         hips.append(hip)
         for j in branch[: branch.index(hip)]:
             segment[j] = "lower_trunk"
-        for j in [hip, *_branch(parents, hip, knee)]:
+        for j in [hip, *_branch(skeleton, hip, knee)]:
             segment[j] = f"{side}_thigh"
-        for j in [knee, *_branch(parents, knee, ankle)]:
+        for j in [knee, *_branch(skeleton, knee, ankle)]:
             segment[j] = f"{side}_shank"
-        for j in descendants(children, ankle):
+        for j in skeleton.descendants(ankle):
             segment[j] = f"{side}_foot"
-        branch = _branch(parents, arms_top, elbow)
+        branch = _branch(skeleton, arms_top, elbow)
         shoulder = _proximal(names, branch, f"{side} shoulder joint")
         shoulders.append(shoulder)
         for j in branch[: branch.index(shoulder)]:
             segment[j] = "upper_trunk"
-        for j in [shoulder, *_branch(parents, shoulder, elbow)]:
+        for j in [shoulder, *_branch(skeleton, shoulder, elbow)]:
             segment[j] = f"{side}_upper_arm"
-        for j in [elbow, *_branch(parents, elbow, wrist)]:
+        for j in [elbow, *_branch(skeleton, elbow, wrist)]:
             segment[j] = f"{side}_forearm"
-        for j in descendants(children, wrist):
+        for j in skeleton.descendants(wrist):
             segment[j] = f"{side}_hand"
-    for j in descendants(children, cervicale):
+    for j in skeleton.descendants(cervicale):
         segment[j] = "head"
 
     moving = np.array([bool(children[j]) for j in range(count)])
@@ -279,13 +246,13 @@ def analyse(skeleton: Skeleton) -> Anatomy:
             j = children[j][0]
         rigid_tops.append(j)
     for top in rigid_tops:
-        for j in descendants(children, top)[1:]:
+        for j in skeleton.descendants(top)[1:]:
             moving[j] = False
     for j in range(count):
         if not children[j]:
             segment[j] = ""
 
-    spine = tuple(ancestors(parents, arms_top)[::-1])
+    spine = tuple(skeleton.ancestors(arms_top)[::-1])
     return Anatomy(
         segment=tuple(segment),
         moving=moving,

@@ -59,9 +59,6 @@ from .anthropometry import (
     Anatomy,
     SegmentParameters,
     analyse,
-    ancestors,
-    children_of,
-    descendants,
     trunk_length,
     zero_pose,
 )
@@ -191,11 +188,11 @@ class _Geometry:
         self.skeleton = skeleton
         self.anatomy = anatomy
         self.parents = np.asarray(skeleton.parents)
-        self.children = children_of(self.parents)
+        self.children = skeleton.children()
         self.offsets = offsets
         self.rest = Rotation.from_quat(np.asarray(skeleton.rest_rotations), scalar_first=True)
         self.positions, self.frames = zero_pose(skeleton, offsets)
-        self.chain = _chain_lengths(self.parents, offsets)
+        self.chain = skeleton.root_distances(offsets)
         hips = self.positions[list(anatomy.hip)]
         self.midhip = hips.mean(axis=0)
         self.cervicale = self.positions[anatomy.cervicale]
@@ -207,7 +204,7 @@ class _Geometry:
 
     def carrier(self, joint: int) -> int:
         """The joint itself if it has a body, else its nearest ancestor with one."""
-        return next(j for j in ancestors(self.parents, joint) if self.anatomy.moving[j])
+        return next(j for j in self.skeleton.ancestors(joint) if self.anatomy.moving[j])
 
     def local(self, body: int, point: np.ndarray) -> np.ndarray:
         """A zero-pose world point in the frame of ``body``'s joint."""
@@ -225,8 +222,8 @@ class _Geometry:
 
     def path(self, a: int, b: int) -> list[int]:
         """``a`` and the joints below it on the way to ``b`` (excluding ``b``)."""
-        chain = ancestors(self.parents, b)
-        return chain[1 : chain.index(a) + 1][::-1]
+        chain = self.skeleton.ancestors(b)
+        return list(chain[1 : chain.index(a) + 1][::-1])
 
     def length(self, a: int, b: int) -> float:
         """Bone length along the tree from ``a`` down to its descendant ``b``."""
@@ -244,7 +241,7 @@ class _Geometry:
 
     def spread(self, joint: int) -> np.ndarray:
         """Mean position of a joint's descendants relative to it, in its frame (zero pose)."""
-        below = descendants(self.children, joint)[1:]
+        below = list(self.skeleton.descendants(joint)[1:])
         if not below:
             return np.zeros(3)
         return self.local(joint, self.positions[below].mean(axis=0))
@@ -256,12 +253,12 @@ class _Geometry:
     def foot(self, side: int) -> tuple[int, int]:
         """The toe tip (furthest end site below the ankle) and ball (toe joint, or the tip)."""
         ankle = self.anatomy.ankle[side]
-        below = descendants(self.children, ankle)[1:]
+        below = self.skeleton.descendants(ankle)[1:]
         leaves = [j for j in below if not self.children[j]]
         if not leaves:
             return ankle, ankle
         tip = max(leaves, key=lambda j: self.chain[j])
-        on_path = [j for j in ancestors(self.parents, tip) if j in below and self.children[j]]
+        on_path = [j for j in self.skeleton.ancestors(tip) if j in below and self.children[j]]
         return tip, (on_path[-1] if on_path else tip)
 
     def foot_line(self, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -278,15 +275,6 @@ class _Geometry:
             0.7 * reach * axis if ball == tip else self.local(ankle, self.positions[ball])
         )
         return axis, -(1.0 - FOOT_REACH) * length * axis, ball_point, length
-
-
-def _chain_lengths(parents: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    lengths = np.linalg.norm(offsets, axis=1)
-    distance = np.zeros(len(parents))
-    for j, parent in enumerate(parents.tolist()):
-        if parent >= 0:
-            distance[j] = distance[parent] + lengths[j]
-    return distance
 
 
 def _canonical_offsets(
@@ -579,8 +567,15 @@ def _write_mjcf(
         "  <worldbody>",
     ]
 
-    def body(j: int, depth: int) -> None:
-        pad = "  " * depth
+    open_bodies: list[int] = []  # the bodies enclosing the next one, outermost first
+    for j in skeleton.preorder():
+        if not geo.anatomy.moving[j]:
+            continue
+        while open_bodies and open_bodies[-1] != geo.parents[j]:
+            open_bodies.pop()
+            lines.append(f"{'  ' * (2 + len(open_bodies))}</body>")
+        pad = "  " * (2 + len(open_bodies))
+        open_bodies.append(j)
         name = quoteattr(skeleton.joint_names[j])
         pos = geo.offsets[j] if geo.parents[j] >= 0 else np.zeros(3)
         rest = np.asarray(skeleton.rest_rotations[j], dtype=np.float64)
@@ -604,12 +599,9 @@ def _write_mjcf(
                 )
         for site, where in sites.get(j, []):
             lines.append(f'{pad}  <site name={quoteattr(site)} pos="{_fmt(where)}" size="0.01"/>')
-        for k in geo.children[j]:
-            if geo.anatomy.moving[k]:
-                body(k, depth + 1)
-        lines.append(f"{pad}</body>")
-
-    body(0, 2)
+    while open_bodies:
+        open_bodies.pop()
+        lines.append(f"{'  ' * (2 + len(open_bodies))}</body>")
     lines += ["  </worldbody>", "</mujoco>", ""]
     return "\n".join(lines)
 
@@ -678,12 +670,9 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
         [find(mujoco.mjtObj.mjOBJ_BODY, names[c.joint]) for c in contacts], dtype=np.int64
     )
     in_subtree = np.zeros((len(balls), len(contacts)), dtype=bool)
-    for c, b in enumerate(contact_body.tolist()):
-        chain = set()
-        while b > 0:
-            chain.add(b)
-            b = int(model.body_parentid[b])
-        in_subtree[:, c] = [int(k) in chain for k in ball_body.tolist()]
+    for c, contact in enumerate(contacts):
+        chain = set(skeleton.ancestors(contact.joint))
+        in_subtree[:, c] = [j in chain for j in balls]
     root_rotation = geo.frames[0].as_matrix()
     return BodyModel(
         skeleton=skeleton,
