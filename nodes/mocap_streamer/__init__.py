@@ -36,6 +36,9 @@ API
 ``MocapFormatError(ValueError)``
     ``.path``, ``.line`` (1-based or None), ``.reason``; ``str()`` is ``"file:line: reason"``.
     ``JointMapError`` (a subclass) has ``.missing``, the unresolved semantic joints.
+``limits``
+    What the readers accept (file size and lines, joints, depth, frame time, magnitudes,
+    live-stream lines); beyond it a `MocapFormatError` names the file and line.
 ``resolve_semantic(names, parents, *, joint_map=None)``, ``KNOWN_MAPS``
     The semantic joint map (see ``semantic.py`` for the rules).
 ``Y_UP_TO_Z_UP``

@@ -23,6 +23,7 @@ How the file's conventions become the project's (see `motion` for the glossary):
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from protocol.messages import Skeleton
 
 from .errors import MocapFormatError
+from .limits import MAX_ABS_VALUE, MAX_DEPTH, MAX_JOINTS, MAX_LENGTH_UNIT, MIN_LENGTH_UNIT
 from .motion import (
     Y_UP_TO_Z_UP,
     Motion,
@@ -43,6 +45,7 @@ from .semantic import resolve_semantic
 from .units import unit_scale
 
 _ROTATION_DOFS = ("rx", "ry", "rz")
+_FRAME_NUMBER = re.compile(r"-?[0-9]{1,18}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,11 +93,18 @@ def _floats(words: Sequence[str], count: int, *, path: str, line: int, what: str
     if len(words) < count:
         raise MocapFormatError(path, line, f"expected {count} numbers for {what}, got {len(words)}")
     try:
-        return [float(w) for w in words[:count]]
+        values = [float(w) for w in words[:count]]
     except ValueError:
         raise MocapFormatError(
             path, line, f"expected {count} numbers for {what}, got {' '.join(words[:count])!r}"
         ) from None
+    if not all(abs(v) <= MAX_ABS_VALUE for v in values):
+        raise MocapFormatError(
+            path, line,
+            f"expected finite numbers of magnitude at most {MAX_ABS_VALUE:g} for {what}, "
+            f"got {' '.join(words[:count])!r}",
+        )
+    return values
 
 
 def parse_asf(text: str, *, path: Path | str) -> AsfSkeleton:
@@ -128,9 +138,11 @@ def parse_asf(text: str, *, path: Path | str) -> AsfSkeleton:
         if key == "length":
             what = "the length unit"
             length_unit = _floats(words[1:], 1, path=source, line=number, what=what)[0]
-            if not length_unit > 0:
+            if not MIN_LENGTH_UNIT <= length_unit <= MAX_LENGTH_UNIT:
                 raise MocapFormatError(
-                    source, number, f"expected a length unit > 0, got {length_unit}"
+                    source, number,
+                    f"expected a length unit from {MIN_LENGTH_UNIT:g} to {MAX_LENGTH_UNIT:g}, "
+                    f"got {words[1]!r}",
                 )
         elif key == "angle":
             unit = words[1].lower() if len(words) > 1 else ""
@@ -161,6 +173,7 @@ def parse_asf(text: str, *, path: Path | str) -> AsfSkeleton:
     bones = _parse_bones(sections[":bonedata"], path=source)
     by_name = {bone.name: bone for bone in bones}
     order, parents = _parse_hierarchy(sections[":hierarchy"], by_name, path=source)
+    _check_size(order, parents, by_name, path=source)
     return AsfSkeleton(
         path=source,
         bones=tuple(by_name[name] for name in order),
@@ -180,6 +193,26 @@ def _axis_order(words: Sequence[str], *, path: str, line: int) -> str:
     return order
 
 
+def _check_size(
+    order: Sequence[str], parents: Sequence[str], bones: Mapping[str, AsfBone], *, path: str
+) -> None:
+    """Refuse a skeleton beyond `MAX_JOINTS` or `MAX_DEPTH` (leaf bones add an end joint)."""
+    depth = {"root": 1}
+    leaves = set(order) - set(parents)
+    for name, parent in zip(order, parents, strict=True):
+        depth[name] = depth[parent] + 1
+        if depth[name] + (name in leaves) > MAX_DEPTH:
+            raise MocapFormatError(
+                path, bones[name].line,
+                f"bone {name!r} lies deeper than {MAX_DEPTH} joints from the root (the limit)",
+            )
+    joints = 1 + len(order) + len(leaves)
+    if joints > MAX_JOINTS:
+        raise MocapFormatError(
+            path, None, f"the skeleton has {joints} joints, more than {MAX_JOINTS} (the limit)"
+        )
+
+
 def _parse_bones(block: list[tuple[int, list[str]]], *, path: str) -> list[AsfBone]:
     bones: list[AsfBone] = []
     fields: dict[str, tuple[int, list[str]]] | None = None
@@ -189,6 +222,10 @@ def _parse_bones(block: list[tuple[int, list[str]]], *, path: str) -> list[AsfBo
         if key == "begin":
             if fields is not None:
                 raise MocapFormatError(path, number, "expected 'end' before the next 'begin'")
+            if len(bones) >= MAX_JOINTS:
+                raise MocapFormatError(
+                    path, number, f"the skeleton has more than {MAX_JOINTS} bones (the limit)"
+                )
             fields, begin_line = {}, number
         elif key == "end":
             if fields is None:
@@ -201,11 +238,11 @@ def _parse_bones(block: list[tuple[int, list[str]]], *, path: str) -> list[AsfBo
             fields[key] = (number, words[1:])
     if fields is not None:
         raise MocapFormatError(path, begin_line, "expected 'end' for this bone, the section ends")
-    names = [bone.name for bone in bones]
-    duplicate = next((n for n in names if names.count(n) > 1), None)
-    if duplicate is not None or "root" in names:
-        bone = next(b for b in bones if b.name in (duplicate, "root"))
-        raise MocapFormatError(path, bone.line, f"bone name {bone.name!r} is used twice")
+    seen = {"root"}
+    for bone in bones:
+        if bone.name in seen:
+            raise MocapFormatError(path, bone.line, f"bone name {bone.name!r} is used twice")
+        seen.add(bone.name)
     return bones
 
 
@@ -344,14 +381,14 @@ def _parse_amc_fast(
     lines: list[str], start: int, asf: AsfSkeleton
 ) -> tuple[dict[str, np.ndarray], int] | None:
     first = lines[start].split()
-    if len(first) != 1 or not first[0].isdigit():
+    if len(first) != 1 or not _FRAME_NUMBER.fullmatch(first[0]):
         return None
     layout: list[tuple[str, int]] = []
     for line in lines[start + 1:]:
         words = line.split()
         if not words:
             continue
-        if len(words) == 1 and words[0].isdigit():
+        if len(words) == 1 and _FRAME_NUMBER.fullmatch(words[0]):
             break
         layout.append((words[0], len(words) - 1))
     known = {name: len(channels) for name, channels in known_channels(asf).items()}
@@ -379,7 +416,7 @@ def _parse_amc_fast(
         except ValueError:
             return None
         column += 1 + count
-    if not all(np.isfinite(v).all() for v in values.values()):
+    if not all((np.abs(v) <= MAX_ABS_VALUE).all() for v in values.values()):
         return None
     if any(channels and name not in values for name, channels in known_channels(asf).items()):
         return None
@@ -415,7 +452,7 @@ def parse_amc_lines(
         words = lines[index].split()
         if not words:
             continue
-        if len(words) == 1 and words[0].lstrip("-").isdigit():
+        if len(words) == 1 and _FRAME_NUMBER.fullmatch(words[0]):
             if expected_number is not None:
                 close_frame()
                 if int(words[0]) != expected_number + 1:
@@ -451,9 +488,11 @@ def parse_amc_lines(
                 raise MocapFormatError(
                     path, number, f"expected a number for {name} {channel}, got {word!r}"
                 ) from None
-            if not math.isfinite(value):
+            if not abs(value) <= MAX_ABS_VALUE:
                 raise MocapFormatError(
-                    path, number, f"expected a finite number for {name} {channel}, got {word!r}"
+                    path, number,
+                    f"expected a finite number of magnitude at most {MAX_ABS_VALUE:g} for "
+                    f"{name} {channel}, got {word!r}",
                 )
             row.append(value)
         seen.add(name)

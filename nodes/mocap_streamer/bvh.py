@@ -18,8 +18,8 @@ How the file's conventions become the project's (see `motion` for the glossary):
 
 from __future__ import annotations
 
-import itertools
 import logging
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +30,7 @@ from scipy.spatial.transform import Rotation
 from protocol.messages import Skeleton
 
 from .errors import MocapFormatError
+from .limits import MAX_ABS_VALUE, MAX_DEPTH, MAX_FRAME_TIME_S, MAX_JOINTS, MIN_FRAME_TIME_S
 from .motion import Y_UP_TO_Z_UP, Motion, bone_height, rotation_to_quaternions
 from .semantic import resolve_semantic
 from .units import infer_scale, rate_from_frame_time
@@ -40,6 +41,7 @@ _CHANNELS = {
     "xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition",
     "xrotation": "Xrotation", "yrotation": "Yrotation", "zrotation": "Zrotation",
 }
+_COUNT = re.compile(r"[0-9]{1,18}")
 _TRANSLATION_TOLERANCE_M = 1e-3
 """Largest deviation of a non-root joint's position channels from its OFFSET before a warning."""
 
@@ -105,9 +107,15 @@ class _Tokens:
         line = self.line()
         token = self.take(what)
         try:
-            return float(token)
+            value = float(token)
         except ValueError:
             raise MocapFormatError(self.path, line, f"expected {what}, got {token!r}") from None
+        if not abs(value) <= MAX_ABS_VALUE:
+            raise MocapFormatError(
+                self.path, line,
+                f"expected {what} of magnitude at most {MAX_ABS_VALUE:g}, got {token!r}",
+            )
+        return value
 
     def rest_of_line(self) -> str:
         line = self.line()
@@ -139,11 +147,41 @@ def parse_hierarchy(
     tokens = _Tokens(lines[:end], first_line, path)
     tokens.expect("HIERARCHY")
     joints: list[BvhJoint] = []
+    names: dict[str, int] = {}
     line = tokens.line()
     keyword = tokens.take("'ROOT'")
     if keyword.upper() != "ROOT":
         raise MocapFormatError(path, line, f"expected 'ROOT', got {keyword!r}")
-    column = _parse_joint(tokens, joints, parent=-1, column=0, line=line)
+    column = _joint_header(tokens, joints, names, parent=-1, column=0, line=line)
+    open_joints = [0]
+    while open_joints:
+        index = open_joints[-1]
+        name = joints[index].name
+        line = tokens.line()
+        keyword = tokens.take(f"JOINT, End Site or '}}' in {name}")
+        upper = keyword.upper()
+        if upper == "}":
+            open_joints.pop()
+            continue
+        if len(open_joints) >= MAX_DEPTH:
+            raise MocapFormatError(
+                path, line, f"the HIERARCHY is nested deeper than {MAX_DEPTH} joints (the limit)"
+            )
+        if upper == "JOINT":
+            column = _joint_header(tokens, joints, names, parent=index, column=column, line=line)
+            open_joints.append(len(joints) - 1)
+        elif upper == "END":
+            tokens.expect("Site")
+            tokens.expect("{")
+            tokens.expect("OFFSET")
+            end_offset = _offset(tokens, f"the End Site OFFSET of {name}")
+            tokens.expect("}")
+            _add(joints, names, BvhJoint(f"{name}_end", index, end_offset, (), column, line, True),
+                 path=path)
+        else:
+            raise MocapFormatError(
+                path, line, f"expected JOINT, End Site or '}}' in {name}, got {keyword!r}"
+            )
     if tokens.peek() is not None:
         raise MocapFormatError(
             path, tokens.line(), f"expected 'MOTION' after the ROOT block, got {tokens.peek()!r}"
@@ -157,9 +195,32 @@ def _offset(tokens: _Tokens, what: str) -> tuple[float, float, float]:
     return x, y, tokens.number(what)
 
 
-def _parse_joint(
-    tokens: _Tokens, joints: list[BvhJoint], *, parent: int, column: int, line: int
+def _add(
+    joints: list[BvhJoint], names: dict[str, int], joint: BvhJoint, *, path: Path | str
+) -> None:
+    if len(joints) >= MAX_JOINTS:
+        raise MocapFormatError(
+            path, joint.line, f"the HIERARCHY holds more than {MAX_JOINTS} joints (the limit)"
+        )
+    if joint.name in names:
+        first = joints[names[joint.name]].line
+        raise MocapFormatError(
+            path, joint.line, f"joint name {joint.name!r} is used twice (first on line {first})"
+        )
+    names[joint.name] = len(joints)
+    joints.append(joint)
+
+
+def _joint_header(
+    tokens: _Tokens,
+    joints: list[BvhJoint],
+    names: dict[str, int],
+    *,
+    parent: int,
+    column: int,
+    line: int,
 ) -> int:
+    """Read a joint's name, ``{``, OFFSET and CHANNELS; append it; return the next column."""
     name = tokens.rest_of_line()
     if not name:
         raise MocapFormatError(tokens.path, line, "expected a joint name after ROOT/JOINT")
@@ -175,7 +236,7 @@ def _parse_joint(
             raise MocapFormatError(
                 tokens.path, count_line, f"expected a channel count 0-6 for {name}, got {count:g}"
             )
-        names = []
+        listed = []
         for _ in range(int(count)):
             channel_line = tokens.line()
             channel = tokens.take(f"a channel name of {name}")
@@ -185,32 +246,13 @@ def _parse_joint(
                     f"expected a channel name (Xposition ... Zrotation) for {name}, "
                     f"got {channel!r}",
                 )
-            names.append(_CHANNELS[channel.lower()])
-        if len(set(names)) != len(names):
-            raise MocapFormatError(tokens.path, count_line, f"{name} repeats a channel: {names}")
-        channels = tuple(names)
-    index = len(joints)
-    joints.append(BvhJoint(name, parent, offset, channels, column, line, False))
-    column += len(channels)
-    while True:
-        line = tokens.line()
-        keyword = tokens.take(f"JOINT, End Site or '}}' in {name}")
-        upper = keyword.upper()
-        if upper == "}":
-            return column
-        if upper == "JOINT":
-            column = _parse_joint(tokens, joints, parent=index, column=column, line=line)
-        elif upper == "END":
-            tokens.expect("Site")
-            tokens.expect("{")
-            tokens.expect("OFFSET")
-            end_offset = _offset(tokens, f"the End Site OFFSET of {name}")
-            tokens.expect("}")
-            joints.append(BvhJoint(f"{name}_end", index, end_offset, (), column, line, True))
-        else:
-            raise MocapFormatError(
-                tokens.path, line, f"expected JOINT, End Site or '}}' in {name}, got {keyword!r}"
-            )
+            listed.append(_CHANNELS[channel.lower()])
+        if len(set(listed)) != len(listed):
+            raise MocapFormatError(tokens.path, count_line, f"{name} repeats a channel: {listed}")
+        channels = tuple(listed)
+    _add(joints, names, BvhJoint(name, parent, offset, channels, column, line, False),
+         path=tokens.path)
+    return column + len(channels)
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,7 +279,7 @@ def parse_motion_header(
     count_line: int | None = None
     words = lines[index].split() if index < len(lines) else []
     if words[:1] == ["Frames:"] or (words and words[0].lower() == "frames:"):
-        if len(words) != 2 or not words[1].isdigit():
+        if len(words) != 2 or not _COUNT.fullmatch(words[1]):
             raise MocapFormatError(
                 path, index + 1, f"expected 'Frames: <count>', got {lines[index].strip()!r}"
             )
@@ -255,8 +297,12 @@ def parse_motion_header(
         raise MocapFormatError(
             path, index + 1, f"expected a frame time in seconds, got {words[2]!r}"
         ) from None
-    if not frame_time > 0:
-        raise MocapFormatError(path, index + 1, f"expected a frame time > 0, got {frame_time}")
+    if not MIN_FRAME_TIME_S <= frame_time <= MAX_FRAME_TIME_S:
+        raise MocapFormatError(
+            path, index + 1,
+            f"expected a frame time from {MIN_FRAME_TIME_S:g} to {MAX_FRAME_TIME_S:g} s, "
+            f"got {words[2]!r}",
+        )
     return MotionHeader(count, count_line, frame_time, index + 1)
 
 
@@ -271,40 +317,56 @@ def parse_motion_values(
         For a line with the wrong number of values or a non-numeric value: names the line,
         the expected count or the channel.
     """
-    numbered = [(start + i + 1, line.split()) for i, line in enumerate(lines[start:])]
-    rows = [(number, words) for number, words in numbered if words]
     expected = hierarchy.channel_count
-    for number, words in rows:
+    numbers: list[int] = []
+    rows: list[np.ndarray] = []
+    for index in range(start, len(lines)):
+        words = lines[index].split()
+        if not words:
+            continue
         if len(words) != expected:
             raise MocapFormatError(
-                path, number,
+                path, index + 1,
                 f"expected {expected} values (the channels of the HIERARCHY), got {len(words)}",
             )
-    flat = list(itertools.chain.from_iterable(words for _, words in rows))
-    try:
-        values = np.array(flat, dtype=np.float64)
-    except ValueError:
-        names = hierarchy.channel_names()
-        for number, words in rows:
-            for column, word in enumerate(words):
-                try:
-                    float(word)
-                except ValueError:
-                    raise MocapFormatError(
-                        path, number,
-                        f"expected a number for channel {column + 1} ({names[column]}), "
-                        f"got {word!r}",
-                    ) from None
-        raise
-    values = values.reshape(len(rows), expected)
-    if not np.isfinite(values).all():
-        row, column = np.argwhere(~np.isfinite(values))[0]
+        try:
+            rows.append(np.array(words, dtype=np.float64))
+        except ValueError:
+            column, word = next((k, w) for k, w in enumerate(words) if not _is_number(w))
+            raise MocapFormatError(
+                path, index + 1,
+                f"expected a number for channel {column + 1} "
+                f"({hierarchy.channel_names()[column]}), got {word!r}",
+            ) from None
+        numbers.append(index + 1)
+    values = np.array(rows, dtype=np.float64).reshape(len(rows), expected)
+    bad = check_values(values)
+    if bad is not None:
+        row, column = bad
         raise MocapFormatError(
-            path, rows[row][0],
+            path, numbers[row],
             f"expected a finite number for channel {column + 1} "
-            f"({hierarchy.channel_names()[column]}), got {values[row, column]}",
+            f"({hierarchy.channel_names()[column]}), at most {MAX_ABS_VALUE:g} in magnitude, "
+            f"got {lines[numbers[row] - 1].split()[column]!r}",
         )
     return values
+
+
+def _is_number(word: str) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
+
+
+def check_values(values: np.ndarray) -> tuple[int, int] | None:
+    """``(row, column)`` of the first value that is not finite or exceeds `MAX_ABS_VALUE`."""
+    bad = ~(np.abs(values) <= MAX_ABS_VALUE)
+    if not bad.any():
+        return None
+    row, column = np.argwhere(bad)[0]
+    return int(row), int(column)
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,6 +13,7 @@ from pathlib import Path
 from .asfamc import amc_to_motion, parse_amc, parse_asf
 from .bvh import read_bvh
 from .errors import MocapFormatError
+from .limits import MAX_FILE_BYTES, MAX_LINES, MAX_RATE_HZ, MIN_RATE_HZ
 from .motion import Motion
 
 logger = logging.getLogger(__name__)
@@ -36,11 +37,13 @@ def read_text(path: Path | str, *, encoding: str) -> str:
     """A text file's contents, gunzipped when the name ends in ``.gz``.
 
     ``encoding`` ``"latin-1"`` never fails; ``"utf-8"`` falls back to Latin-1 on bad bytes.
+    At most `MAX_FILE_BYTES` are read (decompressed, for ``.gz``): a larger file is refused
+    before it fills memory, as is one of more than `MAX_LINES` lines.
 
     Raises
     ------
     MocapFormatError
-        For a corrupt or truncated gzip file.
+        For a corrupt or truncated gzip file, or one beyond `MAX_FILE_BYTES` or `MAX_LINES`.
     OSError
         When the file cannot be read.
     """
@@ -48,11 +51,20 @@ def read_text(path: Path | str, *, encoding: str) -> str:
     if path.name.lower().endswith(".gz"):
         try:
             with gzip.open(path, "rb") as handle:
-                data = handle.read()
+                data = handle.read(MAX_FILE_BYTES + 1)
         except (gzip.BadGzipFile, EOFError, zlib.error) as error:
             raise MocapFormatError(path, None, f"expected a gzip file: {error}") from error
+        what = "decompresses to"
     else:
-        data = path.read_bytes()
+        with open(path, "rb") as handle:
+            data = handle.read(MAX_FILE_BYTES + 1)
+        what = "holds"
+    if len(data) > MAX_FILE_BYTES:
+        raise MocapFormatError(
+            path, None, f"the file {what} more than {MAX_FILE_BYTES >> 20} MiB (the limit)"
+        )
+    if data.count(b"\n") > MAX_LINES:
+        raise MocapFormatError(path, None, f"the file has more than {MAX_LINES} lines (the limit)")
     try:
         return data.decode(encoding)
     except UnicodeDecodeError:
@@ -125,7 +137,10 @@ def load_clip(
     ------
     MocapFormatError
         For a malformed, truncated or empty file (with its name and line), an unknown
-        extension, or a skeleton whose semantic joints cannot be resolved (`JointMapError`).
+        extension, a file beyond the limits of `limits` (size, joints, depth, frame time,
+        magnitudes), or a skeleton whose semantic joints cannot be resolved (`JointMapError`).
+    ValueError
+        For a bad ``units``, ``joint_map`` or ``rate_hz``.
     OSError
         When a file cannot be read.
     """
@@ -136,13 +151,24 @@ def load_clip(
         return read_bvh(text, path=path, units=units, joint_map=joint_map, name=stem)
     if extension == "amc":
         asf_path = Path(skeleton) if skeleton is not None else find_asf(path)
+        if rate_hz is not None and not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+            raise ValueError(
+                f"`rate_hz` must be from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz, got {rate_hz}"
+            )
+        rate = rate_hz if rate_hz is not None else amc_rate(path)
+        if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+            raise MocapFormatError(
+                path, None,
+                f"the rate in the file name, {rate:g} Hz, is outside {MIN_RATE_HZ:g} to "
+                f"{MAX_RATE_HZ:g} Hz; pass rate_hz",
+            )
         asf = parse_asf(read_text(asf_path, encoding="latin-1"), path=asf_path)
         amc = parse_amc(read_text(path, encoding="latin-1"), asf, path=path)
         return amc_to_motion(
             asf,
             amc,
             path=path,
-            rate_hz=rate_hz if rate_hz is not None else amc_rate(path),
+            rate_hz=rate,
             name=stem,
             units=units,
             joint_map=joint_map,

@@ -30,15 +30,11 @@ import numpy as np
 
 from protocol.messages import Pose, Skeleton
 
-from .bvh import BvhDecoder, make_decoder, parse_hierarchy, parse_motion_header
+from .bvh import BvhDecoder, check_values, make_decoder, parse_hierarchy, parse_motion_header
 from .errors import MocapFormatError
+from .limits import MAX_ABS_VALUE, MAX_HEADER_BYTES, MAX_LINE_BYTES
 from .motion import Motion, interpolate_poses
 from .units import rate_from_frame_time
-
-MAX_LINE_BYTES = 1 << 20
-"""A longer line from a live stream is an error (and its bytes are dropped)."""
-MAX_HEADER_LINES = 20_000
-"""A HIERARCHY longer than this is an error."""
 
 
 class Schedule:
@@ -299,7 +295,9 @@ class BvhStream:
         self.buffer = b""
         self.line_number = 0
         self.header: list[str] = []
+        self.header_bytes = 0
         self.header_start = 0
+        self.discarding = False
         self.decoder: BvhDecoder | None = None
         self.frame_index = 0
         self.skipped = 0
@@ -309,14 +307,26 @@ class BvhStream:
         events: list[StreamEvent] = []
         self.buffer += data
         *lines, self.buffer = self.buffer.split(b"\n")
-        if len(self.buffer) > MAX_LINE_BYTES:
-            self.line_number += 1
-            events.append(self._error(f"expected a line of at most {MAX_LINE_BYTES} bytes"))
-            self.buffer = b""
         for raw in lines:
             self.line_number += 1
-            self._line(raw.decode("latin-1").rstrip("\r"), events)
+            if self.discarding:
+                self.discarding = False
+            elif len(raw) > MAX_LINE_BYTES:
+                events.append(self._too_long())
+            else:
+                self._line(raw.decode("latin-1").rstrip("\r"), events)
+        if len(self.buffer) > MAX_LINE_BYTES:
+            if not self.discarding:
+                events.append(self._too_long(self.line_number + 1))
+            self.discarding = True
+            self.buffer = b""
         return events
+
+    def _too_long(self, line: int | None = None) -> MocapFormatError:
+        """A line beyond `MAX_LINE_BYTES`: refused, and a HIERARCHY being read is dropped."""
+        if self.state in (_State.HIERARCHY, _State.MOTION):
+            self.state = _State.WAITING
+        return self._error(f"expected a line of at most {MAX_LINE_BYTES} bytes (the limit)", line)
 
     def _error(self, reason: str, line: int | None = None) -> MocapFormatError:
         return MocapFormatError(self.name, self.line_number if line is None else line, reason)
@@ -329,6 +339,7 @@ class BvhStream:
                     self._error(f"skipped {self.skipped} lines before the HIERARCHY")
                 )
             self.state, self.header, self.header_start = _State.HIERARCHY, [line], self.line_number
+            self.header_bytes = len(line)
             self.skipped = 0
             return
         if self.state is _State.WAITING:
@@ -341,18 +352,30 @@ class BvhStream:
             self._frame(stripped, events)
 
     def _hierarchy_line(self, line: str, stripped: str, events: list[StreamEvent]) -> None:
+        if self._header_full(line, events):
+            return
         self.header.append(line)
-        if len(self.header) > MAX_HEADER_LINES:
-            events.append(self._error(f"expected MOTION within {MAX_HEADER_LINES} lines"))
-            self.state = _State.WAITING
-        elif stripped.upper() == "MOTION":
+        if stripped.upper() == "MOTION":
             self.state = _State.MOTION
+
+    def _header_full(self, line: str, events: list[StreamEvent]) -> bool:
+        """True (and the HIERARCHY dropped) when ``line`` takes it past `MAX_HEADER_BYTES`."""
+        self.header_bytes += len(line) + 1
+        if self.header_bytes <= MAX_HEADER_BYTES:
+            return False
+        events.append(
+            self._error(f"expected a HIERARCHY of at most {MAX_HEADER_BYTES} bytes (the limit)")
+        )
+        self.state, self.header = _State.WAITING, []
+        return True
 
     def _motion_header_line(self, line: str, stripped: str, events: list[StreamEvent]) -> None:
         words = stripped.split()
         if not words:
             return
         if words[0].lower() in ("frames:", "frame"):
+            if self._header_full(line, events):
+                return
             self.header.append(line)
             if words[0].lower() == "frame":
                 self._start(events, frame_time_given=True)
@@ -402,8 +425,13 @@ class BvhStream:
         except ValueError:
             events.append(self._error("expected numbers only on a motion line"))
             return
-        if not np.isfinite(values).all():
-            events.append(self._error("expected finite numbers on a motion line"))
+        if check_values(values[None]) is not None:
+            events.append(
+                self._error(
+                    f"expected finite numbers of magnitude at most {MAX_ABS_VALUE:g} "
+                    "on a motion line"
+                )
+            )
             return
         root, rotations = decoder.decode(values[None])
         events.append(StreamFrame(self.frame_index, root[0], rotations[0]))

@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from .errors import MocapFormatError
+
 UNIT_SCALES: dict[str, float] = {
     "m": 1.0,
     "cm": 0.01,
@@ -75,14 +77,17 @@ def infer_scale(
     Raises
     ------
     ValueError
-        For a bad ``units``, or when ``units`` is None and ``height`` is not positive.
+        For a bad ``units``.
+    MocapFormatError
+        When ``units`` is None and ``height`` is not positive.
     """
     if units is not None:
         return unit_scale(units)
     if not (math.isfinite(height) and height > 0):
-        raise ValueError(
-            f"{source}: cannot infer the length unit of a skeleton of height {height}; "
-            "pass units (e.g. units='cm')"
+        raise MocapFormatError(
+            source, None,
+            f"cannot infer the length unit of a skeleton of height {height}; "
+            "pass units (e.g. units='cm')",
         )
     return min(
         (UNIT_SCALES[name] for name in _INFERRED),

@@ -256,7 +256,9 @@ def test_wrong_channel_count_on_a_line(synthetic):
 
 
 @pytest.mark.parametrize(("word", "expected"), [("abc", "expected a number"),
-                                                 ("nan", "expected a finite number")])
+                                                 ("nan", "expected a finite number"),
+                                                 ("-inf", "expected a finite number"),
+                                                 ("2e6", "expected a finite number")])
 def test_non_numeric_value_names_line_and_channel(synthetic, word, expected):
     lines = synthetic.bvh_text(synthetic.bvh_values(3)).split("\n")
     second = _header_lines(synthetic) + 1

@@ -1,0 +1,51 @@
+"""What the mocap readers accept: sizes, counts and ranges beyond which an input is refused.
+
+Files and live streams come from other people, so every reader checks these before the numbers
+reach kinematics or the estimator; a refusal is a `MocapFormatError` naming the file (or
+stream) and line. The values leave a wide margin over the shared data folder (at most 57
+joints, depth 11, 4 MB and 110,000 lines per file, frame times 1/480 to 1/30 s).
+"""
+
+from __future__ import annotations
+
+MAX_FILE_BYTES = 32 << 20
+"""Largest mocap file, in bytes as read; for ``.gz`` files the decompressed size."""
+
+MAX_LINES = 2_000_000
+"""Most lines in a mocap file (a real AMC file has about 30 per frame)."""
+
+MAX_JOINTS = 512
+"""Most joints in a skeleton, end sites included (BVH ROOT/JOINT/End Site; ASF bones, their
+``_end`` joints and the root)."""
+
+MAX_DEPTH = 64
+"""Most joints on the path from the root to any joint (the root alone is depth 1)."""
+
+MIN_FRAME_TIME_S = 1e-4
+"""Shortest BVH ``Frame Time`` (10 kHz)."""
+
+MAX_FRAME_TIME_S = 1.0
+"""Longest BVH ``Frame Time`` (1 Hz)."""
+
+MIN_RATE_HZ = 1.0 / MAX_FRAME_TIME_S
+"""Lowest frame rate of any clip or stream, Hz (an AMC's rate too)."""
+
+MAX_RATE_HZ = 1.0 / MIN_FRAME_TIME_S
+"""Highest frame rate of any clip or stream, Hz."""
+
+MAX_ABS_VALUE = 1e6
+"""Largest magnitude of any number in a file: offsets, lengths and positions in file units,
+angles in degrees or radians."""
+
+MIN_LENGTH_UNIT = 1e-3
+"""Smallest ASF ``:units length`` (metres per unit is ``0.0254 / length``)."""
+
+MAX_LENGTH_UNIT = 1e3
+"""Largest ASF ``:units length``."""
+
+MAX_LINE_BYTES = 1 << 20
+"""Longest line of a live BVH stream; a longer one is refused and dropped to its end."""
+
+MAX_HEADER_BYTES = 4 << 20
+"""Largest HIERARCHY of a live BVH stream, from ``HIERARCHY`` to ``Frame Time``."""
+
