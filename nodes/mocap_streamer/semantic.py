@@ -3,8 +3,9 @@
 Resolution, per semantic joint, first match wins:
 
 1. a user-supplied map (``{"lwrist": "LeftHand", ...}``; it may name only some joints);
-2. the first known naming (`KNOWN_MAPS`) whose joints all exist in the skeleton: CMU/HDM05 ASF,
-   Mixamo-like, Berkeley MHAD, ACCAD, CMU BVH (Poser style), Bandai-Namco;
+2. the first known naming (`KNOWN_MAPS`, all but the chest) whose joints all exist in the
+   skeleton: CMU/HDM05 ASF, Mixamo-like, Berkeley MHAD, ACCAD, CMU BVH (Poser style),
+   Bandai-Namco;
 3. naming patterns, for skeletons not seen before. Joint names are compared without a
    namespace (``mixamorig:LeftHand`` -> ``LeftHand``), case-insensitively. The side is a
    ``Left``/``L``/``l`` (``Right``/``R``/``r``) prefix, optionally followed by ``_``, ``.``, ``:``
@@ -16,9 +17,9 @@ Resolution, per semantic joint, first match wins:
    - knee: ``knee``, else ``shin``, else a stem starting with ``leg``, ``lowerleg`` or
      ``lowleg``; an ancestor of that side's ankle;
    - head: a joint named ``head``, else one whose name starts with ``head``;
-   - chest: a joint named like ``chest`` or ``thorax`` that is an ancestor of both wrists,
-     else the upper spine, i.e. the joint where the two arms branch (the wrists' lowest
-     common ancestor).
+   - chest: whatever the names, the spine joint where the two arms branch (the wrists'
+     lowest common ancestor): ``thorax`` on CMU/HDM05 ASF skeletons, ``Chest2`` rather than
+     ``Chest`` on a spine where the arms branch above a single-child ``Chest``.
 
    Among several matches the one closest to the root wins (``LeftForeArm`` before
    ``LeftForeArmRoll``, ``LeftHand`` before ``LeftHandIndex1``).
@@ -43,35 +44,36 @@ KNOWN_MAPS: dict[str, dict[str, str]] = {
     "CMU/HDM05 ASF": {
         "lwrist": "lwrist", "rwrist": "rwrist", "lankle": "lfoot", "rankle": "rfoot",
         "head": "head", "lelbow": "lradius", "relbow": "rradius", "lknee": "ltibia",
-        "rknee": "rtibia", "chest": "thorax",
+        "rknee": "rtibia",
     },
     "Mixamo-like": {
         "lwrist": "LeftHand", "rwrist": "RightHand", "lankle": "LeftFoot",
         "rankle": "RightFoot", "head": "Head", "lelbow": "LeftForeArm",
-        "relbow": "RightForeArm", "lknee": "LeftLeg", "rknee": "RightLeg", "chest": "Spine2",
+        "relbow": "RightForeArm", "lknee": "LeftLeg", "rknee": "RightLeg",
     },
     "Berkeley MHAD": {
         "lwrist": "LeftHand", "rwrist": "RightHand", "lankle": "LeftFoot",
         "rankle": "RightFoot", "head": "Head", "lelbow": "LeftForeArm",
-        "relbow": "RightForeArm", "lknee": "LeftLeg", "rknee": "RightLeg", "chest": "spine2",
+        "relbow": "RightForeArm", "lknee": "LeftLeg", "rknee": "RightLeg",
     },
     "ACCAD": {
         "lwrist": "LeftHand", "rwrist": "RightHand", "lankle": "LeftFoot",
         "rankle": "RightFoot", "head": "Head", "lelbow": "LeftForeArm",
-        "relbow": "RightForeArm", "lknee": "LeftLeg", "rknee": "RightLeg", "chest": "Spine1",
+        "relbow": "RightForeArm", "lknee": "LeftLeg", "rknee": "RightLeg",
     },
     "CMU BVH (Poser)": {
         "lwrist": "lHand", "rwrist": "rHand", "lankle": "lFoot", "rankle": "rFoot",
         "head": "head", "lelbow": "lForeArm", "relbow": "rForeArm", "lknee": "lShin",
-        "rknee": "rShin", "chest": "chest",
+        "rknee": "rShin",
     },
     "Bandai-Namco": {
         "lwrist": "Hand_L", "rwrist": "Hand_R", "lankle": "Foot_L", "rankle": "Foot_R",
         "head": "Head", "lelbow": "LowerArm_L", "relbow": "LowerArm_R",
-        "lknee": "LowerLeg_L", "rknee": "LowerLeg_R", "chest": "Chest",
+        "lknee": "LowerLeg_L", "rknee": "LowerLeg_R",
     },
 }
-"""Semantic maps of the namings in the shared data (names without namespace), tried in order."""
+"""Semantic maps of the namings in the shared data (names without namespace), tried in order;
+the chest is not named in them: it is where the arms branch on every skeleton."""
 
 _SUFFIX = re.compile(r"^(?P<stem>.+?)[_.](?P<side>[LlRr])$")
 _LONG_PREFIX = re.compile(r"^(?P<side>left|right)[_.: ]?(?P<stem>.+)$", re.IGNORECASE)
@@ -147,13 +149,8 @@ def _by_rules(tree: _Tree, semantic: str, found: dict[str, int]) -> int | None:
         wrists = [found.get("lwrist"), found.get("rwrist")]
         if wrists[0] is None or wrists[1] is None:
             return None
-        left, right = tree.ancestors(wrists[0]), set(tree.ancestors(wrists[1]))
-        above_both = [j for j in left if j in right]
-        named = [
-            j for j in above_both
-            if any(word in _letters(bare_name(tree.names[j])) for word in ("chest", "thorax"))
-        ]
-        return tree.closest_to_root(named) if named else above_both[0]
+        right = set(tree.ancestors(wrists[1]))
+        return next(j for j in tree.ancestors(wrists[0]) if j in right)
     side, part = _PART_OF[semantic]
     stems: dict[int, str] = {}
     for j, name in enumerate(tree.names):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from nodes.mocap_streamer import KNOWN_MAPS, JointMapError, resolve_semantic
+from nodes.mocap_streamer.bvh import read_bvh
 from nodes.mocap_streamer.semantic import parse_joint_map, split_side
 from protocol.messages import SEMANTIC_JOINTS
 
@@ -96,13 +97,41 @@ def test_chest_is_the_upper_spine_where_the_arms_branch():
     assert joint_names[semantic[SEMANTIC_JOINTS.index("chest")]] == "Spine1"
 
 
+@pytest.mark.parametrize(
+    "names",
+    [
+        styled("Left{}", "Right{}", CAMEL, spine="Chest", chest="Chest2"),
+        styled("{}_L", "{}_R", BANDAI_LIKE, spine="Chest", chest="Chest2"),
+        styled("l{}", "r{}", SHIN, spine="chest", chest="thorax"),
+        styled("l{}", "r{}", SHIN, spine="thorax", chest="upperback"),
+    ],
+    ids=["patterns", "bandai-table", "named-both", "thorax-below"],
+)
+def test_chest_is_where_the_arms_branch_whatever_the_spine_is_named(names):
+    joint_names, parents = humanoid(names)
+    assert parents[joint_names.index(names["chest"])] == joint_names.index(names["spine"])
+    semantic = resolve_semantic(joint_names, parents)
+    assert joint_names[semantic[SEMANTIC_JOINTS.index("chest")]] == names["chest"]
+
+
+def test_a_two_chest_bvh_spine_gets_the_upper_chest(synthetic):
+    hierarchy = synthetic.bvh_hierarchy.replace("JOINT Chest", "JOINT Chest2")
+    hierarchy = hierarchy.replace("JOINT Spine", "JOINT Chest")
+    motion = read_bvh(synthetic.bvh_text(synthetic.bvh_values(2), hierarchy=hierarchy),
+                      path="two-chests.bvh")
+    names = motion.skeleton.joint_names
+    assert names[:3] == ("Hips", "Chest", "Chest2")
+    assert names[motion.skeleton.semantic[SEMANTIC_JOINTS.index("chest")]] == "Chest2"
+
+
 @pytest.mark.parametrize("table", list(KNOWN_MAPS))
 def test_known_namings_resolve_exactly(table):
     mapping = KNOWN_MAPS[table]
+    assert "chest" not in mapping
     names = ["Root", *dict.fromkeys(mapping.values())]
     parents = np.array([-1] + [0] * (len(names) - 1), dtype=np.int32)
     semantic = resolve_semantic(names, parents)
-    assert [names[j] for j in semantic] == [mapping[s] for s in SEMANTIC_JOINTS]
+    assert [names[j] for j in semantic] == [mapping.get(s, "Root") for s in SEMANTIC_JOINTS]
 
 
 def test_unresolvable_skeleton_names_the_missing_joints_and_the_remedy():
