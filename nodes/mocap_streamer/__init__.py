@@ -52,8 +52,9 @@ BVH the joint of that name (``LeftHand``, ``LeftFoot``, ``LeftForeArm``, ``LeftL
 spine joint the arms branch from).
 
 The node (``node.py``, ``torquematch run mocap_streamer``) streams a file, a bag, a live
-BVH broadcast over TCP or another publisher's poses; ``streaming.py`` holds its pure parts
-(playback schedule, incremental BVH parser, reconnecting TCP client, pose validation).
+BVH broadcast over TCP or another publisher's poses, each a `Source` of ``sources.py``;
+``streaming.py`` holds their pure parts (playback schedule, incremental BVH parser,
+reconnecting TCP client, pose validation).
 
 Conventions of the readers: joints are ordered parents first with the root at 0; BVH ``End
 Site`` blocks and the ends of ASF leaf bones are leaf joints ``<name>_end`` with identity

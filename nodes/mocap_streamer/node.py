@@ -43,46 +43,23 @@ warning naming the nodes that never reported.
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
-import numpy as np
-
-from protocol.bagfile import BagReader
-from protocol.codec import Header, ProtocolError, decode
-from protocol.messages import Pose, Skeleton, Status
+from protocol.codec import Header
+from protocol.messages import Skeleton, Status
 from protocol.node import Node
 from protocol.node import main as node_main
 
-from .errors import MocapFormatError
-from .loader import load_clip
-from .motion import resample
+from .limits import MAX_RATE_HZ, MIN_RATE_HZ
 from .semantic import parse_joint_map
-from .streaming import (
-    BvhStream,
-    ClipPlayer,
-    Schedule,
-    StreamFrame,
-    StreamResampler,
-    StreamSkeleton,
-    TcpClient,
-    validate_pose,
-)
+from .sources import SKELETON_TOPIC, SOURCES, Source
 from .units import unit_scale
 
-logger = logging.getLogger(__name__)
-
-SOURCES = ("file", "bag", "tcp-bvh", "topic")
-SKELETON_TOPIC = "/mocap/skeleton"
-POSE_TOPIC = "/mocap/pose"
-BURST = 256
-"""Poses published between two looks at the bus (heartbeat, stop requests)."""
-TCP_POLL_S = 0.005
-"""How long the TCP source waits for data before the node's loop turns again."""
 _LOG_EVERY_S = 1.0
+KNOWN_SKELETONS = 16
+"""Skeletons remembered for the poses that name them; beyond it the oldest is forgotten."""
 SUBSCRIPTION_MARGIN_S = 0.2
 """Extra wait after the last awaited node reported running, for its subscriptions to
 reach this publisher through the bus."""
@@ -117,14 +94,15 @@ class StreamerConfig:
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"`source` must be one of {', '.join(SOURCES)}, got {self.source!r}")
-        if self.source == "file" and not self.clip:
-            raise ValueError("`clip` must name a .bvh or .amc file for source=file")
-        if self.source == "bag" and not self.bag:
-            raise ValueError("`bag` must name an MCAP bag for source=bag")
+        SOURCES[self.source].check(self)
         for name in ("rate", "speed"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"`{name}` must be >= 0 (0 = {_ZERO[name]}), got {value}")
+        if self.rate and not MIN_RATE_HZ <= self.rate <= MAX_RATE_HZ:
+            raise ValueError(
+                f"`rate` must be 0 or from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz, got {self.rate}"
+            )
         if self.start_frame < 0:
             raise ValueError(f"`start_frame` must be >= 0, got {self.start_frame}")
         if self.end_frame != -1 and self.end_frame <= self.start_frame:
@@ -163,7 +141,7 @@ _ZERO = {"rate": "the source's rate", "speed": "as fast as possible"}
 
 
 class MocapStreamerNode(Node):
-    """Publishes ``/mocap/skeleton`` and ``/mocap/pose`` from the configured source."""
+    """Publishes ``/mocap/skeleton`` and ``/mocap/pose`` from the configured `Source`."""
 
     NAME = "mocap_streamer"
     Config = StreamerConfig
@@ -172,45 +150,38 @@ class MocapStreamerNode(Node):
         config: StreamerConfig = self.config
         self.skeleton: Skeleton | None = None
         self.known: dict[str, Skeleton] = {}
-        self.finished = False
         self._last_log_ns = 0
         self.create_timer(config.skeleton_period_s, self._republish_skeleton)
-        self.waiting = set(config.awaited_nodes) if config.source in ("file", "bag") else set()
+        self.source: Source = SOURCES[config.source](config)
+        self.waiting = set(config.awaited_nodes) if self.source.paced else set()
         if self.waiting:
             self.subscribe("/status", self._on_status, message_type=Status)
-        if config.source == "file":
-            self._setup_file(config)
-        elif config.source == "bag":
-            self._setup_bag(config)
-        elif config.source == "tcp-bvh":
-            self._setup_tcp(config)
-        else:
-            self._setup_topic(config)
+        self.source.open(self)
         self.started_ns = self.now_ns()
 
     def teardown(self) -> None:
-        if self.config.source == "tcp-bvh":
-            self.client.close()
+        self.source.close()
+
+    @property
+    def finished(self) -> bool:
+        """True once a file or bag has been played to its end."""
+        return self.source.finished
+
+    def step(self) -> float | None:
+        """Poll the source once at the current playback time (see `Source.poll`)."""
+        return self.source.poll((self.now_ns() - self.started_ns) / 1e9)
 
     def run(self) -> None:
-        """Self-paced sources publish between `Node.spin_until` calls."""
-        config: StreamerConfig = self.config
-        if config.source == "topic":
-            super().run()
-            return
-        if self.waiting and not self._wait_for_nodes(config):
+        """Poll the source and serve the bus in turn until stopped (or, with ``exit_at_end``,
+        until a file or bag has been played)."""
+        if self.waiting and not self._wait_for_nodes(self.config):
             return
         while not self.stopping:
-            if config.source == "tcp-bvh":
-                connected = self.client.connected
-                self.step_tcp(TCP_POLL_S if connected else 0.0)
-                self.spin_once(0.0 if connected else 0.05)
-                continue
             wake_s = self.step()
-            if self.finished and config.exit_at_end:
+            if self.finished and self.config.exit_at_end:
                 return
             if wake_s is None:
-                self.spin_once(0.0 if not self.finished else 0.25)
+                self.spin_once(0.0)
             elif not self.spin_until(self.started_ns + round(wake_s * 1e9)):
                 return
 
@@ -239,9 +210,13 @@ class MocapStreamerNode(Node):
     # ---------------------------------------------------------------- skeletons
 
     def set_skeleton(self, skeleton: Skeleton) -> None:
-        """Make ``skeleton`` current and publish it if it changed."""
+        """Make ``skeleton`` current and publish it if it changed; the last
+        `KNOWN_SKELETONS` are kept for the poses that name them."""
         fingerprint = skeleton.fingerprint()
+        self.known.pop(fingerprint, None)
         self.known[fingerprint] = skeleton
+        while len(self.known) > KNOWN_SKELETONS:
+            del self.known[next(iter(self.known))]
         if self.skeleton is None or self.skeleton.fingerprint() != fingerprint:
             self.skeleton = skeleton
             self.publish(SKELETON_TOPIC, skeleton)
@@ -250,7 +225,7 @@ class MocapStreamerNode(Node):
         if self.skeleton is not None:
             self.publish(SKELETON_TOPIC, self.skeleton)
 
-    def _problem(self, text: str) -> None:
+    def problem(self, text: str) -> None:
         """Count a bad input item, keep the text for the heartbeat, log at most once a second."""
         self.counters.malformed += 1
         self.detail = text[:500]
@@ -258,186 +233,6 @@ class MocapStreamerNode(Node):
         if now - self._last_log_ns >= _LOG_EVERY_S * 1e9:
             self._last_log_ns = now
             self.log.warning("%s", text)
-
-    # ---------------------------------------------------------------- file and bag
-
-    def _setup_file(self, config: StreamerConfig) -> None:
-        motion = load_clip(
-            Path(config.clip),
-            units=config.units_option,
-            joint_map=config.joint_overrides or None,
-            skeleton=Path(config.skeleton) if config.skeleton else None,
-        )
-        end = motion.frames if config.end_frame == -1 else min(config.end_frame, motion.frames)
-        if config.start_frame >= end:
-            raise ValueError(
-                f"`start_frame` {config.start_frame} is past the end of {config.clip} "
-                f"({motion.frames} frames)"
-            )
-        native = motion.rate_hz
-        motion = motion.slice(config.start_frame, end)
-        rate = config.rate or native
-        if rate != native:
-            motion = resample(motion, rate)
-        start_s = config.start_frame / native
-        self.player = ClipPlayer(
-            motion,
-            speed=config.speed,
-            loop=config.loop,
-            first_frame=round(start_s * rate),
-            first_time_s=start_s,
-        )
-        self.set_skeleton(motion.skeleton)
-        self.log.info(
-            "playing %s: %d frames at %g Hz, speed %g%s", config.clip, motion.frames, rate,
-            config.speed, ", looping" if config.loop else "",
-        )
-
-    def _setup_bag(self, config: StreamerConfig) -> None:
-        items: list[tuple[int, Skeleton | Pose]] = []
-        poses = 0
-        with BagReader(config.bag) as reader:
-            for record in reader.messages():
-                if record.topic not in (SKELETON_TOPIC, POSE_TOPIC):
-                    continue
-                try:
-                    _, message = decode(record.frames)
-                except ProtocolError as error:
-                    self._problem(f"{config.bag}: message on {record.topic}: {error}")
-                    continue
-                if isinstance(message, Pose):
-                    if poses < config.start_frame or (
-                        config.end_frame != -1 and poses >= config.end_frame
-                    ):
-                        poses += 1
-                        continue
-                    poses += 1
-                elif not isinstance(message, Skeleton):
-                    continue
-                items.append((record.log_time_ns, message))
-            if reader.damage is not None:
-                self.log.warning("%s: %s; playing what it holds", config.bag, reader.damage)
-        if not any(isinstance(message, Pose) for _, message in items):
-            raise ValueError(f"{config.bag} holds no poses on {POSE_TOPIC} in the chosen range")
-        times = (np.array([t for t, _ in items], dtype=np.float64) - items[0][0]) / 1e9
-        step = float(np.median(np.diff(times))) if len(times) > 1 else 0.0
-        self.bag_items = [message for _, message in items]
-        self.schedule = Schedule(
-            times, period_s=times[-1] + max(step, 1e-3), speed=config.speed, loop=config.loop
-        )
-        self.log.info("playing %s: %d messages", config.bag, len(items))
-
-    def step(self) -> float | None:
-        """Publish what is due (file or bag); returns when to look again (playback seconds),
-        None to look again at once (or, once finished, only for the heartbeat)."""
-        elapsed_s = (self.now_ns() - self.started_ns) / 1e9
-        if self.config.source == "file":
-            for pose in self.player.take(elapsed_s, limit=BURST):
-                self.publish(POSE_TOPIC, pose)
-            self.finished = self.player.finished
-            return self.player.next_due_s()
-        for index in self.schedule.take(elapsed_s, limit=BURST):
-            message = self.bag_items[index % self.schedule.count]
-            if isinstance(message, Skeleton):
-                self.set_skeleton(message)
-            elif message.skeleton in self.known:
-                self.publish(POSE_TOPIC, message)
-            else:
-                self._problem(f"{self.config.bag}: pose {message.frame} before its skeleton")
-        self.finished = self.schedule.finished
-        if self.finished or self.schedule.speed == 0:
-            return None
-        return self.schedule.due_s(self.schedule.next_index)
-
-    # ---------------------------------------------------------------- tcp-bvh
-
-    def _setup_tcp(self, config: StreamerConfig) -> None:
-        self.stream_name = f"tcp://{config.host}:{config.port}"
-        self.client = TcpClient(config.host, config.port, reconnect_s=config.reconnect_s)
-        self.stream = BvhStream(
-            name=self.stream_name,
-            units=config.units_option,
-            joint_map=config.joint_overrides or None,
-            fallback_rate_hz=config.rate or 30.0,
-        )
-        self.stream_rate = config.rate or 30.0
-        self.resampler: StreamResampler | None = None
-        self.log.info("connecting to the BVH broadcast at %s", self.stream_name)
-
-    def step_tcp(self, timeout_s: float) -> None:
-        """Read what the broadcaster sent (waiting up to ``timeout_s``) and publish it."""
-        data, events = self.client.poll(timeout_s)
-        for event in events:
-            if event == "connected":
-                self.log.info("connected to %s", self.stream_name)
-                self.stream.reset()
-            elif event == "disconnected":
-                self.log.warning(
-                    "%s closed the connection; reconnecting every %g s",
-                    self.stream_name, self.config.reconnect_s,
-                )
-                self.stream.reset()
-        if data:
-            for item in self.stream.feed(data):
-                self._stream_event(item)
-
-    def _stream_event(self, item: StreamSkeleton | StreamFrame | MocapFormatError) -> None:
-        config: StreamerConfig = self.config
-        if isinstance(item, MocapFormatError):
-            self._problem(str(item))
-        elif isinstance(item, StreamSkeleton):
-            self.stream_rate = item.rate_hz
-            self.resampler = (
-                StreamResampler(item.rate_hz, config.rate)
-                if config.rate and config.rate != item.rate_hz
-                else None
-            )
-            self.set_skeleton(item.decoder.skeleton)
-        elif self.skeleton is not None:
-            if self.resampler is None:
-                frames = [(item.index, item.root_position, item.rotations)]
-                rate = self.stream_rate
-            else:
-                frames = self.resampler.push(item.index, item.root_position, item.rotations)
-                rate = config.rate
-            for frame, root, rotations in frames:
-                self.publish(POSE_TOPIC, Pose(
-                    skeleton=self.skeleton.fingerprint(),
-                    clip=config.clip_name or self.stream_name,
-                    frame=frame,
-                    time_ns=round(frame * 1e9 / rate),
-                    root_position=np.asarray(root, dtype=np.float64),
-                    rotations=np.asarray(rotations, dtype=np.float64),
-                ))
-
-    # ---------------------------------------------------------------- topic
-
-    def _setup_topic(self, config: StreamerConfig) -> None:
-        for topic in (config.input_pose_topic, config.input_skeleton_topic):
-            if self.resolve(topic) in (self.resolve(POSE_TOPIC), self.resolve(SKELETON_TOPIC)):
-                raise ValueError(
-                    f"input topic {topic} is also an output topic; remap one of them"
-                )
-        self.subscribe(config.input_skeleton_topic, self.on_skeleton, message_type=Skeleton)
-        self.subscribe(config.input_pose_topic, self.on_pose, message_type=Pose)
-
-    def on_skeleton(self, skeleton: Skeleton, header: Header) -> None:
-        """A skeleton from the external publisher: becomes current and is republished."""
-        self.set_skeleton(skeleton)
-
-    def on_pose(self, pose: Pose, header: Header) -> None:
-        """A pose from the external publisher: checked, then republished.
-
-        Raises
-        ------
-        ValueError
-            For a pose of an unknown skeleton or one `validate_pose` rejects (the node base
-            counts it as malformed and logs it).
-        """
-        skeleton = self.known.get(pose.skeleton)
-        if skeleton is None:
-            raise ValueError(f"pose of skeleton {pose.skeleton!r}, which has not been published")
-        self.publish(POSE_TOPIC, validate_pose(pose, skeleton))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,6 +1,6 @@
 """The streaming side of the core: clip playback timing, live BVH over TCP, pose validation.
 
-No ZeroMQ here; ``node.py`` drives these from its loop.
+No ZeroMQ here; the sources of ``sources.py`` drive these from the node's loop.
 
 - `Schedule` says which items of a timed sequence are due after some elapsed time, for
   real-time playback, a rate factor, or as fast as possible, looping or not; `ClipPlayer`

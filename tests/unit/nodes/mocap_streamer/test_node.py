@@ -1,4 +1,5 @@
-"""The streamer node on the fake bus: file, bag, topic and tcp-bvh sources, timing, config."""
+"""The streamer node on the fake bus: file, bag, topic and tcp-bvh sources, timing, config,
+limits on what a topic source accepts."""
 
 from __future__ import annotations
 
@@ -10,7 +11,15 @@ import numpy as np
 import pytest
 
 from nodes.mocap_streamer import load_clip, resample
-from nodes.mocap_streamer.node import MocapStreamerNode, StreamerConfig
+from nodes.mocap_streamer.limits import MAX_DEPTH
+from nodes.mocap_streamer.node import KNOWN_SKELETONS, MocapStreamerNode, StreamerConfig
+from nodes.mocap_streamer.sources import (
+    SOURCES,
+    BagSource,
+    FileSource,
+    TcpBvhSource,
+    TopicSource,
+)
 from protocol.bagfile import BagMessage, BagWriter
 from protocol.codec import encode
 from protocol.messages import Pose, Skeleton, Status
@@ -199,14 +208,14 @@ def test_tcp_source_publishes_a_broadcast(synthetic):
     node, bus = make_node(source="tcp-bvh", port=str(port), rate="60", reconnect_s="0.05")
     try:
         deadline = time.monotonic() + 5.0
-        while not node.client.connected and time.monotonic() < deadline:
-            node.step_tcp(0.01)
+        while not node.source.client.connected and time.monotonic() < deadline:
+            node.step()
         peer, _ = server.accept()
         peer.sendall(text.encode())
         peer.close()
         deadline = time.monotonic() + 5.0
         while len(poses(bus)) < 11 and time.monotonic() < deadline:
-            node.step_tcp(0.01)
+            node.step()
     finally:
         node.shutdown()
         server.close()
@@ -250,3 +259,57 @@ def test_wait_for_gives_up_after_the_timeout(clip_path, caplog):
     assert node.started_ns - begin >= 2_000_000_000
     assert len(poses(bus)) == 40
     assert "/estimator did not report running within 2 s" in caplog.text
+
+
+def test_each_source_is_a_class_behind_one_interface(clip_path, tmp_path):
+    clip = load_clip(clip_path)
+    bag = tmp_path / "take.mcap"
+    _write_bag(bag, clip.skeleton, [("/mocap/skeleton", clip.skeleton, 1),
+                                    ("/mocap/pose", clip.pose(0), 2)])
+    for params, kind, paced in [
+        ({"source": "file", "clip": str(clip_path)}, FileSource, True),
+        ({"source": "bag", "bag": str(bag)}, BagSource, True),
+        ({"source": "tcp-bvh", "port": "9"}, TcpBvhSource, False),
+        ({"source": "topic"}, TopicSource, False),
+    ]:
+        node, _ = make_node(**params)
+        assert SOURCES[params["source"]] is kind and isinstance(node.source, kind)
+        assert node.source.paced is paced
+        node.shutdown()
+
+
+def _chain_skeleton(joints: int) -> Skeleton:
+    rest = np.zeros((joints, 4))
+    rest[:, 0] = 1.0
+    return Skeleton(
+        name="chain", joint_names=tuple(f"j{k}" for k in range(joints)),
+        parents=np.arange(-1, joints - 1, dtype=np.int32), offsets=np.ones((joints, 3)),
+        rest_rotations=rest, semantic=np.zeros(10, dtype=np.int32),
+    )
+
+
+def test_topic_source_refuses_skeletons_beyond_the_limits():
+    node, bus = make_node(source="topic")
+    bus.inject("/mocap/input/skeleton", _chain_skeleton(MAX_DEPTH + 1))
+    bus.inject("/mocap/input/skeleton", _chain_skeleton(MAX_DEPTH))
+    node.spin_once(0.0)
+    assert node.counters.malformed == 1
+    assert f"skeleton {MAX_DEPTH + 1} joints deep, more than {MAX_DEPTH}" in node.detail
+    assert [len(m.joint_names) for m in bus.messages("/mocap/skeleton")] == [MAX_DEPTH]
+
+
+def test_known_skeletons_are_bounded():
+    node, bus = make_node(source="topic")
+    for joints in range(2, KNOWN_SKELETONS + 12):
+        bus.inject("/mocap/input/skeleton", _chain_skeleton(joints))
+    node.spin_once(0.0)
+    assert len(bus.messages("/mocap/skeleton")) == KNOWN_SKELETONS + 10
+    assert len(node.known) == KNOWN_SKELETONS
+    newest = _chain_skeleton(KNOWN_SKELETONS + 11).fingerprint()
+    assert list(node.known)[-1] == newest
+
+
+@pytest.mark.parametrize("rate", ["0.5", "20000"])
+def test_config_rate_range(rate):
+    with pytest.raises(ConfigError, match=r"`rate` must be 0 or from 1 to 10000 Hz"):
+        build_config(StreamerConfig, {"source": "topic", "rate": rate})
