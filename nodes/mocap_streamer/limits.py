@@ -14,7 +14,7 @@ MAX_FILE_BYTES = 32 << 20
 MAX_LINES = 2_000_000
 """Most lines in a mocap file (a real AMC file has about 30 per frame)."""
 
-MAX_JOINTS = 512
+MAX_JOINTS = 256
 """Most joints in a skeleton, end sites included (BVH ROOT/JOINT/End Site; ASF bones, their
 ``_end`` joints and the root)."""
 

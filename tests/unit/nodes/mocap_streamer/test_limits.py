@@ -160,14 +160,23 @@ def test_files_beyond_the_line_limit(synthetic):
 # ------------------------------------------------------------------------- ASF / AMC
 
 
-def _asf_chain(bones: int) -> str:
+def _asf(bones: int, hierarchy: list[str]) -> str:
     data = "\n".join(
         f"begin\nname b{k}\ndirection 0 1 0\nlength 1\naxis 0 0 0 XYZ\ndof rx\nend"
         for k in range(bones)
     )
-    links = "\n".join(f"{'root' if k == 0 else f'b{k - 1}'} b{k}" for k in range(bones))
-    return f":units\nlength 0.45\n:root\norder TX TY TZ RX RY RZ\n:bonedata\n{data}\n" \
-           f":hierarchy\nbegin\n{links}\nend\n"
+    return (
+        f":units\nlength 0.45\n:root\norder TX TY TZ RX RY RZ\n:bonedata\n{data}\n"
+        ":hierarchy\nbegin\n" + "\n".join(hierarchy) + "\nend\n"
+    )
+
+
+def _asf_chain(bones: int) -> str:
+    return _asf(bones, [f"{'root' if k == 0 else f'b{k - 1}'} b{k}" for k in range(bones)])
+
+
+def _asf_star(bones: int) -> str:
+    return _asf(bones, ["root " + " ".join(f"b{k}" for k in range(bones))])
 
 
 def test_a_deep_asf_chain_is_refused():
@@ -180,6 +189,13 @@ def test_a_deep_asf_chain_is_refused():
     assert f"bone {last!r} lies deeper than {MAX_DEPTH} joints" in caught.value.reason
     with pytest.raises(MocapFormatError, match=f"more than {MAX_JOINTS} bones"):
         parse_asf(_asf_chain(MAX_JOINTS + 1), path="wide.asf")
+
+
+def test_leaf_bones_count_their_end_joints():
+    half = (MAX_JOINTS - 1) // 2                           # root + bones + an end joint each
+    assert len(parse_asf(_asf_star(half), path="ok.asf").bones) == half
+    with pytest.raises(MocapFormatError, match=f"has {2 * half + 3} joints, more than"):
+        parse_asf(_asf_star(half + 1), path="star.asf")
 
 
 @pytest.mark.parametrize(
