@@ -173,7 +173,6 @@ def parse_asf(text: str, *, path: Path | str) -> AsfSkeleton:
     bones = _parse_bones(sections[":bonedata"], path=source)
     by_name = {bone.name: bone for bone in bones}
     order, parents = _parse_hierarchy(sections[":hierarchy"], by_name, path=source)
-    _check_size(order, parents, by_name, path=source)
     return AsfSkeleton(
         path=source,
         bones=tuple(by_name[name] for name in order),
@@ -191,26 +190,6 @@ def _axis_order(words: Sequence[str], *, path: str, line: int) -> str:
     if len(order) != 3 or sorted(order) != ["X", "Y", "Z"]:
         raise MocapFormatError(path, line, f"expected an axis order such as XYZ, got {order!r}")
     return order
-
-
-def _check_size(
-    order: Sequence[str], parents: Sequence[str], bones: Mapping[str, AsfBone], *, path: str
-) -> None:
-    """Refuse a skeleton beyond `MAX_JOINTS` or `MAX_DEPTH` (leaf bones add an end joint)."""
-    depth = {"root": 1}
-    leaves = set(order) - set(parents)
-    for name, parent in zip(order, parents, strict=True):
-        depth[name] = depth[parent] + 1
-        if depth[name] + (name in leaves) > MAX_DEPTH:
-            raise MocapFormatError(
-                path, bones[name].line,
-                f"bone {name!r} lies deeper than {MAX_DEPTH} joints from the root (the limit)",
-            )
-    joints = 1 + len(order) + len(leaves)
-    if joints > MAX_JOINTS:
-        raise MocapFormatError(
-            path, None, f"the skeleton has {joints} joints, more than {MAX_JOINTS} (the limit)"
-        )
 
 
 def _parse_bones(block: list[tuple[int, list[str]]], *, path: str) -> list[AsfBone]:
@@ -310,17 +289,28 @@ def _parse_hierarchy(
             parent_of[kid] = parent
         children.setdefault(parent, []).extend(kids)
     order: list[str] = []
-    stack = list(reversed(children.get("root", [])))
+    stack = [(kid, 2) for kid in reversed(children.get("root", []))]     # the root is depth 1
     while stack:
-        bone = stack.pop()
+        bone, depth = stack.pop()
+        kids = children.get(bone, [])
+        if depth + (not kids) > MAX_DEPTH:                  # a leaf bone adds its end joint
+            raise MocapFormatError(
+                path, bones[bone].line,
+                f"bone {bone!r} lies deeper than {MAX_DEPTH} joints from the root (the limit)",
+            )
         order.append(bone)
-        stack.extend(reversed(children.get(bone, [])))
+        stack.extend((kid, depth + 1) for kid in reversed(kids))
     orphans = [name for name in bones if name not in parent_of]
     if orphans or len(order) != len(bones):
         raise MocapFormatError(
             path, block[0][0] if block else None,
             "expected every bone under root in :hierarchy; not reached: "
             + ", ".join(orphans or bones),
+        )
+    joints = 1 + len(order) + sum(1 for name in order if not children.get(name))
+    if joints > MAX_JOINTS:
+        raise MocapFormatError(
+            path, None, f"the skeleton has {joints} joints, more than {MAX_JOINTS} (the limit)"
         )
     return order, [parent_of[name] for name in order]
 

@@ -18,6 +18,7 @@ How the file's conventions become the project's (see `motion` for the glossary):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 from collections.abc import Mapping, Sequence
@@ -31,7 +32,7 @@ from protocol.messages import Skeleton
 
 from .errors import MocapFormatError
 from .limits import MAX_ABS_VALUE, MAX_DEPTH, MAX_FRAME_TIME_S, MAX_JOINTS, MIN_FRAME_TIME_S
-from .motion import Y_UP_TO_Z_UP, Motion, bone_height, rotation_to_quaternions
+from .motion import Y_UP_TO_Z_UP, Motion, rotation_to_quaternions, standing_height
 from .semantic import resolve_semantic
 from .units import infer_scale, rate_from_frame_time
 
@@ -467,11 +468,8 @@ def make_decoder(
         For a bad ``units`` or ``joint_map``.
     """
     joints = hierarchy.joints
-    children: dict[int, list[int]] = {}
-    for j, record in enumerate(joints):
-        children.setdefault(record.parent, []).append(j)
     carrier = -1
-    root_children = children.get(0, [])
+    root_children = [j for j, record in enumerate(joints) if record.parent == 0]
     if (
         len(root_children) == 1
         and not joints[root_children[0]].end_site
@@ -486,19 +484,19 @@ def make_decoder(
     names = tuple(joints[j].name for j in output)
     offsets = np.array([joints[j].offset for j in output], dtype=np.float64)
     offsets[0] = 0.0
-    semantic = resolve_semantic(names, parents, joint_map=joint_map, source=path)
-    scale = infer_scale(units, bone_height(parents, offsets, semantic), source=path)
     rest = np.zeros((len(output), 4))
     rest[:, 0] = 1.0
-    rest[0] = rotation_to_quaternions(Y_UP_TO_Z_UP)[0]
-    skeleton = Skeleton(
+    rest[0] = rotation_to_quaternions(Y_UP_TO_Z_UP)
+    in_file_units = Skeleton(
         name=_short_name(path),
         joint_names=names,
         parents=parents,
-        offsets=offsets * scale,
+        offsets=offsets,
         rest_rotations=rest,
-        semantic=semantic,
+        semantic=resolve_semantic(names, parents, joint_map=joint_map, source=path),
     )
+    scale = infer_scale(units, standing_height(in_file_units), source=path)
+    skeleton = dataclasses.replace(in_file_units, offsets=offsets * scale)
     by_order: dict[str, tuple[list[int], list[list[int]]]] = {}
     for j, record in enumerate(joints):
         axes = [(i, c[0]) for i, c in enumerate(record.channels) if c.endswith("rotation")]

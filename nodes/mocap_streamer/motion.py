@@ -131,15 +131,6 @@ def rotation_to_quaternions(rotation: Rotation) -> np.ndarray:
     return np.asarray(rotation.as_quat(scalar_first=True), dtype=np.float64)
 
 
-def depth_levels(parents: np.ndarray) -> list[np.ndarray]:
-    """Joint indices grouped by depth in the tree, root first (for level-wise kinematics)."""
-    depth = np.zeros(len(parents), dtype=np.int64)
-    for j, parent in enumerate(np.asarray(parents).tolist()):
-        if parent >= 0:
-            depth[j] = depth[parent] + 1
-    return [np.flatnonzero(depth == d) for d in range(int(depth.max(initial=0)) + 1)]
-
-
 def forward_kinematics(
     skeleton: Skeleton, root_positions: np.ndarray, rotations: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -177,7 +168,7 @@ def forward_kinematics(
     world_q = np.empty((frames, joints, 4))
     positions[:, 0] = root_positions
     world_q[:, 0] = local_q[:, 0]
-    for level in depth_levels(parents)[1:]:
+    for level in skeleton.levels()[1:]:
         above = parents[level]
         parent_world = quaternions_to_rotation(world_q[:, above])
         positions[:, level] = positions[:, above] + parent_world.apply(skeleton.offsets[level])
@@ -261,40 +252,8 @@ def interpolate_poses(
     return positions, rotations
 
 
-def _root_distances(parents: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    lengths = np.linalg.norm(offsets, axis=1)
-    distance = np.zeros(len(parents))
-    for j, parent in enumerate(parents.tolist()):
-        if parent >= 0:
-            distance[j] = distance[parent] + lengths[j]
-    return distance
-
-
-def _ancestors(parents: np.ndarray, joint: int) -> list[int]:
-    chain = [joint]
-    while parents[chain[-1]] >= 0:
-        chain.append(int(parents[chain[-1]]))
-    return chain
-
-
-def chain_length(parents: np.ndarray, offsets: np.ndarray, a: int, b: int) -> float:
-    """Sum of bone lengths along the tree path between joints ``a`` and ``b`` (offset units)."""
-    distance = _root_distances(parents, offsets)
-    above_a = set(_ancestors(parents, a))
-    common = next(j for j in _ancestors(parents, b) if j in above_a)
-    return float(distance[a] + distance[b] - 2.0 * distance[common])
-
-
 def standing_height(skeleton: Skeleton) -> float:
-    """Standing height of the skeleton, metres, from its bone lengths (not from any pose).
-
-    See `bone_height` for the definition.
-    """
-    return bone_height(skeleton.parents, skeleton.offsets, skeleton.semantic)
-
-
-def bone_height(parents: np.ndarray, offsets: np.ndarray, semantic: np.ndarray) -> float:
-    """Standing height from bone lengths, in the offsets' units.
+    """Standing height from bone lengths, in the offsets' units (metres for a `Motion`).
 
     Defined as the mean over the two ankles of the bone-length path from the ankle up to the
     head joint, plus the longest chain of bones below the head (the top of the skull, an end
@@ -302,20 +261,13 @@ def bone_height(parents: np.ndarray, offsets: np.ndarray, semantic: np.ndarray) 
     bones lie along its local X axis) nor on the motion (lying-down clips); it leaves out the
     ankle's height above the sole and includes the pelvis' lateral hip offsets, which roughly
     cancel.
-
-    Parameters
-    ----------
-    parents : (J,) array_like of int
-    offsets : (J, 3) array_like
-    semantic : (10,) array_like of int
-        Indices of ``SEMANTIC_JOINTS``.
     """
-    parents = np.asarray(parents)
-    offsets = np.asarray(offsets, dtype=np.float64)
-    index = dict(zip(SEMANTIC_JOINTS, np.asarray(semantic).tolist(), strict=True))
-    distance = _root_distances(parents, offsets)
+    index = dict(zip(SEMANTIC_JOINTS, np.asarray(skeleton.semantic).tolist(), strict=True))
+    distance = skeleton.root_distances()
     head = index["head"]
-    below_head = [j for j in range(len(parents)) if j != head and head in _ancestors(parents, j)]
-    skull = max((distance[j] - distance[head] for j in below_head), default=0.0)
-    legs = [chain_length(parents, offsets, index[side], head) for side in ("lankle", "rankle")]
+    skull = max((distance[j] - distance[head] for j in skeleton.descendants(head)), default=0.0)
+    legs = [
+        distance[ankle] + distance[head] - 2.0 * distance[skeleton.common_ancestor(ankle, head)]
+        for ankle in (index["lankle"], index["rankle"])
+    ]
     return float(np.mean(legs) + skull)

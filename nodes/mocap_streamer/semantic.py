@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.messages import SEMANTIC_JOINTS
+from protocol.messages import SEMANTIC_JOINTS, Skeleton
 
 from .errors import JointMapError
 
@@ -121,19 +121,22 @@ _PART_OF = {
 
 
 class _Tree:
+    """The joints being mapped, walked with `Skeleton`'s tree methods (the skeleton's
+    offsets, rest rotations and semantic map are placeholders: they are not known yet)."""
+
     def __init__(self, names: Sequence[str], parents: np.ndarray) -> None:
         self.names = list(names)
-        self.parents = [int(p) for p in parents]
-        self.depth = [0] * len(self.parents)
-        for j, parent in enumerate(self.parents):
-            if parent >= 0:
-                self.depth[j] = self.depth[parent] + 1
+        rest = np.zeros((len(self.names), 4))
+        rest[:, 0] = 1.0
+        self.skeleton = Skeleton(
+            name="", joint_names=tuple(self.names), parents=np.asarray(parents, dtype=np.int32),
+            offsets=np.zeros((len(self.names), 3)), rest_rotations=rest,
+            semantic=np.zeros(len(SEMANTIC_JOINTS), dtype=np.int32),
+        )
+        self.depth = self.skeleton.depths().tolist()
 
-    def ancestors(self, joint: int) -> list[int]:
-        chain = [joint]
-        while self.parents[chain[-1]] >= 0:
-            chain.append(self.parents[chain[-1]])
-        return chain
+    def ancestors(self, joint: int) -> tuple[int, ...]:
+        return self.skeleton.ancestors(joint)
 
     def closest_to_root(self, candidates: list[int]) -> int | None:
         return min(candidates, key=lambda j: (self.depth[j], j)) if candidates else None
@@ -149,8 +152,7 @@ def _by_rules(tree: _Tree, semantic: str, found: dict[str, int]) -> int | None:
         wrists = [found.get("lwrist"), found.get("rwrist")]
         if wrists[0] is None or wrists[1] is None:
             return None
-        right = set(tree.ancestors(wrists[1]))
-        return next(j for j in tree.ancestors(wrists[0]) if j in right)
+        return tree.skeleton.common_ancestor(wrists[0], wrists[1])
     side, part = _PART_OF[semantic]
     stems: dict[int, str] = {}
     for j, name in enumerate(tree.names):

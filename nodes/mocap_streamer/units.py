@@ -4,7 +4,7 @@ A ``units`` option is a name of `UNIT_SCALES` (``m``, ``cm``, ``mm``, ``in``, ``
 aliases such as ``metres`` or ``inches``) or a positive number of metres per file unit.
 ASF files state their unit (``:units length 0.45`` -> metres = value * 0.0254 / 0.45, the CMU
 unit); BVH files do not, so `infer_scale` picks the unit that makes the skeleton's standing
-height (`motion.bone_height`) most plausible for a human: the candidate whose height is
+height (`motion.standing_height`) most plausible for a human: the candidate whose height is
 closest, in ratio, to `TYPICAL_HEIGHT_M`. Neighbouring candidates are at least a factor 2.2
 apart (inch and CMU unit), so a skeleton between 1.15 and 2.5 m tall gets the right unit.
 """
@@ -72,7 +72,7 @@ def infer_scale(
 ) -> float:
     """Metres per file unit: from ``units`` when given, else inferred from ``height``.
 
-    ``height`` is the skeleton's `motion.bone_height` in file units.
+    ``height`` is the skeleton's `motion.standing_height` in file units.
 
     Raises
     ------
