@@ -1,9 +1,10 @@
 """The streamer as a real process on a real bus, fed by an in-test BVH broadcaster over TCP.
 
 The broadcaster plays the part of mocap software: a TCP server that sends the HIERARCHY
-and then one motion line per frame to each client. The test checks that the poses arrive
-on ``/mocap/pose`` and match the file read directly, and that after the broadcaster drops
-the connection the node reconnects and follows a new skeleton.
+and then one motion line per frame to each client. The tests check that the poses arrive
+on ``/mocap/pose`` and match the file read directly, that after the broadcaster drops the
+connection the node reconnects and follows a new skeleton, and that hostile broadcasts (a
+1,200-joint chain, an absurd frame time, an endless line) are refused, counted and survived.
 """
 
 from __future__ import annotations
@@ -167,3 +168,57 @@ def test_tcp_bvh_poses_match_the_file_and_survive_a_reconnect(bus, data_dir):
         assert mine[1].time_ns == round(1e9 / clip.rate_hz)
         assert mine[0].clip == f"tcp://127.0.0.1:{broadcaster.port}"
     assert "closed the connection; reconnecting" in stderr
+
+
+def _deep_chain(joints: int) -> str:
+    lines = ["HIERARCHY", "ROOT j0", "{", "OFFSET 0 0 0", "CHANNELS 2 Xposition Yposition"]
+    for k in range(1, joints - 1):
+        lines += [f"JOINT j{k}", "{", "OFFSET 0 1 0", "CHANNELS 1 Xrotation"]
+    lines += ["End Site", "{", "OFFSET 0 1 0", "}", *["}"] * (joints - 1)]
+    values = " ".join(["0"] * joints)
+    return "\n".join([*lines, "MOTION", "Frame Time: 0.01", values, values]) + "\n"
+
+
+def test_hostile_broadcasts_are_refused_and_the_node_keeps_streaming(bus, data_dir):
+    path = data_dir / CLIPS[0]
+    clip = load_clip(path)
+    good = path.read_text(encoding="latin-1")
+    hostile = [
+        _deep_chain(1200),                                           # was a RecursionError
+        good.replace("Frame Time:\t0.0333333", "Frame Time: 1e-300"),
+        good.replace("MOTION\n", "MOTION\n" + "7" * (2 << 20) + "\n", 1),
+    ]
+    assert all(text != good for text in hostile)
+    broadcaster = Broadcaster([*hostile, good])
+    subscriber = Subscriber(bus, ["/mocap/pose", "/status"])
+    env = {**os.environ, "TORQUEMATCH_BUS": str(bus)}
+    node = subprocess.Popen(
+        [*TORQUEMATCH, "run", "mocap_streamer", "--param", "source=tcp-bvh",
+         "--param", f"port={broadcaster.port}", "--param", "reconnect_s=0.1"],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    try:
+        assert broadcaster.connected.wait(20.0), "the node never connected"
+        broadcaster.release.set()
+
+        def complete(got: list) -> bool:
+            return sum(isinstance(item.message, Pose) for item in got) >= clip.frames
+
+        received = _receive_until(subscriber, complete, 40.0)
+        assert node.poll() is None, "the node died"
+        statuses = _receive_until(
+            subscriber, lambda got: isinstance(got[-1].message, Status)
+            and got[-1].message.node == "/mocap_streamer", 5.0,
+        )
+    finally:
+        broadcaster.close()
+        subscriber.close()
+        _stop(node)
+    stderr = node.stderr.read().decode() if node.stderr is not None else ""
+    assert node.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    poses = [item.message for item in received if isinstance(item.message, Pose)]
+    assert [p.frame for p in poses] == list(range(clip.frames))
+    assert all(p.skeleton == clip.skeleton.fingerprint() for p in poses)
+    assert statuses[-1].message.malformed >= len(hostile), stderr
+    assert "nested deeper than 64 joints" in stderr
