@@ -292,7 +292,7 @@ class BvhStream:
     def reset(self) -> None:
         """Forget everything (a new connection starts with its own HIERARCHY)."""
         self.state = _State.WAITING
-        self.buffer = b""
+        self.buffer = bytearray()       # the line begun and not yet ended
         self.line_number = 0
         self.header: list[str] = []
         self.header_bytes = 0
@@ -303,10 +303,16 @@ class BvhStream:
         self.skipped = 0
 
     def feed(self, data: bytes) -> list[StreamEvent]:
-        """Parse the complete lines of ``data`` (the rest waits for the next chunk)."""
+        """Parse the complete lines of ``data`` (the rest waits for the next chunk).
+
+        Only ``data`` is searched for line ends, so a line trickled in byte by byte costs
+        linear time.
+        """
         events: list[StreamEvent] = []
-        self.buffer += data
-        *lines, self.buffer = self.buffer.split(b"\n")
+        *lines, rest = data.split(b"\n")
+        if lines:
+            lines[0] = bytes(self.buffer) + lines[0]
+            self.buffer.clear()
         for raw in lines:
             self.line_number += 1
             if self.discarding:
@@ -315,11 +321,12 @@ class BvhStream:
                 events.append(self._too_long())
             else:
                 self._line(raw.decode("latin-1").rstrip("\r"), events)
-        if len(self.buffer) > MAX_LINE_BYTES:
-            if not self.discarding:
+        if not self.discarding:
+            self.buffer += rest
+            if len(self.buffer) > MAX_LINE_BYTES:
                 events.append(self._too_long(self.line_number + 1))
-            self.discarding = True
-            self.buffer = b""
+                self.discarding = True
+                self.buffer.clear()
         return events
 
     def _too_long(self, line: int | None = None) -> MocapFormatError:

@@ -4,6 +4,7 @@ live-stream lines are refused with a `MocapFormatError` naming the file and line
 from __future__ import annotations
 
 import gzip
+import time
 
 import numpy as np
 import pytest
@@ -315,3 +316,16 @@ def test_stream_values_beyond_the_magnitude_limit(synthetic):
     errors = [e for e in events if isinstance(e, MocapFormatError)]
     assert len(errors) == 1 and "magnitude at most 1e+06" in errors[0].reason
     assert np.isfinite([e.rotations for e in events if isinstance(e, StreamFrame)]).all()
+
+
+def test_a_line_trickled_byte_by_byte_costs_linear_time(synthetic):
+    stream = BvhStream(name="tcp://h:1")
+    stream.feed(synthetic.bvh_text(synthetic.bvh_values(1)).encode())
+    began = time.monotonic()
+    events = []
+    for _ in range(MAX_LINE_BYTES // 2):
+        events += stream.feed(b"7")
+    assert time.monotonic() - began < 10.0         # quadratic, it took minutes
+    assert events == []
+    events = stream.feed(b"\n")
+    assert len(events) == 1 and "expected 45 values" in events[0].reason
