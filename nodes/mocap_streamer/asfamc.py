@@ -34,7 +34,14 @@ from scipy.spatial.transform import Rotation
 from protocol.messages import Skeleton
 
 from .errors import MocapFormatError
-from .limits import MAX_ABS_VALUE, MAX_DEPTH, MAX_JOINTS, MAX_LENGTH_UNIT, MIN_LENGTH_UNIT
+from .limits import (
+    MAX_ABS_VALUE,
+    MAX_DEPTH,
+    MAX_FRAME_JOINTS,
+    MAX_JOINTS,
+    MAX_LENGTH_UNIT,
+    MIN_LENGTH_UNIT,
+)
 from .motion import (
     Y_UP_TO_Z_UP,
     Motion,
@@ -559,6 +566,12 @@ def amc_to_motion(
     degrees = asf.degrees if amc.degrees is None else amc.degrees
     frames = amc.frames
     joints = len(skeleton.joint_names)
+    if frames * joints > MAX_FRAME_JOINTS:
+        raise MocapFormatError(
+            path, None,
+            f"{frames} frames of {joints} joints are more than {MAX_FRAME_JOINTS} "
+            "frame-joints (the limit)",
+        )
     rotations = np.zeros((frames, joints, 4))
     rotations[..., 0] = 1.0
     position = {n: j for j, n in enumerate(skeleton.joint_names)}

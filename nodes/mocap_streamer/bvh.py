@@ -31,7 +31,14 @@ from scipy.spatial.transform import Rotation
 from protocol.messages import Skeleton
 
 from .errors import MocapFormatError
-from .limits import MAX_ABS_VALUE, MAX_DEPTH, MAX_FRAME_TIME_S, MAX_JOINTS, MIN_FRAME_TIME_S
+from .limits import (
+    MAX_ABS_VALUE,
+    MAX_DEPTH,
+    MAX_FRAME_JOINTS,
+    MAX_FRAME_TIME_S,
+    MAX_JOINTS,
+    MIN_FRAME_TIME_S,
+)
 from .motion import Y_UP_TO_Z_UP, Motion, rotation_to_quaternions, standing_height
 from .semantic import resolve_semantic
 from .units import infer_scale, rate_from_frame_time
@@ -555,6 +562,12 @@ def read_bvh(
             path, last,
             f"expected {declared} frames as 'Frames:' declares, found {len(values)}"
             + (" (truncated file)" if len(values) < declared else ""),
+        )
+    if declared * len(hierarchy.joints) > MAX_FRAME_JOINTS:
+        raise MocapFormatError(
+            path, header.count_line,
+            f"{declared} frames of {len(hierarchy.joints)} joints are more than "
+            f"{MAX_FRAME_JOINTS} frame-joints (the limit)",
         )
     decoder = make_decoder(hierarchy, path=path, units=units, joint_map=joint_map)
     decoder.check_translations(values)

@@ -21,6 +21,10 @@ MAX_JOINTS = 256
 MAX_DEPTH = 64
 """Most joints on the path from the root to any joint (the root alone is depth 1)."""
 
+MAX_FRAME_JOINTS = 4_000_000
+"""Most frames times joints in one motion, after resampling too (its rotations take 32 bytes
+each; the shared data's largest clip has 0.2 million)."""
+
 MIN_FRAME_TIME_S = 1e-4
 """Shortest BVH ``Frame Time`` (10 kHz)."""
 

@@ -29,6 +29,8 @@ from scipy.spatial.transform import Rotation
 
 from protocol.messages import SEMANTIC_JOINTS, Pose, Skeleton
 
+from .limits import MAX_FRAME_JOINTS
+
 Y_UP_TO_Z_UP = Rotation.from_matrix([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 """Rotation from a Y-up, +Z-facing mocap frame to the Z-up, +X-facing world (see glossary)."""
 
@@ -190,13 +192,20 @@ def resample(motion: Motion, rate_hz: float) -> Motion:
     Raises
     ------
     ValueError
-        If ``rate_hz`` is not a finite positive number.
+        If ``rate_hz`` is not a finite positive number, or makes more frames than
+        `limits.MAX_FRAME_JOINTS` allows.
     """
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"`rate_hz` must be > 0, got {rate_hz}")
     if rate_hz == motion.rate_hz or motion.frames == 1:
         return dataclasses.replace(motion, rate_hz=float(rate_hz))
     count = math.floor(motion.duration_s * rate_hz + _EXACT) + 1
+    joints = len(motion.skeleton.joint_names)
+    if count * joints > MAX_FRAME_JOINTS:
+        raise ValueError(
+            f"`rate_hz` {rate_hz:g} makes {count} frames of {joints} joints, more than "
+            f"{MAX_FRAME_JOINTS} frame-joints (the limit)"
+        )
     source_frame = np.arange(count) * (motion.rate_hz / rate_hz)
     before = np.minimum(np.floor(source_frame + _EXACT).astype(np.int64), motion.frames - 1)
     fraction = source_frame - before

@@ -9,18 +9,20 @@ import time
 import numpy as np
 import pytest
 
-from nodes.mocap_streamer import MocapFormatError, load_clip
+from nodes.mocap_streamer import MocapFormatError, load_clip, resample
 from nodes.mocap_streamer.asfamc import parse_amc, parse_asf
 from nodes.mocap_streamer.bvh import parse_hierarchy, parse_motion_header
 from nodes.mocap_streamer.limits import (
     MAX_DEPTH,
     MAX_FILE_BYTES,
+    MAX_FRAME_JOINTS,
     MAX_HEADER_BYTES,
     MAX_JOINTS,
     MAX_LINE_BYTES,
     MAX_LINES,
 )
 from nodes.mocap_streamer.streaming import BvhStream, StreamFrame, StreamSkeleton
+from protocol.messages import SEMANTIC_JOINTS
 
 
 def chain_hierarchy(depth: int) -> str:
@@ -329,3 +331,40 @@ def test_a_line_trickled_byte_by_byte_costs_linear_time(synthetic):
     assert events == []
     events = stream.feed(b"\n")
     assert len(events) == 1 and "expected 45 values" in events[0].reason
+
+
+def test_frames_times_joints_is_bounded(synthetic):
+    sites = "".join(f"JOINT s{k} {{ OFFSET 1 0 0 }}\n" for k in range(199))
+    hierarchy = synthetic.bvh_hierarchy.replace("  JOINT LeftUpLeg", sites + "  JOINT LeftUpLeg", 1)
+    frames = MAX_FRAME_JOINTS // 220 + 1                     # 199 + 21 joints, end sites too
+    text = hierarchy + f"MOTION\nFrames: {frames}\nFrame Time: 0.01\n"
+    row = " ".join(["0"] * synthetic.bvh_channels) + "\n"
+    path = synthetic.write("long.bvh", text + row * frames)
+    with pytest.raises(MocapFormatError) as caught:
+        load_clip(path)
+    assert caught.value.line == text.count("\n") - 1
+    assert caught.value.reason == (
+        f"{frames} frames of 220 joints are more than {MAX_FRAME_JOINTS} frame-joints (the limit)"
+    )
+    motion = load_clip(synthetic.write("short.bvh", synthetic.bvh_text(synthetic.bvh_values(31))))
+    with pytest.raises(ValueError, match=r"`rate_hz` 1e\+06 makes 1000001 frames of 21 joints"):
+        resample(motion, 1e6)
+    assert resample(motion, 1e4).frames == 10_001
+
+
+def test_amc_frames_times_joints_is_bounded(tmp_path):
+    bones = 120                                           # no dofs: 1 + 120 + 120 end joints
+    asf = tmp_path / "star.asf"
+    asf.write_text(_asf_star(bones).replace("dof rx\n", ""))
+    frames = MAX_FRAME_JOINTS // 241 + 1
+    amc = tmp_path / "star_01.amc"
+    amc.write_text("".join(f"{k + 1}\nroot 0 17 0 0 0 0\n" for k in range(frames)))
+    joint_map = {name: f"b{k}" for k, name in enumerate(SEMANTIC_JOINTS)}
+    with pytest.raises(MocapFormatError) as caught:
+        load_clip(amc, joint_map=joint_map)
+    assert caught.value.path == amc
+    assert caught.value.reason == (
+        f"{frames} frames of 241 joints are more than {MAX_FRAME_JOINTS} frame-joints (the limit)"
+    )
+    amc.write_text("".join(f"{k + 1}\nroot 0 17 0 0 0 0\n" for k in range(frames - 1)))
+    assert load_clip(amc, joint_map=joint_map).frames == frames - 1
