@@ -240,6 +240,8 @@ def _bone(fields: dict[str, tuple[int, list[str]]], *, path: str, line: int) -> 
     if len(name_words) != 1:
         raise MocapFormatError(path, name_line, f"expected one bone name, got {name_words}")
     name = name_words[0]
+    if not name.isprintable():
+        raise MocapFormatError(path, name_line, f"expected a printable bone name, got {name!r}")
     number, words = fields["direction"]
     dx, dy, dz = _floats(words, 3, path=path, line=number, what=f"the direction of {name}")
     norm = math.sqrt(dx * dx + dy * dy + dz * dz)

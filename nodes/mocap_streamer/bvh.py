@@ -210,6 +210,10 @@ def _add(
         raise MocapFormatError(
             path, joint.line, f"the HIERARCHY holds more than {MAX_JOINTS} joints (the limit)"
         )
+    if not joint.name.isprintable():
+        raise MocapFormatError(
+            path, joint.line, f"expected a printable joint name, got {joint.name!r}"
+        )
     if joint.name in names:
         first = joints[names[joint.name]].line
         raise MocapFormatError(

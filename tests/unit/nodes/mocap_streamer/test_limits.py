@@ -85,6 +85,16 @@ def test_a_joint_name_used_twice(synthetic):
     assert "joint name 'LeftArm' is used twice (first on line" in caught.value.reason
 
 
+def test_joint_names_must_be_printable(synthetic):
+    text = synthetic.bvh_hierarchy.replace("JOINT Spine", "JOINT Sp\x00ine") + "MOTION\n"
+    with pytest.raises(MocapFormatError, match=r"printable joint name, got 'Sp\\x00ine'") as caught:
+        parse_hierarchy(text.split("\n"), path="n.bvh")
+    assert caught.value.line == 6
+    asf = synthetic.asf_text.replace("name lfemur", "name lfe\x7fmur")
+    with pytest.raises(MocapFormatError, match=r"printable bone name, got 'lfe\\x7fmur'"):
+        parse_asf(asf, path="n.asf")
+
+
 @pytest.mark.parametrize("frame_time", ["1e-300", "0", "-0.01", "nan", "inf", "2", "1e-5"])
 def test_frame_time_out_of_range(frame_time):
     lines = ["Frames: 2", f"Frame Time: {frame_time}"]
