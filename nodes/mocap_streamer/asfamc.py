@@ -307,6 +307,11 @@ def _parse_hierarchy(
                 path, bones[bone].line,
                 f"bone {bone!r} lies deeper than {MAX_DEPTH} joints from the root (the limit)",
             )
+        if not kids and f"{bone}_end" in bones:
+            raise MocapFormatError(
+                path, bones[f"{bone}_end"].line,
+                f"bone name {bone}_end is also the end joint of the leaf bone {bone!r}",
+            )
         order.append(bone)
         stack.extend((kid, depth + 1) for kid in reversed(kids))
     orphans = [name for name in bones if name not in parent_of]

@@ -95,6 +95,20 @@ def test_joint_names_must_be_printable(synthetic):
         parse_asf(asf, path="n.asf")
 
 
+def test_end_joint_names_do_not_collide(synthetic):
+    text = synthetic.bvh_hierarchy.replace("JOINT RightArm", "JOINT Head_end") + "MOTION\n"
+    with pytest.raises(MocapFormatError, match="joint name 'Head_end' is used twice"):
+        parse_hierarchy(text.split("\n"), path="e.bvh")
+    asf = synthetic.asf_text.replace("name rwrist", "name lwrist_end")
+    asf = asf.replace("rradius rwrist", "rradius lwrist_end")
+    with pytest.raises(MocapFormatError) as caught:
+        parse_asf(asf, path="e.asf")
+    assert caught.value.line == _line_of(asf, "name lwrist_end") - 2
+    assert "bone name lwrist_end is also the end joint of the leaf bone 'lwrist'" in str(
+        caught.value
+    )
+
+
 @pytest.mark.parametrize("frame_time", ["1e-300", "0", "-0.01", "nan", "inf", "2", "1e-5"])
 def test_frame_time_out_of_range(frame_time):
     lines = ["Frames: 2", f"Frame Time: {frame_time}"]
