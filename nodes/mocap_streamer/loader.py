@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import gzip
 import logging
+import os
 import re
+import stat
 import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from .asfamc import amc_to_motion, parse_amc, parse_asf
 from .bvh import read_bvh
@@ -43,22 +46,23 @@ def read_text(path: Path | str, *, encoding: str) -> str:
     Raises
     ------
     MocapFormatError
-        For a corrupt or truncated gzip file, or one beyond `MAX_FILE_BYTES` or `MAX_LINES`.
+        For a corrupt or truncated gzip file, one beyond `MAX_FILE_BYTES` or `MAX_LINES`, or
+        a path that is not a regular file (a FIFO, a device).
     OSError
         When the file cannot be read.
     """
     path = Path(path)
-    if path.name.lower().endswith(".gz"):
-        try:
-            with gzip.open(path, "rb") as handle:
-                data = handle.read(MAX_FILE_BYTES + 1)
-        except (gzip.BadGzipFile, EOFError, zlib.error) as error:
-            raise MocapFormatError(path, None, f"expected a gzip file: {error}") from error
-        what = "decompresses to"
-    else:
-        with open(path, "rb") as handle:
-            data = handle.read(MAX_FILE_BYTES + 1)
-        what = "holds"
+    with _open_regular(path) as raw:
+        if path.name.lower().endswith(".gz"):
+            try:
+                with gzip.open(raw, "rb") as handle:
+                    data = handle.read(MAX_FILE_BYTES + 1)
+            except (gzip.BadGzipFile, EOFError, zlib.error) as error:
+                raise MocapFormatError(path, None, f"expected a gzip file: {error}") from error
+            what = "decompresses to"
+        else:
+            data = raw.read(MAX_FILE_BYTES + 1)
+            what = "holds"
     if len(data) > MAX_FILE_BYTES:
         raise MocapFormatError(
             path, None, f"the file {what} more than {MAX_FILE_BYTES >> 20} MiB (the limit)"
@@ -69,6 +73,17 @@ def read_text(path: Path | str, *, encoding: str) -> str:
         return data.decode(encoding)
     except UnicodeDecodeError:
         return data.decode("latin-1")
+
+
+def _open_regular(path: Path) -> BinaryIO:
+    """``path`` opened for reading if it is a regular file: a FIFO or a device (``/dev/zero``)
+    is refused before a read could block or never end."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise MocapFormatError(path, None, "expected a regular file")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
 
 
 def find_asf(amc: Path | str) -> Path:

@@ -4,6 +4,7 @@ live-stream lines are refused with a `MocapFormatError` naming the file and line
 from __future__ import annotations
 
 import gzip
+import os
 import time
 
 import numpy as np
@@ -21,6 +22,7 @@ from nodes.mocap_streamer.limits import (
     MAX_LINE_BYTES,
     MAX_LINES,
 )
+from nodes.mocap_streamer.loader import read_text
 from nodes.mocap_streamer.streaming import BvhStream, StreamFrame, StreamSkeleton
 from protocol.messages import SEMANTIC_JOINTS
 
@@ -164,6 +166,17 @@ def test_files_beyond_the_size_limit(tmp_path):
     assert bomb.stat().st_size < 1 << 20
     with pytest.raises(MocapFormatError, match=r"bomb\.bvh\.gz: the file decompresses to more"):
         load_clip(bomb)
+
+
+def test_only_regular_files_are_read(tmp_path):
+    fifo = tmp_path / "pipe.bvh"
+    os.mkfifo(fifo)
+    with pytest.raises(MocapFormatError, match=r"pipe\.bvh: expected a regular file"):
+        load_clip(fifo)                                   # would block for a writer
+    with pytest.raises(MocapFormatError, match="/dev/zero: expected a regular file"):
+        read_text("/dev/zero", encoding="latin-1")
+    with pytest.raises(OSError):
+        load_clip(tmp_path / "absent.bvh")
 
 
 def test_a_file_at_the_size_limit_is_read(synthetic, tmp_path):
