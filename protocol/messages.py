@@ -36,6 +36,15 @@ elbows, knees and chest."""
 END_EFFECTORS = 5
 """``SEMANTIC_JOINTS[:END_EFFECTORS]`` are the end-effectors and the head (the 5-joint sets)."""
 
+MAX_JOINTS = 256
+"""Most joints of a `Skeleton`, end sites included (the shared data has 26 to 57)."""
+
+MAX_DEPTH = 64
+"""Most joints on the path from the root to any joint, both included (the shared data: 11)."""
+
+REST_NORM_TOLERANCE = 1e-6
+"""How far from 1 the norm of a rest rotation quaternion may be."""
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Skeleton:
@@ -78,6 +87,78 @@ class Skeleton:
                 f"got {root_positions.shape}"
             )
         return root_positions, rotations
+
+    def check(self) -> None:
+        """Refuse (``ValueError`` naming the field and joint) what no consumer can use: more
+        than `MAX_JOINTS` joints or `MAX_DEPTH` levels, arrays of the wrong shape, a parent
+        after its child, non-finite offsets, rest rotations that are not finite unit
+        quaternions, semantic indices out of range, and joint names that are empty,
+        repeated or not printable. The joint count is checked first, so a huge skeleton
+        costs nothing more; the rest is O(J)."""
+        count = len(self.joint_names)
+        if not 1 <= count <= MAX_JOINTS:
+            raise ValueError(
+                f"Skeleton.joint_names: {count} joints, a skeleton has 1 to {MAX_JOINTS}"
+            )
+        for field, shape in (("parents", (count,)), ("offsets", (count, 3)),
+                             ("rest_rotations", (count, 4)),
+                             ("semantic", (len(SEMANTIC_JOINTS),))):
+            array = np.asarray(getattr(self, field))
+            if array.shape != shape:
+                raise ValueError(f"Skeleton.{field}: shape must be {shape}, got {array.shape}")
+        for field in ("parents", "semantic"):
+            if np.asarray(getattr(self, field)).dtype.kind not in "iu":
+                raise ValueError(f"Skeleton.{field}: must be integers")
+        parents = np.asarray(self.parents).tolist()
+        depth = [1] * count
+        for j, parent in enumerate(parents):
+            if j == 0 and parent != -1:
+                raise ValueError(f"Skeleton.parents: the root's parent must be -1, got {parent}")
+            if j > 0 and not 0 <= parent < j:
+                raise ValueError(
+                    f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) has parent "
+                    f"{parent}, parents must come before their children"
+                )
+            if j > 0:
+                depth[j] = depth[parent] + 1
+                if depth[j] > MAX_DEPTH:
+                    raise ValueError(
+                        f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) is {depth[j]} "
+                        f"joints from the root, at most {MAX_DEPTH} are allowed"
+                    )
+        offsets = np.asarray(self.offsets, dtype=np.float64)
+        rest = np.asarray(self.rest_rotations, dtype=np.float64)
+        for field, values in (("offsets", offsets), ("rest_rotations", rest)):
+            bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+            if bad.size:
+                j = int(bad[0])
+                raise ValueError(
+                    f"Skeleton.{field}: joint {j} ({self.joint_names[j]!r}) is not finite: "
+                    f"{values[j].tolist()}"
+                )
+        with np.errstate(over="ignore"):
+            norms = np.linalg.norm(rest, axis=1)
+        bad = np.flatnonzero(np.abs(norms - 1.0) > REST_NORM_TOLERANCE)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"Skeleton.rest_rotations: joint {j} ({self.joint_names[j]!r}) has norm "
+                f"{norms[j]:.9g}, must be a unit quaternion"
+            )
+        semantic = np.asarray(self.semantic).tolist()
+        for name, j in zip(SEMANTIC_JOINTS, semantic, strict=True):
+            if not 0 <= j < count:
+                raise ValueError(f"Skeleton.semantic: {name} -> {j}, not one of {count} joints")
+        seen: set[str] = set()
+        for j, name in enumerate(self.joint_names):
+            if not name or not name.isprintable():
+                raise ValueError(
+                    f"Skeleton.joint_names: joint {j} ({name!r}) must be a non-empty printable "
+                    "name"
+                )
+            if name in seen:
+                raise ValueError(f"Skeleton.joint_names: joint {j} ({name!r}) is repeated")
+            seen.add(name)
 
     # Tree geometry. Every walk is a loop, never a recursion: skeletons come from other
     # people. The walks rely on ``parents[j] < j`` for j > 0 (the codec checks it on decode;
@@ -155,8 +236,8 @@ class Skeleton:
             raise ValueError(
                 f"`offsets` must have shape ({len(self.parents)}, 3), got {bones.shape}"
             )
-        lengths = np.linalg.norm(bones, axis=1).tolist()
-        distance = [0.0] * len(lengths)
+        lengths = [0.0, *np.linalg.norm(bones[1:], axis=1).tolist()]  # the root's is unused
+        distance = [0.0] * len(bones)
         for j, parent in enumerate(np.asarray(self.parents).tolist()):
             if parent >= 0:
                 distance[j] = distance[parent] + lengths[j]

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from protocol.messages import SEMANTIC_JOINTS, Skeleton
+from protocol.messages import MAX_DEPTH, MAX_JOINTS, SEMANTIC_JOINTS, Skeleton
 
 
 def tree(parents: list[int], offsets: list[list[float]] | None = None) -> Skeleton:
@@ -120,3 +120,80 @@ def test_one_joint() -> None:
     assert alone.preorder() == (0,)
     assert [level.tolist() for level in alone.levels()] == [[0]]
     np.testing.assert_array_equal(alone.root_distances(), [0.0])
+
+
+def humanoid_like(count: int = 5) -> dict[str, object]:
+    """Fields of a valid 5-joint chain, to damage one at a time."""
+    return {
+        "name": "chain",
+        "joint_names": tuple(f"j{j}" for j in range(count)),
+        "parents": np.arange(-1, count - 1, dtype=np.int32),
+        "offsets": np.full((count, 3), 0.1),
+        "rest_rotations": np.tile([1.0, 0.0, 0.0, 0.0], (count, 1)),
+        "semantic": np.zeros(len(SEMANTIC_JOINTS), dtype=np.int32),
+    }
+
+
+def damaged(**changes: object) -> Skeleton:
+    return Skeleton(**{**humanoid_like(), **changes})  # type: ignore[arg-type]
+
+
+def test_check_accepts_a_valid_tree() -> None:
+    damaged().check()
+    SMALL.check()
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"joint_names": ()}, r"Skeleton.joint_names: 0 joints, a skeleton has 1 to 256"),
+    ({"parents": np.array([-1, 0, 1, 2], dtype=np.int32)},
+     r"Skeleton.parents: shape must be \(5,\), got \(4,\)"),
+    ({"offsets": np.zeros((5, 2))}, r"Skeleton.offsets: shape must be \(5, 3\)"),
+    ({"rest_rotations": np.zeros((5, 3))}, r"Skeleton.rest_rotations: shape must be \(5, 4\)"),
+    ({"semantic": np.zeros(9, dtype=np.int32)}, r"Skeleton.semantic: shape must be \(10,\)"),
+    ({"parents": np.array([-1, 0, 1, 2, 3], dtype=np.float64)},
+     "Skeleton.parents: must be integers"),
+    ({"parents": np.array([0, 0, 1, 2, 3], dtype=np.int32)},
+     "the root's parent must be -1, got 0"),
+    ({"parents": np.array([-1, 0, 3, 2, 3], dtype=np.int32)},
+     r"joint 2 \('j2'\) has parent 3, parents must come before their children"),
+    ({"parents": np.array([-1, 0, -1, 2, 3], dtype=np.int32)}, r"joint 2 \('j2'\) has parent -1"),
+    ({"offsets": np.array([[0.1] * 3] * 3 + [[0.1, np.nan, 0.1]] + [[0.1] * 3])},
+     r"Skeleton.offsets: joint 3 \('j3'\) is not finite: \[0.1, nan, 0.1\]"),
+    ({"rest_rotations": np.array([[1.0, 0, 0, 0]] * 4 + [[np.inf, 0, 0, 0]])},
+     r"Skeleton.rest_rotations: joint 4 \('j4'\) is not finite"),
+    ({"rest_rotations": np.array([[1.0, 0, 0, 0]] + [[0.0, 0, 0, 0]] * 4)},
+     r"Skeleton.rest_rotations: joint 1 \('j1'\) has norm 0, must be a unit quaternion"),
+    ({"rest_rotations": np.array([[1.0, 0, 0, 0]] * 4 + [[1e300, 1e300, 0, 0]])},
+     r"joint 4 \('j4'\) has norm inf"),
+    ({"semantic": np.array([0] * 9 + [5], dtype=np.int32)},
+     r"Skeleton.semantic: chest -> 5, not one of 5 joints"),
+    ({"semantic": np.array([-1] + [0] * 9, dtype=np.int32)}, r"Skeleton.semantic: lwrist -> -1"),
+    ({"joint_names": ("j0", "j1", "", "j3", "j4")},
+     r"Skeleton.joint_names: joint 2 \(''\) must be a non-empty printable name"),
+    ({"joint_names": ("j0", "j1", "a\x00b", "j3", "j4")}, r"joint 2 \('a\\x00b'\) must be"),
+    ({"joint_names": ("j0", "j1", "j2", "j1", "j4")}, r"joint 3 \('j1'\) is repeated"),
+])
+def test_check_names_the_field_and_joint(changes: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        damaged(**changes).check()
+
+
+def test_check_limits_joints_and_depth() -> None:
+    wide = humanoid_like(MAX_JOINTS)
+    wide["parents"] = np.array([-1] + [0] * (MAX_JOINTS - 1), dtype=np.int32)
+    Skeleton(**wide).check()  # type: ignore[arg-type]
+    Skeleton(**humanoid_like(MAX_DEPTH)).check()  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=rf"joint {MAX_DEPTH} \('j{MAX_DEPTH}'\) is "
+                                         rf"{MAX_DEPTH + 1} joints from the root, at most "
+                                         rf"{MAX_DEPTH} are allowed"):
+        Skeleton(**humanoid_like(MAX_DEPTH + 1)).check()  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=f"{MAX_JOINTS + 1} joints, a skeleton has 1 to "
+                                         f"{MAX_JOINTS}"):
+        Skeleton(**humanoid_like(MAX_JOINTS + 1)).check()  # type: ignore[arg-type]
+
+
+def test_check_refuses_a_huge_skeleton_by_its_size_alone() -> None:
+    """The count comes first: the other fields are not even looked at."""
+    huge = damaged(joint_names=tuple(f"j{j}" for j in range(100_000)))
+    with pytest.raises(ValueError, match="100000 joints"):
+        huge.check()
