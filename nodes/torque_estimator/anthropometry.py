@@ -185,7 +185,8 @@ def analyse(skeleton: Skeleton) -> Anatomy:
     ------
     ValueError
         If the semantic joints do not form two legs, two arms and a head on the tree (for
-        example a knee that is not an ancestor of its ankle).
+        example a knee that is not an ancestor of its ankle), or a hip, knee, ankle,
+        shoulder or elbow would get no body (an end site, or below the head or a hand).
     """
     names = tuple(skeleton.joint_names)
     count = len(names)
@@ -251,6 +252,16 @@ def analyse(skeleton: Skeleton) -> Anatomy:
     for j in range(count):
         if not children[j]:
             segment[j] = ""
+    carried = {"hip": hips, "shoulder": shoulders, "knee": [index["lknee"], index["rknee"]],
+               "ankle": [index["lankle"], index["rankle"]],
+               "elbow": [index["lelbow"], index["relbow"]]}
+    for what, joints in carried.items():
+        for j in joints:
+            if not moving[j]:
+                raise ValueError(
+                    f"skeleton {skeleton.name!r}: the {what} ({names[j]}) needs a body, but it "
+                    "is an end site or a small bone of a hand or the head"
+                )
 
     spine = tuple(skeleton.ancestors(arms_top)[::-1])
     return Anatomy(

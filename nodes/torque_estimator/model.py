@@ -62,6 +62,9 @@ from .anthropometry import (
     trunk_length,
     zero_pose,
 )
+from .mujoco_log import route_warnings
+
+route_warnings()  # a body that provokes MuJoCo warnings must not write MUJOCO_LOG.TXT
 
 BODIES: tuple[str, ...] = ("canonical", "actor")
 """The body modes (see the module docstring)."""
@@ -80,6 +83,14 @@ FOOT_REACH = 0.78
 
 _MIN_RADIUS = 0.01
 """Isotropic inertia floor, metres of radius of gyration, so that no moving body is singular."""
+
+MAX_BONE_M = 3.0
+"""Longest bone (offset of a non-root joint), metres (the shared data: 0.49 m). Longer ones
+are refused: the skeleton is not human, or not in metres."""
+
+MIN_SEGMENT_M = 0.02
+"""Shortest thigh, shank, upper arm, forearm (bones along the tree between their joints)
+and trunk (mid-hip to cervicale), metres (the shared data: 0.16 m, a forearm)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -277,12 +288,44 @@ class _Geometry:
         return axis, -(1.0 - FOOT_REACH) * length * axis, ball_point, length
 
 
-def _canonical_offsets(
-    skeleton: Skeleton, anatomy: Anatomy, sex: str
-) -> tuple[np.ndarray, float]:
-    """Bone offsets scaled to de Leva's mean segment lengths, and the root position scale."""
+def _check_bones(skeleton: Skeleton) -> None:
+    """Refuse (``ValueError``) a bone longer than `MAX_BONE_M`."""
+    with np.errstate(over="ignore"):
+        bones = np.linalg.norm(np.asarray(skeleton.offsets)[1:], axis=1)
+    if bones.size and float(bones.max()) > MAX_BONE_M:
+        j = int(np.argmax(bones)) + 1
+        raise ValueError(
+            f"skeleton {skeleton.name!r}: the bone to {skeleton.joint_names[j]} is "
+            f"{bones[j - 1]:.4g} m, at most {MAX_BONE_M} m (offsets are in metres)"
+        )
+
+
+def _check_segments(geo: _Geometry) -> None:
+    """Refuse (``ValueError``) a limb segment or trunk shorter than `MIN_SEGMENT_M` on the
+    skeleton's own offsets, before anything is scaled by them."""
+    skeleton, anatomy = geo.skeleton, geo.anatomy
+    segments = {"trunk": geo.trunk_length}
+    for side, prefix in enumerate("lr"):
+        for kind, (a, b) in {
+            "thigh": (anatomy.hip[side], anatomy.knee[side]),
+            "shank": (anatomy.knee[side], anatomy.ankle[side]),
+            "upper_arm": (anatomy.shoulder[side], anatomy.elbow[side]),
+            "forearm": (anatomy.elbow[side], anatomy.wrist[side]),
+        }.items():
+            segments[f"{prefix}_{kind}"] = geo.length(a, b)
+    for name, length in segments.items():
+        if not length >= MIN_SEGMENT_M:
+            raise ValueError(
+                f"skeleton {skeleton.name!r}: the {name} is {length:.4g} m long, "
+                f"at least {MIN_SEGMENT_M} m"
+            )
+
+
+def _canonical_offsets(geo: _Geometry, sex: str) -> tuple[np.ndarray, float]:
+    """Bone offsets scaled to de Leva's mean segment lengths, and the root position scale,
+    from the geometry of the skeleton's own offsets."""
+    skeleton, anatomy = geo.skeleton, geo.anatomy
     table = DE_LEVA[sex]
-    geo = _Geometry(skeleton, anatomy, np.asarray(skeleton.offsets, dtype=np.float64))
     trunk = trunk_length(sex) / max(geo.trunk_length, 1e-3)
     scale_of = {"trunk": trunk, "lower_trunk": trunk, "upper_trunk": trunk, "head": trunk}
     legs = []
@@ -612,10 +655,13 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
     Raises
     ------
     ValueError
-        If the skeleton's semantic joints do not form a humanoid (see `anthropometry.analyse`)
-        or MuJoCo rejects the model.
+        Before any MuJoCo work, if the skeleton fails `Skeleton.check` (size, depth, tree,
+        finite numbers, names), its semantic joints do not form a humanoid (see
+        `anthropometry.analyse`), or a bone or segment is out of `MAX_BONE_M` /
+        `MIN_SEGMENT_M`; after, if MuJoCo rejects the model.
     """
     config = BodyConfig() if config is None else config
+    skeleton.check()
     skeleton = dataclasses.replace(
         skeleton,
         parents=np.array(skeleton.parents, dtype=np.int32),
@@ -623,12 +669,15 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
         rest_rotations=np.array(skeleton.rest_rotations, dtype=np.float64),
         semantic=np.array(skeleton.semantic, dtype=np.int32),
     )
+    _check_bones(skeleton)
     anatomy = analyse(skeleton)
+    geo = _Geometry(skeleton, anatomy, np.asarray(skeleton.offsets))
+    _check_segments(geo)
     if config.body == "canonical":
-        offsets, root_scale = _canonical_offsets(skeleton, anatomy, config.sex)
+        offsets, root_scale = _canonical_offsets(geo, config.sex)
+        geo = _Geometry(skeleton, anatomy, offsets)
     else:
-        offsets, root_scale = np.array(skeleton.offsets, dtype=np.float64), 1.0
-    geo = _Geometry(skeleton, anatomy, offsets)
+        offsets, root_scale = np.array(skeleton.offsets), 1.0
     items, masses, points = _segment_items(geo, config)
     inertials = {j: _combine(parts) for j, parts in items.items()}
 

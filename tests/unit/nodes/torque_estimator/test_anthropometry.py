@@ -76,6 +76,17 @@ def test_a_knee_below_its_ankle_is_rejected(humanoid: Skeleton) -> None:
         analyse(broken)
 
 
+def test_an_ankle_without_a_foot_is_rejected(humanoid: Skeleton) -> None:
+    """The foot's mass and contact points need a body at the ankle: here the toe hangs from
+    the knee instead, and the ankle is an end site."""
+    parents = humanoid.parents.copy()
+    parents[humanoid.joint_names.index("rtoe")] = humanoid.joint_names.index("rknee")
+    broken = dataclasses.replace(humanoid, parents=parents)
+    with pytest.raises(ValueError, match=r"the ankle \(rankle\) needs a body, but it is an end "
+                                         "site"):
+        analyse(broken)
+
+
 EXPECTED = {
     "cmu_asf": ("lfemur", "lhumerus", "lowerneck", {"lhand", "lthumb"}),
     "hdm05_asf": ("lfemur", "lhumerus", "lowerneck", {"lhand", "lthumb"}),

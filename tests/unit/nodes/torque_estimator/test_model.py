@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -10,12 +12,14 @@ from scipy.spatial.transform import Rotation
 from nodes.mocap_streamer import forward_kinematics, load_clip
 from nodes.torque_estimator.anthropometry import DE_LEVA, trunk_length
 from nodes.torque_estimator.model import (
+    MAX_BONE_M,
+    MIN_SEGMENT_M,
     BodyConfig,
     build_body,
     poses_from_qpos,
     qpos_from_poses,
 )
-from protocol.messages import SEMANTIC_JOINTS, Skeleton
+from protocol.messages import MAX_DEPTH, MAX_JOINTS, SEMANTIC_JOINTS, Skeleton
 
 from .conftest import make_motion, make_skeleton
 
@@ -219,3 +223,66 @@ def test_a_body_for_every_skeleton_of_the_data(data_skeletons: list[Skeleton]) -
             assert body.model.body_mass.sum() == pytest.approx(70.0, rel=1e-9), skeleton.name
             assert (body.semantic_ball >= 0).all(), skeleton.name
             assert (body.model.body_mass[1:] > 0).all(), skeleton.name
+
+
+def test_the_data_passes_every_limit_with_a_wide_margin(data_skeletons: list[Skeleton]) -> None:
+    """The limits refuse what is not a human skeleton in metres, far from any real one."""
+    for skeleton in data_skeletons:
+        skeleton.check()
+        assert len(skeleton.joint_names) * 4 <= MAX_JOINTS, skeleton.name
+        assert (int(skeleton.depths().max()) + 1) * 4 <= MAX_DEPTH, skeleton.name
+        bones = np.linalg.norm(skeleton.offsets[1:], axis=1)
+        assert bones.max() * 4 <= MAX_BONE_M, skeleton.name
+        body = build_body(skeleton, BodyConfig(body="actor"))
+        anatomy, chain = body.anatomy, skeleton.root_distances()
+        for a, b in (*zip(anatomy.hip, anatomy.knee, strict=True),
+                     *zip(anatomy.elbow, anatomy.wrist, strict=True)):
+            assert chain[b] - chain[a] >= 4 * MIN_SEGMENT_M, skeleton.name
+
+
+def chain_under(skeleton: Skeleton, joint: str, extra: int) -> Skeleton:
+    """``skeleton`` with a chain of ``extra`` 1 cm bones added below ``joint``."""
+    count = len(skeleton.joint_names)
+    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
+    parents[count] = skeleton.joint_names.index(joint)
+    return dataclasses.replace(
+        skeleton,
+        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
+        parents=parents.astype(np.int32),
+        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
+        rest_rotations=np.concatenate([skeleton.rest_rotations,
+                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
+    )
+
+
+def test_a_body_as_deep_as_the_limit_is_built_without_recursion(humanoid: Skeleton) -> None:
+    """The spine is the second joint from the root: a chain to the depth limit below it nests
+    that many bodies in the MJCF (written from `Skeleton.preorder`, not recursively)."""
+    deep = chain_under(humanoid, "spine", MAX_DEPTH - 2)
+    assert int(deep.depths().max()) + 1 == MAX_DEPTH
+    body = build_body(deep, BodyConfig(body="actor"))
+    assert body.model.nbody == 1 + int(body.anatomy.moving.sum())
+    assert body.model.body_mass.sum() == pytest.approx(70.0, rel=1e-9)
+    link = mujoco.mj_name2id(body.model, mujoco.mjtObj.mjOBJ_BODY, f"link{MAX_DEPTH - 4}")
+    depth = 0
+    while link > 0:
+        link, depth = int(body.model.body_parentid[link]), depth + 1
+    assert depth == MAX_DEPTH - 1  # the last link is an end site, a site on its parent
+
+
+def test_too_long_bones_and_too_short_segments_are_refused(humanoid: Skeleton) -> None:
+    offsets = humanoid.offsets.copy()
+    offsets[humanoid.joint_names.index("lknee")] *= 100.0   # a skeleton in centimetres
+    with pytest.raises(ValueError, match=rf"the bone to lknee is 42 m, at most {MAX_BONE_M} m"):
+        build_body(dataclasses.replace(humanoid, offsets=offsets))
+    offsets = humanoid.offsets.copy()
+    offsets[humanoid.joint_names.index("rwrist")] = 0.0
+    with pytest.raises(ValueError, match=rf"the r_forearm is 0 m long, at least {MIN_SEGMENT_M}"):
+        build_body(dataclasses.replace(humanoid, offsets=offsets))
+
+
+def test_a_skeleton_is_checked_before_anything_else(humanoid: Skeleton) -> None:
+    offsets = humanoid.offsets.copy()
+    offsets[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"Skeleton.offsets: joint 3 \('lankle'\) is not finite"):
+        build_body(dataclasses.replace(humanoid, offsets=offsets))
