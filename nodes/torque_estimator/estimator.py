@@ -8,8 +8,8 @@ memoryless (a frame's features depend on its filtered pose, velocity and acceler
 alone), so this is exactly what evaluating every input frame and keeping the output ones
 would give, at a fraction of the cost; ask for the input rate to get every frame.
 
-Input frames with non-finite numbers or zero quaternions are skipped (counted); the next
-valid frame restarts the segment (see `dynamics`), as does any other gap.
+Input frames with non-finite or huge numbers or zero quaternions (`valid_frames`) are skipped
+(counted); the next valid frame restarts the segment (see `dynamics`), as does any other gap.
 
 Live lag: a frame's features are computed when the next frame arrives (central
 differences), so `StreamEstimator.push` returns the features of the *previous* input frame:
@@ -44,6 +44,12 @@ from .model import BodyModel, qpos_from_poses
 CHUNK = 4096
 """Frames per inverse-dynamics batch (bounds memory on long clips)."""
 
+MAX_ROOT_M = 1e4
+"""Largest root coordinate of a valid frame, metres."""
+
+QUATERNION_NORMS = (1e-6, 1e6)
+"""Exclusive bounds on the norm of a valid frame's quaternions (they are normalised on use)."""
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class FeatureTrack:
@@ -59,15 +65,17 @@ class FeatureTrack:
 
 
 def valid_frames(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
-    """``(T,)`` bool: the frame is finite with non-zero quaternions on every moving joint."""
+    """``(T,)`` bool: the frame's root coordinates are finite and within `MAX_ROOT_M`, and
+    the quaternions of every moving joint finite with norms within `QUATERNION_NORMS`."""
     moving = np.flatnonzero(body.anatomy.moving)
     quats = rotations[:, moving]
-    norms = np.linalg.norm(quats, axis=2)
-    return np.asarray(
-        np.isfinite(root_positions).all(axis=1)
-        & np.isfinite(quats).all(axis=(1, 2))
-        & (norms > 1e-6).all(axis=1)
-    )
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.linalg.norm(quats, axis=2)
+        return np.asarray(
+            (np.abs(root_positions) <= MAX_ROOT_M).all(axis=1)
+            & np.isfinite(quats).all(axis=(1, 2))
+            & ((norms > QUATERNION_NORMS[0]) & (norms < QUATERNION_NORMS[1])).all(axis=1)
+        )
 
 
 def _check_inputs(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray,

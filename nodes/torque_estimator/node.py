@@ -7,15 +7,21 @@
   so a streamer that waits for the estimator (``wait_for``) is not outrun by the compiler.
 - A skeleton builds the body model (`model.build_body`); the periodic re-sends of the same
   skeleton (same fingerprint) change nothing, a different one flushes the stream and
-  rebuilds. A skeleton the model cannot be built for is rejected (counted malformed).
+  rebuilds. A skeleton the model cannot be built for is refused (counted malformed, the
+  reason logged at most once per interval) before any MuJoCo work where it can be
+  (`Skeleton.check`: at most `MAX_JOINTS` joints and `MAX_DEPTH` levels, finite numbers;
+  then the humanoid and bone-length checks of `build_body`), and the node keeps serving the
+  previous skeleton; the last refused skeleton is remembered, so its re-sends cost nothing.
 - Poses of the current skeleton go through `estimator.StreamEstimator` (causal filter). The
   segment restarts, instead of differencing across the break, at a gap in the poses'
   sequence numbers, a change of clip, a frame number that does not follow, or a time step
   that is not one input period (e.g. a looping clip). Poses of another skeleton are skipped
-  (they may arrive before their skeleton) and counted, as are poses with non-finite values
-  or zero quaternions; ``/status`` ``detail`` reports the counts.
+  (they may arrive before their skeleton) and counted, as are poses with non-finite or huge
+  values or zero quaternions (`estimator.valid_frames`); ``/status`` ``detail`` reports the
+  counts. A pose whose rotations do not have the skeleton's shape is refused (malformed).
 - The input rate is `TorqueEstimatorConfig.input_rate_hz`, or, when that is 0, measured from
-  the first two poses of each clip (to 1 mHz).
+  the first two poses of each clip (to 1 mHz); a measured rate outside `MIN_RATE_HZ` to
+  `MAX_RATE_HZ` refuses the pose and measures again from the next two.
 - Each output frame is published as one `Features` message (frame = the output tick,
   ``time_ns`` = the input frame's capture time). Lag: the features of input frame ``n``
   are published when frame ``n + 1`` arrives (central differences), plus the causal
@@ -44,6 +50,12 @@ from .model import BodyConfig, BodyModel, build_body
 SKELETON_TOPIC = "/mocap/skeleton"
 POSE_TOPIC = "/mocap/pose"
 FEATURES_TOPIC = "/features"
+
+MIN_RATE_HZ = 1.0
+"""Lowest input rate measured from the poses' time stamps, Hz."""
+
+MAX_RATE_HZ = 10_000.0
+"""Highest input rate measured from the poses' time stamps, Hz."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -122,6 +134,7 @@ class TorqueEstimatorNode(Node):
         self.skipped_invalid = 0
         self.not_finite = 0
         self.restarts = 0
+        self.refused: tuple[str, str] = ("", "")  # fingerprint and reason of the last refusal
         self.subscribe(SKELETON_TOPIC, self.on_skeleton, message_type=Skeleton)
         self.subscribe(POSE_TOPIC, self.on_pose, message_type=Pose)
 
@@ -129,10 +142,17 @@ class TorqueEstimatorNode(Node):
         self._flush()
 
     def on_skeleton(self, skeleton: Skeleton, header: Header) -> None:
+        skeleton.check()
         fingerprint = skeleton.fingerprint()
         if fingerprint == self.fingerprint:
             return
-        body = build_body(skeleton, self.config.body_config())
+        if fingerprint == self.refused[0]:
+            raise ValueError(self.refused[1])
+        try:
+            body = build_body(skeleton, self.config.body_config())
+        except ValueError as error:
+            self.refused = (fingerprint, str(error))
+            raise
         self._flush()
         self.body = body
         self.fingerprint = fingerprint
@@ -188,6 +208,11 @@ class TorqueEstimatorNode(Node):
             rate = round((pose.frame - waiting.frame) * 1e9 / (pose.time_ns - waiting.time_ns), 3)
             first = waiting
             self.waiting = None
+            if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+                raise ValueError(
+                    f"input rate {rate:g} Hz measured from frames {waiting.frame} and "
+                    f"{pose.frame} of {pose.clip!r}, must be {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz"
+                )
         stream = StreamEstimator(
             body, rate_hz=rate, config=self.config.estimator_config(),
             output_rate_hz=self.config.output_rate_hz,

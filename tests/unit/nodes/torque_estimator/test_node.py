@@ -4,6 +4,7 @@ restarts at gaps, skipped input, rebuilds, parameters."""
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -185,3 +186,148 @@ def test_parameters_from_text() -> None:
     config = build_config(TorqueEstimatorConfig, {"mass_kg": "80", "body": "actor",
                                                   "ground": "false"})
     assert config == TorqueEstimatorConfig(mass_kg=80.0, body="actor", ground=False)
+
+
+def chain_under(skeleton: Skeleton, joint: str, extra: int) -> Skeleton:
+    """``skeleton`` with a chain of ``extra`` 1 cm bones added below ``joint``."""
+    count = len(skeleton.joint_names)
+    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
+    parents[count] = skeleton.joint_names.index(joint)
+    return dataclasses.replace(
+        skeleton, name=f"{skeleton.name} + {extra}",
+        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
+        parents=parents.astype(np.int32),
+        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
+        rest_rotations=np.concatenate([skeleton.rest_rotations,
+                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
+    )
+
+
+def serving(bus: FakeBus, node: TorqueEstimatorNode, skeleton: Skeleton, root, rotations,
+            frames: range) -> int:
+    """Feed poses of ``skeleton``; the count of features this published."""
+    before = len(features(bus))
+    for k in frames:
+        bus.inject("/mocap/pose", pose(skeleton, root, rotations, k))
+    node.spin_once(0.0)
+    return len(features(bus)) - before
+
+
+@pytest.mark.parametrize(("extra", "at", "message"), [
+    (1200, "head", "1226 joints, a skeleton has 1 to 256"),       # issue 9, defect 3
+    (200, "lwrist", "joint 83 ('link57') is 65 joints from the root, at most 64"),
+    (10_000, "pelvis", "10026 joints, a skeleton has 1 to 256"),  # issue 9, defect 6
+])
+def test_a_skeleton_beyond_the_limits_is_refused_and_the_node_keeps_serving(
+    humanoid, humanoid_motion, monkeypatch, extra: int, at: str, message: str,
+) -> None:
+    root, rotations = humanoid_motion
+    bus, node = run(humanoid, root, rotations, range(30))
+    body = node.body
+
+    def no_mujoco(*args: object, **kwargs: object) -> None:
+        raise AssertionError("build_body called for a skeleton beyond the limits")
+
+    monkeypatch.setattr("nodes.torque_estimator.node.build_body", no_mujoco)
+    big = chain_under(humanoid, at, extra)
+    for _ in range(3):  # re-sent, as a streamer does, or a peer twice a second
+        bus.inject("/mocap/skeleton", big)
+        node.spin_once(0.0)
+    assert node.counters.malformed == 3
+    assert message in node.detail and "on_skeleton" in node.detail
+    assert node.body is body and node.fingerprint == humanoid.fingerprint()
+    assert serving(bus, node, humanoid, root, rotations, range(30, 90)) >= 14
+
+
+def test_a_refused_skeleton_is_remembered_and_not_rebuilt(humanoid, monkeypatch) -> None:
+    calls = []
+    real = build_body
+
+    def counting(skeleton: Skeleton, config: BodyConfig) -> object:
+        calls.append(skeleton.name)
+        return real(skeleton, config)
+
+    monkeypatch.setattr("nodes.torque_estimator.node.build_body", counting)
+    semantic = humanoid.semantic.copy()
+    semantic[7] = humanoid.joint_names.index("ltoe")   # lknee below its ankle
+    broken = dataclasses.replace(humanoid, semantic=semantic)
+    bus, node = start()
+    for _ in range(4):
+        bus.inject("/mocap/skeleton", broken)
+    node.spin_once(0.0)
+    assert calls == ["test humanoid"]
+    assert node.counters.malformed == 4 and "is not an ancestor of lankle" in node.detail
+    assert node.body is None
+
+
+@pytest.mark.parametrize(("field", "where", "value", "message"), [
+    ("offsets", (3, 1), np.nan, r"Skeleton.offsets: joint 3 \('lankle'\) is not finite"),
+    ("offsets", (12, 2), np.inf, r"Skeleton.offsets: joint 12 \('chest'\) is not finite"),
+    ("offsets", (2, 2), 1e300, "the bone to lknee is inf m, at most 3.0 m"),
+    ("offsets", (19,), 0.0, "the l_forearm is 0 m long"),
+    ("rest_rotations", (5,), 0.0, r"joint 5 \('ltoe_end'\) has norm 0, must be a unit"),
+    ("rest_rotations", (0, 0), np.nan, r"Skeleton.rest_rotations: joint 0 \('pelvis'\) is not"),
+    ("semantic", (4,), 3, r"the head \(lankle\) is not below the joint where the arms branch"),
+])
+def test_what_the_body_cannot_use_is_refused_before_mujoco_and_writes_no_file(
+    humanoid, humanoid_motion, tmp_path, monkeypatch, caplog, field, where, value, message,
+) -> None:
+    """Issue 9, defect 5: a NaN offset made MuJoCo append to MUJOCO_LOG.TXT in the working
+    directory on every message."""
+    monkeypatch.chdir(tmp_path)
+    root, rotations = humanoid_motion
+    bus, node = run(humanoid, root, rotations, range(30))
+    array = getattr(humanoid, field).copy()
+    array[where] = value
+    bad = dataclasses.replace(humanoid, **{field: array})
+    compiled = []
+    monkeypatch.setattr("mujoco.MjModel.from_xml_string", lambda xml: compiled.append(xml))
+    for _ in range(1000):
+        bus.inject("/mocap/skeleton", bad)
+    for _ in range(4):  # 256 messages a spin
+        node.spin_once(0.0)
+    assert compiled == []
+    assert node.counters.malformed == 1000
+    assert re.search(message, node.detail), node.detail
+    assert len([r for r in caplog.records if "on_skeleton" in r.getMessage()]) == 1
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    assert serving(bus, node, humanoid, root, rotations, range(30, 90)) >= 14
+
+
+@pytest.mark.parametrize(("where", "value"), [
+    ("root", np.nan), ("root", 1e300), ("root", -2e4), ("quat", np.inf), ("quat", 1e200),
+    ("quat", 0.0),
+])
+def test_poses_with_numbers_the_body_cannot_use_are_skipped(
+    humanoid, humanoid_motion, where: str, value: float,
+) -> None:
+    root, rotations = humanoid_motion
+    root, rotations = root.copy(), rotations.copy()
+    if where == "root":
+        root[40:43, 2] = value
+    else:
+        rotations[40:43, humanoid.joint_names.index("lknee")] = value
+    bus, node = run(humanoid, root, rotations, range(120))
+    assert node.skipped_invalid == 3 and node.not_finite == 0
+    assert all(np.isfinite(getattr(m, name)).all() for m in features(bus) for name in FIELDS)
+
+
+def test_an_input_rate_outside_the_limits_is_refused_and_measured_again(
+    humanoid, humanoid_motion,
+) -> None:
+    root, rotations = humanoid_motion
+    bus, node = start()
+    bus.inject("/mocap/skeleton", humanoid)
+    for k, time_ns in enumerate([0, 1]):  # 1 GHz
+        bus.inject("/mocap/pose", dataclasses.replace(pose(humanoid, root, rotations, k),
+                                                      time_ns=time_ns))
+    node.spin_once(0.0)
+    assert node.counters.malformed == 1
+    assert "input rate 1e+09 Hz measured from frames 0 and 1" in node.detail
+    assert "must be 1 to 10000 Hz" in node.detail
+    assert node.stream is None
+    for k in range(2, 60):
+        bus.inject("/mocap/pose", pose(humanoid, root, rotations, k))
+    node.spin_once(0.0)
+    assert node.stream is not None and node.stream.rate_hz == 120.0
