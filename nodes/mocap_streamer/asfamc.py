@@ -41,6 +41,7 @@ from .limits import (
     MAX_JOINTS,
     MAX_LENGTH_UNIT,
     MIN_LENGTH_UNIT,
+    checked,
 )
 from .motion import (
     Y_UP_TO_Z_UP,
@@ -548,7 +549,7 @@ def asf_to_skeleton(
         rest_rotations=rest,
         semantic=semantic,
     )
-    return skeleton, scale
+    return checked(skeleton, path=asf.path), scale
 
 
 def _bone_vector(asf: AsfSkeleton, name: str) -> np.ndarray:

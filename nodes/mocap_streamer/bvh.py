@@ -38,6 +38,7 @@ from .limits import (
     MAX_FRAME_TIME_S,
     MAX_JOINTS,
     MIN_FRAME_TIME_S,
+    checked,
 )
 from .motion import Y_UP_TO_Z_UP, Motion, rotation_to_quaternions, standing_height
 from .semantic import resolve_semantic
@@ -507,7 +508,7 @@ def make_decoder(
         semantic=resolve_semantic(names, parents, joint_map=joint_map, source=path),
     )
     scale = infer_scale(units, standing_height(in_file_units), source=path)
-    skeleton = dataclasses.replace(in_file_units, offsets=offsets * scale)
+    skeleton = checked(dataclasses.replace(in_file_units, offsets=offsets * scale), path=path)
     by_order: dict[str, tuple[list[int], list[list[int]]]] = {}
     for j, record in enumerate(joints):
         axes = [(i, c[0]) for i, c in enumerate(record.channels) if c.endswith("rotation")]

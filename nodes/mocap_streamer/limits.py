@@ -2,24 +2,32 @@
 
 Files and live streams come from other people, so every reader checks these before the numbers
 reach kinematics or the estimator; a refusal is a `MocapFormatError` naming the file (or
-stream) and line. The values leave a wide margin over the shared data folder (at most 57
-joints, depth 11, 4 MB and 110,000 lines per file, frame times 1/480 to 1/30 s).
+stream) and line. `MAX_JOINTS` and `MAX_DEPTH` (end sites included; the root alone is depth 1)
+are the `Skeleton`'s own, and every skeleton a reader makes passes `Skeleton.check`
+(`checked`), so no reader makes a skeleton its consumers refuse. The values leave a wide
+margin over the shared data folder (at most 57 joints, depth 11, 4 MB and 110,000 lines per
+file, frame times 1/480 to 1/30 s).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
+
+from protocol.messages import MAX_DEPTH, MAX_JOINTS, Skeleton
+
+from .errors import MocapFormatError
+
+__all__ = [
+    "MAX_ABS_VALUE", "MAX_DEPTH", "MAX_FILE_BYTES", "MAX_FRAME_JOINTS", "MAX_FRAME_TIME_S",
+    "MAX_HEADER_BYTES", "MAX_JOINTS", "MAX_LENGTH_UNIT", "MAX_LINES", "MAX_LINE_BYTES",
+    "MAX_RATE_HZ", "MIN_FRAME_TIME_S", "MIN_LENGTH_UNIT", "MIN_RATE_HZ", "checked",
+]
 
 MAX_FILE_BYTES = 32 << 20
 """Largest mocap file, in bytes as read; for ``.gz`` files the decompressed size."""
 
 MAX_LINES = 2_000_000
 """Most lines in a mocap file (a real AMC file has about 30 per frame)."""
-
-MAX_JOINTS = 256
-"""Most joints in a skeleton, end sites included (BVH ROOT/JOINT/End Site; ASF bones, their
-``_end`` joints and the root)."""
-
-MAX_DEPTH = 64
-"""Most joints on the path from the root to any joint (the root alone is depth 1)."""
 
 MAX_FRAME_JOINTS = 4_000_000
 """Most frames times joints in one motion, after resampling too (its rotations take 32 bytes
@@ -53,3 +61,11 @@ MAX_LINE_BYTES = 1 << 20
 MAX_HEADER_BYTES = 4 << 20
 """Largest HIERARCHY of a live BVH stream, from ``HIERARCHY`` to ``Frame Time``."""
 
+
+def checked(skeleton: Skeleton, *, path: Path | str) -> Skeleton:
+    """``skeleton`` if `Skeleton.check` accepts it, else a `MocapFormatError` naming the file."""
+    try:
+        skeleton.check()
+    except ValueError as error:
+        raise MocapFormatError(path, None, str(error)) from error
+    return skeleton

@@ -20,7 +20,6 @@ from protocol.codec import Header, ProtocolError, decode
 from protocol.messages import Pose, Skeleton
 
 from .errors import MocapFormatError
-from .limits import MAX_DEPTH, MAX_JOINTS
 from .loader import load_clip
 from .motion import resample
 from .streaming import (
@@ -335,14 +334,10 @@ class TopicSource:
         Raises
         ------
         ValueError
-            For a skeleton beyond `MAX_JOINTS` or `MAX_DEPTH` (counted as malformed).
+            For a skeleton `Skeleton.check` refuses (beyond `MAX_JOINTS` or `MAX_DEPTH`,
+            non-finite offsets, ...): counted as malformed.
         """
-        joints = len(skeleton.joint_names)
-        if joints > MAX_JOINTS:
-            raise ValueError(f"a skeleton of {joints} joints, more than {MAX_JOINTS} (the limit)")
-        depth = int(skeleton.depths().max(initial=0)) + 1
-        if depth > MAX_DEPTH:
-            raise ValueError(f"a skeleton {depth} joints deep, more than {MAX_DEPTH} (the limit)")
+        skeleton.check()
         self.host.set_skeleton(skeleton)
 
     def on_pose(self, pose: Pose, header: Header) -> None:

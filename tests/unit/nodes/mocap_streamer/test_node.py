@@ -294,7 +294,9 @@ def test_topic_source_refuses_skeletons_beyond_the_limits():
     bus.inject("/mocap/input/skeleton", _chain_skeleton(MAX_DEPTH))
     node.spin_once(0.0)
     assert node.counters.malformed == 1
-    assert f"skeleton {MAX_DEPTH + 1} joints deep, more than {MAX_DEPTH}" in node.detail
+    assert f"is {MAX_DEPTH + 1} joints from the root, at most {MAX_DEPTH} are allowed" in (
+        node.detail
+    )
     assert [len(m.joint_names) for m in bus.messages("/mocap/skeleton")] == [MAX_DEPTH]
 
 
