@@ -1,0 +1,249 @@
+"""Fuzz the live torque estimator node on a FakeBus with Skeleton and Pose messages: mutated
+skeletons (trees, numbers, names, sizes) and poses (shapes, numbers, times) in any order.
+No case may raise out of the node, write a file, provoke a MuJoCo warning or grow memory;
+after them all the node still serves a good skeleton."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nodes.torque_estimator.mujoco_log import WARNINGS
+from nodes.torque_estimator.node import TorqueEstimatorNode
+from protocol.codec import ProtocolError, encode
+from protocol.messages import MAX_JOINTS, SEMANTIC_JOINTS, Features, Pose, Skeleton
+from protocol.node import FakeBus
+
+from .conftest import make_motion, make_skeleton
+
+Mutation = Callable[[np.random.Generator, dict[str, object]], None]
+
+ODD_NUMBERS = (np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, -1e300, 1e-300, 1e6, 5.0, 1e-9)
+
+
+def _joints(parts: dict[str, object]) -> int:
+    return len(parts["joint_names"])  # type: ignore[arg-type]
+
+
+def _odd_offset(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    offsets = np.array(parts["offsets"], dtype=np.float64)
+    offsets[rng.integers(_joints(parts)), rng.integers(3)] = rng.choice(ODD_NUMBERS)
+    parts["offsets"] = offsets
+
+
+def _zero_bones(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    if _joints(parts) < 2:
+        return
+    offsets = np.array(parts["offsets"], dtype=np.float64)
+    offsets[rng.integers(1, _joints(parts), size=rng.integers(1, 6))] = 0.0
+    parts["offsets"] = offsets
+
+
+def _scale(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    parts["offsets"] = np.asarray(parts["offsets"]) * 10.0 ** rng.uniform(-4, 4)
+
+
+def _odd_rest(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    rest = np.array(parts["rest_rotations"], dtype=np.float64)
+    j = rng.integers(_joints(parts))
+    choice = rng.integers(4)
+    if choice == 0:
+        rest[j] = rng.normal(size=4)                         # not unit
+    elif choice == 1:
+        rest[j] = 0.0
+    elif choice == 2:
+        rest[j, rng.integers(4)] = rng.choice(ODD_NUMBERS)
+    else:
+        quat = rng.normal(size=4)
+        rest[j] = quat / np.linalg.norm(quat)                # a valid, different rest pose
+    parts["rest_rotations"] = rest
+
+
+def _reattach(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    if _joints(parts) < 2:
+        return
+    parents = np.array(parts["parents"], dtype=np.int32)
+    j = int(rng.integers(1, _joints(parts)))
+    parents[j] = rng.integers(0, j)
+    parts["parents"] = parents
+
+
+def _bad_parent(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    parents = np.array(parts["parents"], dtype=np.int32)
+    j = int(rng.integers(_joints(parts)))
+    parents[j] = rng.choice([-1, j, j + 1, _joints(parts), -2, 2**31 - 1])
+    parts["parents"] = parents
+
+
+def _semantic(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    semantic = np.array(parts["semantic"], dtype=np.int32)
+    k = rng.integers(len(SEMANTIC_JOINTS))
+    semantic[k] = rng.choice([int(rng.integers(_joints(parts))), -1, _joints(parts), 2**31 - 1])
+    parts["semantic"] = semantic
+
+
+def _names(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    names = list(parts["joint_names"])  # type: ignore[call-overload]
+    j, k = (int(x) for x in rng.integers(_joints(parts), size=2))
+    odd = ["", names[k], "root", "semantic_head", "contact_l_heel", "a\x00b", "<&\">",
+           "\n", "é" * 300, "x y"]
+    names[j] = odd[rng.integers(len(odd))]
+    parts["joint_names"] = tuple(names)
+
+
+def _grow(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    """Add a chain or a fan of joints under a random joint (up to well past the limits)."""
+    count = _joints(parts)
+    extra = max(1, int(rng.choice([1, 20, 100, MAX_JOINTS - count, MAX_JOINTS - count + 1,
+                                    1200, 10_000])))
+    at = int(rng.integers(count))
+    chain = bool(rng.integers(2))
+    parents = np.concatenate([
+        np.asarray(parts["parents"], dtype=np.int32),
+        (np.arange(count - 1, count + extra - 1) if chain else np.full(extra, count - 1))
+        .astype(np.int32),
+    ])
+    parents[count] = at
+    parts["parents"] = parents
+    parts["joint_names"] = (*parts["joint_names"], *(f"extra{i}" for i in range(extra)))  # type: ignore[misc]
+    step = rng.normal(scale=0.05, size=(extra, 3))
+    parts["offsets"] = np.concatenate([np.asarray(parts["offsets"]), step])
+    parts["rest_rotations"] = np.concatenate(
+        [np.asarray(parts["rest_rotations"]), np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]
+    )
+
+
+def _shrink(rng: np.random.Generator, parts: dict[str, object]) -> None:
+    if _joints(parts) < 2:
+        return
+    keep = int(rng.integers(1, _joints(parts)))
+    for field in ("parents", "offsets", "rest_rotations"):
+        parts[field] = np.asarray(parts[field])[:keep]
+    parts["joint_names"] = parts["joint_names"][:keep]  # type: ignore[index]
+    parts["semantic"] = np.minimum(np.asarray(parts["semantic"]), keep - 1).astype(np.int32)
+
+
+MUTATIONS: tuple[Mutation, ...] = (
+    _odd_offset, _zero_bones, _scale, _odd_rest, _reattach, _bad_parent, _semantic, _names,
+    _grow, _shrink,
+)
+
+
+def mutated(rng: np.random.Generator, good: Skeleton) -> Skeleton:
+    parts: dict[str, object] = {f.name: getattr(good, f.name) for f in dataclasses.fields(good)}
+    for _ in range(int(rng.integers(1, 4))):
+        MUTATIONS[rng.integers(len(MUTATIONS))](rng, parts)
+    parts["name"] = f"fuzz {rng.integers(1 << 30)}"
+    return Skeleton(**parts)  # type: ignore[arg-type]
+
+
+def odd_pose(rng: np.random.Generator, good: Skeleton, root: np.ndarray, rotations: np.ndarray,
+             frame: int) -> Pose:
+    """A pose of ``good`` (mostly) with one kind of damage."""
+    joints = len(good.joint_names)
+    position = np.array(root[frame % len(root)])
+    local = np.array(rotations[frame % len(rotations)])
+    time_ns = round(frame * 1e9 / 120)
+    skeleton = good.fingerprint()
+    choice = rng.integers(8)
+    if choice == 0:
+        local = rng.normal(size=(int(rng.choice([0, 1, joints - 1, joints + 1, 300])), 4))
+    elif choice == 1:
+        local[rng.integers(joints), rng.integers(4)] = rng.choice(ODD_NUMBERS)
+    elif choice == 2:
+        position[rng.integers(3)] = rng.choice(ODD_NUMBERS)
+    elif choice == 3:
+        local *= rng.choice([0.0, 1e-8, 1e8, 1e200])
+    elif choice == 4:
+        time_ns = int(rng.choice([0, -1, 1, time_ns - 1, 2**62, -(2**62)]))
+    elif choice == 5:
+        frame = int(rng.choice([0, -1, frame + 1000, 2**62]))
+    elif choice == 6:
+        skeleton = rng.choice(["", "0" * 16, "x" * 200])
+    return Pose(skeleton=skeleton, clip=f"clip{rng.integers(3)}", frame=frame, time_ns=time_ns,
+                root_position=position, rotations=local)
+
+
+def flipped(rng: np.random.Generator, message: Skeleton | Pose) -> list[bytes]:
+    """The encoded frames of ``message`` with a few random bytes changed."""
+    frames = [bytearray(f) for f in encode(message, seq=0, stamp_ns=0, source="/fuzz")]
+    for _ in range(int(rng.integers(1, 4))):
+        frame = frames[rng.integers(len(frames))]
+        if frame:
+            frame[rng.integers(len(frame))] = rng.integers(256)
+    return [bytes(f) for f in frames]
+
+
+def rss_bytes() -> int:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def fuzz(cases: int, seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+         caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.chdir(tmp_path)
+    rng = np.random.default_rng(seed)
+    good = make_skeleton()
+    root, rotations = make_motion(good, frames=120)
+    bus = FakeBus()
+    node = TorqueEstimatorNode(port=bus)
+    node.start()
+    bus.inject("/mocap/skeleton", good)
+    warnings = WARNINGS.count
+    frame = 0
+    baseline = 0
+    for case in range(cases):
+        if case == min(200, cases // 2):
+            baseline = rss_bytes()  # after the allocator and the caches have warmed up
+        kind = rng.random()
+        try:
+            if kind < 0.25:
+                bus.inject("/mocap/skeleton", mutated(rng, good))
+            elif kind < 0.3:
+                message = good if rng.integers(2) else odd_pose(rng, good, root, rotations, frame)
+                topic = "/mocap/skeleton" if isinstance(message, Skeleton) else "/mocap/pose"
+                bus.inject_frames(topic, flipped(rng, message))
+            elif kind < 0.35:
+                bus.inject("/mocap/skeleton", good)
+            elif kind < 0.65:
+                bus.inject("/mocap/pose", odd_pose(rng, good, root, rotations, frame))
+            else:
+                for _ in range(int(rng.integers(1, 8))):
+                    bus.inject("/mocap/pose", Pose(
+                        skeleton=good.fingerprint(), clip="clip0", frame=frame,
+                        time_ns=round(frame * 1e9 / 120), root_position=root[frame % 120],
+                        rotations=rotations[frame % 120]))
+                    frame += 1
+        except ProtocolError:
+            continue  # the codec refuses it on the way out: not the node's business
+        node.spin_once(0.0)
+    assert os.listdir(tmp_path) == []
+    assert WARNINGS.count == warnings
+    assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
+    growth = rss_bytes() - baseline
+    assert growth < 64 << 20, f"memory grew by {growth / 2**20:.0f} MB over {cases} cases"
+    bus.inject("/mocap/skeleton", good)
+    published = len(bus.messages("/features"))
+    for k in range(40):
+        bus.inject("/mocap/pose", Pose(
+            skeleton=good.fingerprint(), clip="after", frame=k, time_ns=round(k * 1e9 / 120),
+            root_position=root[k], rotations=rotations[k]))
+    node.spin_once(0.0)
+    after = [m for m in bus.messages("/features")[published:] if isinstance(m, Features)]
+    assert len(after) >= 8 and all(np.isfinite(m.torques).all() for m in after)
+
+
+def test_fuzz_a_few_hundred_messages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                     caplog: pytest.LogCaptureFixture) -> None:
+    fuzz(300, 0, tmp_path, monkeypatch, caplog)
+
+
+@pytest.mark.slow
+def test_fuzz_ten_thousand_messages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                    caplog: pytest.LogCaptureFixture) -> None:
+    fuzz(10_000, 1, tmp_path, monkeypatch, caplog)
