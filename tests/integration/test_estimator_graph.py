@@ -1,9 +1,11 @@
 """The torque estimator node as a real process on a private bus: the features of a clip
 published pose by pose are the offline pipeline's (causal filter) and it stops within 2 s
-of SIGINT; and the streamer -> estimator graph runs end to end."""
+of SIGINT; skeletons it cannot use, sent twice a second, neither stop it nor make it
+write a file; and the streamer -> estimator graph runs end to end."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,7 +16,7 @@ import pytest
 from nodes.mocap_streamer import load_clip
 from nodes.torque_estimator import BodyConfig, EstimatorConfig, build_body, estimate
 from protocol.bus import BusEndpoints, Publisher, Subscriber
-from protocol.messages import Features, Status
+from protocol.messages import Features, Skeleton, Status
 from tools.launch_engine.testing import Command, free_bus
 
 CLIP = "cmu_asfamc/02/02_01.amc"
@@ -81,6 +83,73 @@ def test_published_poses_give_the_offline_features(bus: str, data_dir: Path) -> 
             offline = getattr(track.features, name)
             np.testing.assert_allclose(getattr(message, name), offline[i], rtol=0,
                                        atol=1e-6 * np.abs(offline).max(), err_msg=name)
+
+
+def chain_under(skeleton: Skeleton, joint: int, extra: int) -> Skeleton:
+    """``skeleton`` with a chain of ``extra`` 1 cm bones below ``joint``."""
+    count = len(skeleton.joint_names)
+    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
+    parents[count] = joint
+    return dataclasses.replace(
+        skeleton, name=f"{skeleton.name} + {extra}",
+        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
+        parents=parents.astype(np.int32),
+        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
+        rest_rotations=np.concatenate([skeleton.rest_rotations,
+                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
+    )
+
+
+def test_unusable_skeletons_neither_stop_the_node_nor_write_files(
+    bus: str, data_dir: Path, tmp_path: Path,
+) -> None:
+    """Issue 9, defects 3, 5 and 6, as a peer would cause them: a real skeleton with a
+    1,200-joint chain added (RecursionError, the node exited), one with NaN offsets
+    (MUJOCO_LOG.TXT in the node's cwd) and one with 10,000 joints (6.6 s in MuJoCo), each
+    sent twice a second while the clip's poses stream."""
+    motion = load_clip(data_dir / CLIP)
+    skeleton = motion.skeleton
+    offsets = skeleton.offsets.copy()
+    offsets[5] = np.nan
+    bad = [chain_under(skeleton, 0, 1200),
+           dataclasses.replace(skeleton, offsets=offsets),
+           chain_under(skeleton, skeleton.semantic[9], 10_000)]
+    endpoints = BusEndpoints.parse(bus)
+    received: list[Features] = []
+    statuses: list[Status] = []
+    with Command("run", "torque_estimator", "--bus", bus, "--name", "hardened",
+                 cwd=tmp_path) as node, \
+            Subscriber(endpoints, ["/features", "/status"]) as sub, \
+            Publisher(endpoints, source="/test_peer") as pub:
+        wait_running(sub, "/hardened", 30)
+        time.sleep(SUBSCRIBED_S)
+        end = time.monotonic() + 20
+        while not any("body of" in line for line in node.lines("err")):
+            assert time.monotonic() < end, node.stderr
+            pub.publish("/mocap/skeleton", skeleton)
+            time.sleep(0.2)
+        start = time.monotonic()
+        for k in range(motion.frames):
+            if k % 60 == 0:  # twice a second at 120 Hz
+                for message in bad:
+                    pub.publish("/mocap/skeleton", message)
+            pub.publish("/mocap/pose", motion.pose(k))
+            time.sleep(1.0 / 240)
+            while (got := sub.receive(0.0)) is not None:
+                if isinstance(got.message, Features):
+                    received.append(got.message)
+                elif isinstance(got.message, Status) and got.message.node == "/hardened":
+                    statuses.append(got.message)
+        collect(sub, received, motion.frames // 4 - 1, 10)
+        elapsed = time.monotonic() - start
+        assert node.process.poll() is None, node.stderr
+        node.interrupt()
+        assert node.wait(10) == 0, node.stderr
+    assert len(received) >= 0.9 * (motion.frames // 4), (len(received), elapsed)
+    assert "Traceback" not in node.stderr
+    assert f"{len(skeleton.joint_names) + 1200} joints" in node.stderr, node.stderr
+    assert list(tmp_path.iterdir()) == []
+    assert statuses and statuses[-1].malformed >= 3, statuses[-1:]
 
 
 def test_streamer_to_estimator_graph(bus: str, data_dir: Path) -> None:

@@ -214,9 +214,9 @@ def serving(bus: FakeBus, node: TorqueEstimatorNode, skeleton: Skeleton, root, r
 
 
 @pytest.mark.parametrize(("extra", "at", "message"), [
-    (1200, "head", "1226 joints, a skeleton has 1 to 256"),       # issue 9, defect 3
+    (1200, "pelvis", "1226 joints, a skeleton has 1 to 256"),     # issue 9, defect 3
     (200, "lwrist", "joint 83 ('link57') is 65 joints from the root, at most 64"),
-    (10_000, "pelvis", "10026 joints, a skeleton has 1 to 256"),  # issue 9, defect 6
+    (10_000, "chest", "10026 joints, a skeleton has 1 to 256"),   # issue 9, defect 6
 ])
 def test_a_skeleton_beyond_the_limits_is_refused_and_the_node_keeps_serving(
     humanoid, humanoid_motion, monkeypatch, extra: int, at: str, message: str,
