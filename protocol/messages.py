@@ -109,23 +109,24 @@ class Skeleton:
         for field in ("parents", "semantic"):
             if np.asarray(getattr(self, field)).dtype.kind not in "iu":
                 raise ValueError(f"Skeleton.{field}: must be integers")
-        parents = np.asarray(self.parents).tolist()
-        depth = [1] * count
-        for j, parent in enumerate(parents):
-            if j == 0 and parent != -1:
-                raise ValueError(f"Skeleton.parents: the root's parent must be -1, got {parent}")
-            if j > 0 and not 0 <= parent < j:
-                raise ValueError(
-                    f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) has parent "
-                    f"{parent}, parents must come before their children"
-                )
-            if j > 0:
-                depth[j] = depth[parent] + 1
-                if depth[j] > MAX_DEPTH:
-                    raise ValueError(
-                        f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) is {depth[j]} "
-                        f"joints from the root, at most {MAX_DEPTH} are allowed"
-                    )
+        parents = np.asarray(self.parents)
+        if parents[0] != -1:
+            raise ValueError(f"Skeleton.parents: the root's parent must be -1, got {parents[0]}")
+        bad = np.flatnonzero((parents[1:] < 0) | (parents[1:] >= np.arange(1, count))) + 1
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) has parent "
+                f"{parents[j]}, parents must come before their children"
+            )
+        joints_up = self.depths() + 1  # on the path from the root, both ends included
+        bad = np.flatnonzero(joints_up > MAX_DEPTH)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) is {joints_up[j]} "
+                f"joints from the root, at most {MAX_DEPTH} are allowed"
+            )
         offsets = np.asarray(self.offsets, dtype=np.float64)
         rest = np.asarray(self.rest_rotations, dtype=np.float64)
         for field, values in (("offsets", offsets), ("rest_rotations", rest)):
