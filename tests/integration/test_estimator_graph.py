@@ -17,6 +17,7 @@ from nodes.mocap_streamer import load_clip
 from nodes.torque_estimator import BodyConfig, EstimatorConfig, build_body, estimate
 from protocol.bus import BusEndpoints, Publisher, Subscriber
 from protocol.messages import Features, Skeleton, Status
+from tests.unit.nodes.torque_estimator.conftest import chain_under
 from tools.launch_engine.testing import Command, free_bus
 
 CLIP = "cmu_asfamc/02/02_01.amc"
@@ -51,6 +52,15 @@ def collect(sub: Subscriber, into: list[Features], until: int, timeout_s: float)
             into.append(got.message)
 
 
+def send_until_built(node: Command, pub: Publisher, skeleton: Skeleton) -> None:
+    """Publish ``skeleton`` until the node has built its body (the subscription may lag)."""
+    end = time.monotonic() + 20
+    while not any("body of" in line for line in node.lines("err")):
+        assert time.monotonic() < end, node.stderr
+        pub.publish("/mocap/skeleton", skeleton)
+        time.sleep(0.2)
+
+
 def test_published_poses_give_the_offline_features(bus: str, data_dir: Path) -> None:
     motion = load_clip(data_dir / CLIP)
     track = estimate(build_body(motion.skeleton, BodyConfig()), motion.root_positions,
@@ -62,11 +72,7 @@ def test_published_poses_give_the_offline_features(bus: str, data_dir: Path) -> 
             Publisher(endpoints, source="/test_feeder") as pub:
         wait_running(sub, "/torque_estimator", 30)
         time.sleep(SUBSCRIBED_S)
-        end = time.monotonic() + 20
-        while not any("body of" in line for line in node.lines("err")):
-            assert time.monotonic() < end, node.stderr
-            pub.publish("/mocap/skeleton", motion.skeleton)
-            time.sleep(0.2)
+        send_until_built(node, pub, motion.skeleton)
         for k in range(motion.frames):
             pub.publish("/mocap/pose", motion.pose(k))
             if k % 32 == 31:
@@ -83,21 +89,6 @@ def test_published_poses_give_the_offline_features(bus: str, data_dir: Path) -> 
             offline = getattr(track.features, name)
             np.testing.assert_allclose(getattr(message, name), offline[i], rtol=0,
                                        atol=1e-6 * np.abs(offline).max(), err_msg=name)
-
-
-def chain_under(skeleton: Skeleton, joint: int, extra: int) -> Skeleton:
-    """``skeleton`` with a chain of ``extra`` 1 cm bones below ``joint``."""
-    count = len(skeleton.joint_names)
-    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
-    parents[count] = joint
-    return dataclasses.replace(
-        skeleton, name=f"{skeleton.name} + {extra}",
-        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
-        parents=parents.astype(np.int32),
-        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
-        rest_rotations=np.concatenate([skeleton.rest_rotations,
-                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
-    )
 
 
 def test_unusable_skeletons_neither_stop_the_node_nor_write_files(
@@ -123,11 +114,7 @@ def test_unusable_skeletons_neither_stop_the_node_nor_write_files(
             Publisher(endpoints, source="/test_peer") as pub:
         wait_running(sub, "/hardened", 30)
         time.sleep(SUBSCRIBED_S)
-        end = time.monotonic() + 20
-        while not any("body of" in line for line in node.lines("err")):
-            assert time.monotonic() < end, node.stderr
-            pub.publish("/mocap/skeleton", skeleton)
-            time.sleep(0.2)
+        send_until_built(node, pub, skeleton)
         start = time.monotonic()
         for k in range(motion.frames):
             if k % 60 == 0:  # twice a second at 120 Hz

@@ -3,6 +3,7 @@ metres) with a smooth synthetic motion, and real clips of the data folder (one p
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,21 @@ def make_skeleton(root_rest: Rotation | None = None) -> Skeleton:
                         dtype=np.int32)
     return Skeleton(name="test humanoid", joint_names=names, parents=parents, offsets=offsets,
                     rest_rotations=rest, semantic=semantic)
+
+
+def chain_under(skeleton: Skeleton, joint: int, extra: int) -> Skeleton:
+    """``skeleton`` with a chain of ``extra`` 1 cm bones added below joint ``joint``."""
+    count = len(skeleton.joint_names)
+    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
+    parents[count] = joint
+    return dataclasses.replace(
+        skeleton, name=f"{skeleton.name} + {extra}",
+        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
+        parents=parents.astype(np.int32),
+        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
+        rest_rotations=np.concatenate([skeleton.rest_rotations,
+                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
+    )
 
 
 def make_motion(skeleton: Skeleton, frames: int = 240, rate_hz: float = 120.0,

@@ -21,7 +21,7 @@ from nodes.torque_estimator.model import (
 )
 from protocol.messages import MAX_DEPTH, MAX_JOINTS, SEMANTIC_JOINTS, Skeleton
 
-from .conftest import make_motion, make_skeleton
+from .conftest import chain_under, make_motion, make_skeleton
 
 
 @pytest.fixture(scope="module")
@@ -240,25 +240,10 @@ def test_the_data_passes_every_limit_with_a_wide_margin(data_skeletons: list[Ske
             assert chain[b] - chain[a] >= 4 * MIN_SEGMENT_M, skeleton.name
 
 
-def chain_under(skeleton: Skeleton, joint: str, extra: int) -> Skeleton:
-    """``skeleton`` with a chain of ``extra`` 1 cm bones added below ``joint``."""
-    count = len(skeleton.joint_names)
-    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
-    parents[count] = skeleton.joint_names.index(joint)
-    return dataclasses.replace(
-        skeleton,
-        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
-        parents=parents.astype(np.int32),
-        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
-        rest_rotations=np.concatenate([skeleton.rest_rotations,
-                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
-    )
-
-
 def test_a_body_as_deep_as_the_limit_is_built_without_recursion(humanoid: Skeleton) -> None:
     """The spine is the second joint from the root: a chain to the depth limit below it nests
     that many bodies in the MJCF (written from `Skeleton.preorder`, not recursively)."""
-    deep = chain_under(humanoid, "spine", MAX_DEPTH - 2)
+    deep = chain_under(humanoid, humanoid.joint_names.index("spine"), MAX_DEPTH - 2)
     assert int(deep.depths().max()) + 1 == MAX_DEPTH
     body = build_body(deep, BodyConfig(body="actor"))
     assert body.model.nbody == 1 + int(body.anatomy.moving.sum())

@@ -15,7 +15,7 @@ from nodes.torque_estimator.node import TorqueEstimatorConfig, TorqueEstimatorNo
 from protocol.messages import Features, Pose, Skeleton
 from protocol.node import ConfigError, FakeBus, build_config
 
-from .conftest import make_motion, make_skeleton
+from .conftest import chain_under, make_motion, make_skeleton
 
 FIELDS = ("com", "torques", "positions", "rotations", "contact_force", "residual")
 
@@ -188,21 +188,6 @@ def test_parameters_from_text() -> None:
     assert config == TorqueEstimatorConfig(mass_kg=80.0, body="actor", ground=False)
 
 
-def chain_under(skeleton: Skeleton, joint: str, extra: int) -> Skeleton:
-    """``skeleton`` with a chain of ``extra`` 1 cm bones added below ``joint``."""
-    count = len(skeleton.joint_names)
-    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
-    parents[count] = skeleton.joint_names.index(joint)
-    return dataclasses.replace(
-        skeleton, name=f"{skeleton.name} + {extra}",
-        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
-        parents=parents.astype(np.int32),
-        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
-        rest_rotations=np.concatenate([skeleton.rest_rotations,
-                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
-    )
-
-
 def serving(bus: FakeBus, node: TorqueEstimatorNode, skeleton: Skeleton, root, rotations,
             frames: range) -> int:
     """Feed poses of ``skeleton``; the count of features this published."""
@@ -229,7 +214,7 @@ def test_a_skeleton_beyond_the_limits_is_refused_and_the_node_keeps_serving(
         raise AssertionError("build_body called for a skeleton beyond the limits")
 
     monkeypatch.setattr("nodes.torque_estimator.node.build_body", no_mujoco)
-    big = chain_under(humanoid, at, extra)
+    big = chain_under(humanoid, humanoid.joint_names.index(at), extra)
     for _ in range(3):  # re-sent, as a streamer does, or a peer twice a second
         bus.inject("/mocap/skeleton", big)
         node.spin_once(0.0)
