@@ -16,7 +16,8 @@ The pure core (no ZeroMQ), used by the node and by ``torquematch features``::
     outputs = stream.push(root_position, rotations, time_ns)
 
 Modules: `anthropometry` (de Leva tables, segments of a skeleton), `model` (the MJCF body,
-pose <-> qpos), `contact` (contact rule, friction-cone least squares), `dynamics`
+pose <-> qpos, what a skeleton must satisfy), `mujoco_log` (MuJoCo's warnings to logging,
+never to a file), `contact` (contact rule, friction-cone least squares), `dynamics`
 (segments, filter, differences, `mj_inverse`, torques), `features` (feature sets, heading,
 output frames), `estimator` (offline and streaming pipelines), `node` (the process).
 """
