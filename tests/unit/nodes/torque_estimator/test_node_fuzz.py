@@ -1,12 +1,13 @@
 """Fuzz the live torque estimator node on a FakeBus with Skeleton and Pose messages: mutated
 skeletons (trees, numbers, names, sizes) and poses (shapes, numbers, times) in any order.
-No case may raise out of the node, write a file, provoke a MuJoCo warning or grow memory;
-after them all the node still serves a good skeleton."""
+No case may raise out of the node, hold its loop for seconds, write a file, provoke a
+MuJoCo warning or grow memory; after them all the node still serves a good skeleton."""
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,6 +23,9 @@ from protocol.node import FakeBus
 from .conftest import make_motion, make_skeleton
 
 Mutation = Callable[[np.random.Generator, dict[str, object]], None]
+
+HANG_S = 5.0
+"""Longest a single case may hold the node's loop (a 10,000-joint skeleton took 6.6 s)."""
 
 ODD_NUMBERS = (np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, -1e300, 1e-300, 1e6, 5.0, 1e-9)
 
@@ -221,7 +225,9 @@ def fuzz(cases: int, seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                     frame += 1
         except ProtocolError:
             continue  # the codec refuses it on the way out: not the node's business
+        started = time.monotonic()
         node.spin_once(0.0)
+        assert time.monotonic() - started < HANG_S, f"case {case} blocked the loop"
     assert os.listdir(tmp_path) == []
     assert WARNINGS.count == warnings
     assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
