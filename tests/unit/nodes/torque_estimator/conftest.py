@@ -4,6 +4,7 @@ metres) with a smooth synthetic motion, and real clips of the data folder (one p
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,19 @@ def make_motion(skeleton: Skeleton, frames: int = 240, rate_hz: float = 120.0,
     root[:, 0] = 0.5 * t[:, 0, 0]
     root[:, 2] = 0.95 + 0.02 * np.sin(2 * np.pi * t[:, 0, 0])
     return root, rotations
+
+
+CHECKOUT = Path(__file__).resolve().parents[4]
+
+
+@pytest.fixture(autouse=True)
+def no_mujoco_log_in_the_checkout() -> Iterator[None]:
+    """MuJoCo's default warning handler appends to MUJOCO_LOG.TXT in the working directory;
+    `mujoco_log.route_warnings` must keep every test of the estimator from writing one."""
+    log = CHECKOUT / "MUJOCO_LOG.TXT"
+    before = log.exists()
+    yield
+    assert before or not log.exists(), f"the test wrote {log}"
 
 
 @pytest.fixture(scope="session")
