@@ -141,10 +141,14 @@ def parse_hierarchy(
 ) -> tuple[BvhHierarchy, int]:
     """Parse ``HIERARCHY ... MOTION``; returns it and the index of the line after ``MOTION``.
 
+    Nesting is followed with a stack of open joints, never by recursion, so a hostile file
+    costs no more than its size.
+
     Raises
     ------
     MocapFormatError
-        With the line and what was expected, for anything malformed.
+        With the line and what was expected, for anything malformed, for more than
+        `MAX_JOINTS` joints, nesting deeper than `MAX_DEPTH` or a joint name used twice.
     """
     end = next((i for i, line in enumerate(lines) if line.strip().upper() == "MOTION"), None)
     if end is None:
