@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nodes.mocap_streamer import load_clip
 from nodes.torque_estimator.mujoco_log import WARNINGS
 from nodes.torque_estimator.node import TorqueEstimatorNode
 from protocol.codec import ProtocolError, encode
@@ -189,11 +190,14 @@ def rss_bytes() -> int:
 
 
 def fuzz(cases: int, seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-         caplog: pytest.LogCaptureFixture) -> None:
+         caplog: pytest.LogCaptureFixture, good: Skeleton | None = None,
+         motion: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    """``cases`` messages mutated from ``good`` (default: the hand-made humanoid) and its
+    120 Hz ``motion`` (root positions (T, 3), rotations (T, J, 4); T >= 40)."""
     monkeypatch.chdir(tmp_path)
     rng = np.random.default_rng(seed)
-    good = make_skeleton()
-    root, rotations = make_motion(good, frames=120)
+    good = make_skeleton() if good is None else good
+    root, rotations = make_motion(good, frames=120) if motion is None else motion
     bus = FakeBus()
     node = TorqueEstimatorNode(port=bus)
     node.start()
@@ -220,8 +224,8 @@ def fuzz(cases: int, seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                 for _ in range(int(rng.integers(1, 8))):
                     bus.inject("/mocap/pose", Pose(
                         skeleton=good.fingerprint(), clip="clip0", frame=frame,
-                        time_ns=round(frame * 1e9 / 120), root_position=root[frame % 120],
-                        rotations=rotations[frame % 120]))
+                        time_ns=round(frame * 1e9 / 120), root_position=root[frame % len(root)],
+                        rotations=rotations[frame % len(root)]))
                     frame += 1
         except ProtocolError:
             continue  # the codec refuses it on the way out: not the node's business
@@ -247,6 +251,17 @@ def fuzz(cases: int, seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 def test_fuzz_a_few_hundred_messages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                      caplog: pytest.LogCaptureFixture) -> None:
     fuzz(300, 0, tmp_path, monkeypatch, caplog)
+
+
+@pytest.mark.slow
+def test_fuzz_a_real_skeleton_with_fingers(data_dir: Path, tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch,
+                                           caplog: pytest.LogCaptureFixture) -> None:
+    """CMU's BVH skeleton: 57 joints with fingers and eyes (rigid small bones)."""
+    clip = load_clip(data_dir / "cmu_bvh/10/10_01.bvh").slice(0, 240)
+    assert clip.rate_hz == 120.0
+    fuzz(3000, 2, tmp_path, monkeypatch, caplog, clip.skeleton,
+         (clip.root_positions, clip.rotations))
 
 
 @pytest.mark.slow
