@@ -92,9 +92,12 @@ class Skeleton:
         """Refuse (``ValueError`` naming the field and joint) what no consumer can use: more
         than `MAX_JOINTS` joints or `MAX_DEPTH` levels, arrays of the wrong shape, a parent
         after its child, non-finite offsets, rest rotations that are not finite unit
-        quaternions, semantic indices out of range, and joint names that are empty,
-        repeated or not printable. The joint count is checked first, so a huge skeleton
-        costs nothing more; the rest is O(J)."""
+        quaternions, semantic indices out of range, joint names that are empty, repeated or
+        not printable, and a name that is not printable (names reach logs and the MJCF).
+        The joint count comes first, so a huge skeleton costs nothing more; the rest is
+        O(J)."""
+        if not self.name.isprintable():
+            raise ValueError(f"Skeleton.name: {self.name!r} must be printable")
         count = len(self.joint_names)
         if not 1 <= count <= MAX_JOINTS:
             raise ValueError(

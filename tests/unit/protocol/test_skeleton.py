@@ -172,6 +172,7 @@ def test_check_accepts_a_valid_tree() -> None:
      r"Skeleton.joint_names: joint 2 \(''\) must be a non-empty printable name"),
     ({"joint_names": ("j0", "j1", "a\x00b", "j3", "j4")}, r"joint 2 \('a\\x00b'\) must be"),
     ({"joint_names": ("j0", "j1", "j2", "j1", "j4")}, r"joint 3 \('j1'\) is repeated"),
+    ({"name": "a\nforged log line"}, r"Skeleton.name: 'a\\nforged log line' must be printable"),
 ])
 def test_check_names_the_field_and_joint(changes: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):

@@ -143,7 +143,8 @@ def mutated(rng: np.random.Generator, good: Skeleton) -> Skeleton:
     parts: dict[str, object] = {f.name: getattr(good, f.name) for f in dataclasses.fields(good)}
     for _ in range(int(rng.integers(1, 4))):
         MUTATIONS[rng.integers(len(MUTATIONS))](rng, parts)
-    parts["name"] = f"fuzz {rng.integers(1 << 30)}"
+    names = [f"fuzz {rng.integers(1 << 30)}", "", "a\nb", "<\"&>", "x" * 5000]
+    parts["name"] = names[rng.integers(len(names))]
     return Skeleton(**parts)  # type: ignore[arg-type]
 
 
