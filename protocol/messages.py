@@ -58,6 +58,16 @@ class Strings:
     length: str
 
 
+MAX_JOINTS = 256
+"""Most joints of a `Skeleton`, end sites included (the shared data has 26 to 57)."""
+
+MAX_DEPTH = 64
+"""Most joints on the path from the root to any joint, both included (the shared data: 11)."""
+
+REST_NORM_TOLERANCE = 1e-6
+"""How far from 1 the norm of a rest rotation quaternion may be."""
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Skeleton:
     """A kinematic tree with a rest pose and the semantic joint map the features need."""
@@ -99,6 +109,165 @@ class Skeleton:
                 f"got {root_positions.shape}"
             )
         return root_positions, rotations
+
+    def check(self) -> None:
+        """Refuse (``ValueError`` naming the field and joint) what no consumer can use: more
+        than `MAX_JOINTS` joints or `MAX_DEPTH` levels, arrays of the wrong shape, a parent
+        after its child, non-finite offsets, rest rotations that are not finite unit
+        quaternions, semantic indices out of range, joint names that are empty, repeated or
+        not printable, and a name that is not printable (names reach logs and the MJCF).
+        The joint count comes first, so a huge skeleton costs nothing more; the rest is
+        O(J)."""
+        if not self.name.isprintable():
+            raise ValueError(f"Skeleton.name: {self.name!r} must be printable")
+        count = len(self.joint_names)
+        if not 1 <= count <= MAX_JOINTS:
+            raise ValueError(
+                f"Skeleton.joint_names: {count} joints, a skeleton has 1 to {MAX_JOINTS}"
+            )
+        for field, shape in (("parents", (count,)), ("offsets", (count, 3)),
+                             ("rest_rotations", (count, 4)),
+                             ("semantic", (len(SEMANTIC_JOINTS),))):
+            array = np.asarray(getattr(self, field))
+            if array.shape != shape:
+                raise ValueError(f"Skeleton.{field}: shape must be {shape}, got {array.shape}")
+        for field in ("parents", "semantic"):
+            if np.asarray(getattr(self, field)).dtype.kind not in "iu":
+                raise ValueError(f"Skeleton.{field}: must be integers")
+        parents = np.asarray(self.parents)
+        if parents[0] != -1:
+            raise ValueError(f"Skeleton.parents: the root's parent must be -1, got {parents[0]}")
+        bad = np.flatnonzero((parents[1:] < 0) | (parents[1:] >= np.arange(1, count))) + 1
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) has parent "
+                f"{parents[j]}, parents must come before their children"
+            )
+        joints_up = self.depths() + 1  # on the path from the root, both ends included
+        bad = np.flatnonzero(joints_up > MAX_DEPTH)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"Skeleton.parents: joint {j} ({self.joint_names[j]!r}) is {joints_up[j]} "
+                f"joints from the root, at most {MAX_DEPTH} are allowed"
+            )
+        offsets = np.asarray(self.offsets, dtype=np.float64)
+        rest = np.asarray(self.rest_rotations, dtype=np.float64)
+        for field, values in (("offsets", offsets), ("rest_rotations", rest)):
+            bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+            if bad.size:
+                j = int(bad[0])
+                raise ValueError(
+                    f"Skeleton.{field}: joint {j} ({self.joint_names[j]!r}) is not finite: "
+                    f"{values[j].tolist()}"
+                )
+        with np.errstate(over="ignore"):
+            norms = np.linalg.norm(rest, axis=1)
+        bad = np.flatnonzero(np.abs(norms - 1.0) > REST_NORM_TOLERANCE)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"Skeleton.rest_rotations: joint {j} ({self.joint_names[j]!r}) has norm "
+                f"{norms[j]:.9g}, must be a unit quaternion"
+            )
+        semantic = np.asarray(self.semantic).tolist()
+        for name, j in zip(SEMANTIC_JOINTS, semantic, strict=True):
+            if not 0 <= j < count:
+                raise ValueError(f"Skeleton.semantic: {name} -> {j}, not one of {count} joints")
+        seen: set[str] = set()
+        for j, name in enumerate(self.joint_names):
+            if not name or not name.isprintable():
+                raise ValueError(
+                    f"Skeleton.joint_names: joint {j} ({name!r}) must be a non-empty printable "
+                    "name"
+                )
+            if name in seen:
+                raise ValueError(f"Skeleton.joint_names: joint {j} ({name!r}) is repeated")
+            seen.add(name)
+
+    # Tree geometry. Every walk is a loop, never a recursion: skeletons come from other
+    # people. The walks rely on ``parents[j] < j`` for j > 0 (the codec checks it on decode;
+    # `ancestors` refuses a chain that breaks it). Frozen with slots, the class has nowhere
+    # to cache: each method costs O(J), and a caller that needs a result often keeps it.
+
+    def children(self) -> tuple[tuple[int, ...], ...]:
+        """Each joint's children in index order: J tuples of joint indices."""
+        kids: list[list[int]] = [[] for _ in range(len(self.parents))]
+        for j, parent in enumerate(np.asarray(self.parents).tolist()):
+            if parent >= 0:
+                kids[parent].append(j)
+        return tuple(tuple(k) for k in kids)
+
+    def ancestors(self, joint: int) -> tuple[int, ...]:
+        """The path to the root: ``joint``, its parent, ..., 0."""
+        parents = np.asarray(self.parents).tolist()
+        chain = [int(joint)]
+        while (parent := parents[chain[-1]]) >= 0:
+            if parent >= chain[-1]:
+                raise ValueError(
+                    f"Skeleton.parents: joint {chain[-1]} has parent {parent}, "
+                    "parents must come before their children"
+                )
+            chain.append(parent)
+        return tuple(chain)
+
+    def common_ancestor(self, a: int, b: int) -> int:
+        """The lowest joint that is an ancestor of (or equal to) both ``a`` and ``b``."""
+        above_a = set(self.ancestors(a))
+        return next(j for j in self.ancestors(b) if j in above_a)
+
+    def descendants(self, joint: int) -> tuple[int, ...]:
+        """``joint`` and every joint below it, breadth first (parents before children)."""
+        kids = self.children()
+        result = [int(joint)]
+        for j in result:
+            result.extend(kids[j])
+        return tuple(result)
+
+    def preorder(self) -> tuple[int, ...]:
+        """Every joint depth first from the root, children in index order (nesting order)."""
+        kids = self.children()
+        order: list[int] = []
+        stack = [0] if len(kids) else []
+        while stack:
+            j = stack.pop()
+            order.append(j)
+            stack.extend(reversed(kids[j]))
+        return tuple(order)
+
+    def depths(self) -> np.ndarray:
+        """``(J,)`` int64, bones between each joint and the root (the root's is 0)."""
+        depth = np.zeros(len(self.parents), dtype=np.int64)
+        for j, parent in enumerate(np.asarray(self.parents).tolist()):
+            if parent >= 0:
+                depth[j] = depth[parent] + 1
+        return depth
+
+    def levels(self) -> tuple[np.ndarray, ...]:
+        """Joint indices (int64, ascending) grouped by depth, root first: one array per depth
+        level, so that level-wise kinematics only ever reads joints already computed."""
+        depth = self.depths()
+        order = np.argsort(depth, kind="stable")
+        counts = np.bincount(depth)
+        return tuple(np.split(order, np.cumsum(counts)[:-1]))
+
+    def root_distances(self, offsets: np.ndarray | None = None) -> np.ndarray:
+        """``(J,)`` float64, metres along the bones from the root to each joint.
+
+        ``offsets`` (J, 3), metres, replaces the skeleton's own rest offsets (e.g. a body
+        scaled to other bone lengths)."""
+        bones = np.asarray(self.offsets if offsets is None else offsets, dtype=np.float64)
+        if bones.shape != (len(self.parents), 3):
+            raise ValueError(
+                f"`offsets` must have shape ({len(self.parents)}, 3), got {bones.shape}"
+            )
+        lengths = [0.0, *np.linalg.norm(bones[1:], axis=1).tolist()]  # the root's is unused
+        distance = [0.0] * len(bones)
+        for j, parent in enumerate(np.asarray(self.parents).tolist()):
+            if parent >= 0:
+                distance[j] = distance[parent] + lengths[j]
+        return np.array(distance, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -36,6 +36,9 @@ API
 ``MocapFormatError(ValueError)``
     ``.path``, ``.line`` (1-based or None), ``.reason``; ``str()`` is ``"file:line: reason"``.
     ``JointMapError`` (a subclass) has ``.missing``, the unresolved semantic joints.
+``limits``
+    What the readers accept (file size and lines, joints, depth, frame time, magnitudes,
+    live-stream lines); beyond it a `MocapFormatError` names the file and line.
 ``resolve_semantic(names, parents, *, joint_map=None)``, ``KNOWN_MAPS``
     The semantic joint map (see ``semantic.py`` for the rules).
 ``Y_UP_TO_Z_UP``
@@ -49,8 +52,9 @@ BVH the joint of that name (``LeftHand``, ``LeftFoot``, ``LeftForeArm``, ``LeftL
 spine joint the arms branch from).
 
 The node (``node.py``, ``torquematch run mocap_streamer``) streams a file, a bag, a live
-BVH broadcast over TCP or another publisher's poses; ``streaming.py`` holds its pure parts
-(playback schedule, incremental BVH parser, reconnecting TCP client, pose validation).
+BVH broadcast over TCP or another publisher's poses, each a `Source` of ``sources.py``;
+``streaming.py`` holds their pure parts (playback schedule, incremental BVH parser,
+reconnecting TCP client, pose validation).
 
 Conventions of the readers: joints are ordered parents first with the root at 0; BVH ``End
 Site`` blocks and the ends of ASF leaf bones are leaf joints ``<name>_end`` with identity

@@ -23,6 +23,7 @@ How the file's conventions become the project's (see `motion` for the glossary):
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,15 @@ from scipy.spatial.transform import Rotation
 from protocol.messages import Skeleton
 
 from .errors import MocapFormatError
+from .limits import (
+    MAX_ABS_VALUE,
+    MAX_DEPTH,
+    MAX_FRAME_JOINTS,
+    MAX_JOINTS,
+    MAX_LENGTH_UNIT,
+    MIN_LENGTH_UNIT,
+    checked,
+)
 from .motion import (
     Y_UP_TO_Z_UP,
     Motion,
@@ -43,6 +53,7 @@ from .semantic import resolve_semantic
 from .units import unit_scale
 
 _ROTATION_DOFS = ("rx", "ry", "rz")
+_FRAME_NUMBER = re.compile(r"-?[0-9]{1,18}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,11 +101,18 @@ def _floats(words: Sequence[str], count: int, *, path: str, line: int, what: str
     if len(words) < count:
         raise MocapFormatError(path, line, f"expected {count} numbers for {what}, got {len(words)}")
     try:
-        return [float(w) for w in words[:count]]
+        values = [float(w) for w in words[:count]]
     except ValueError:
         raise MocapFormatError(
             path, line, f"expected {count} numbers for {what}, got {' '.join(words[:count])!r}"
         ) from None
+    if not all(abs(v) <= MAX_ABS_VALUE for v in values):
+        raise MocapFormatError(
+            path, line,
+            f"expected finite numbers of magnitude at most {MAX_ABS_VALUE:g} for {what}, "
+            f"got {' '.join(words[:count])!r}",
+        )
+    return values
 
 
 def parse_asf(text: str, *, path: Path | str) -> AsfSkeleton:
@@ -128,9 +146,11 @@ def parse_asf(text: str, *, path: Path | str) -> AsfSkeleton:
         if key == "length":
             what = "the length unit"
             length_unit = _floats(words[1:], 1, path=source, line=number, what=what)[0]
-            if not length_unit > 0:
+            if not MIN_LENGTH_UNIT <= length_unit <= MAX_LENGTH_UNIT:
                 raise MocapFormatError(
-                    source, number, f"expected a length unit > 0, got {length_unit}"
+                    source, number,
+                    f"expected a length unit from {MIN_LENGTH_UNIT:g} to {MAX_LENGTH_UNIT:g}, "
+                    f"got {words[1]!r}",
                 )
         elif key == "angle":
             unit = words[1].lower() if len(words) > 1 else ""
@@ -189,6 +209,10 @@ def _parse_bones(block: list[tuple[int, list[str]]], *, path: str) -> list[AsfBo
         if key == "begin":
             if fields is not None:
                 raise MocapFormatError(path, number, "expected 'end' before the next 'begin'")
+            if len(bones) >= MAX_JOINTS:
+                raise MocapFormatError(
+                    path, number, f"the skeleton has more than {MAX_JOINTS} bones (the limit)"
+                )
             fields, begin_line = {}, number
         elif key == "end":
             if fields is None:
@@ -201,11 +225,11 @@ def _parse_bones(block: list[tuple[int, list[str]]], *, path: str) -> list[AsfBo
             fields[key] = (number, words[1:])
     if fields is not None:
         raise MocapFormatError(path, begin_line, "expected 'end' for this bone, the section ends")
-    names = [bone.name for bone in bones]
-    duplicate = next((n for n in names if names.count(n) > 1), None)
-    if duplicate is not None or "root" in names:
-        bone = next(b for b in bones if b.name in (duplicate, "root"))
-        raise MocapFormatError(path, bone.line, f"bone name {bone.name!r} is used twice")
+    seen = {"root"}
+    for bone in bones:
+        if bone.name in seen:
+            raise MocapFormatError(path, bone.line, f"bone name {bone.name!r} is used twice")
+        seen.add(bone.name)
     return bones
 
 
@@ -217,6 +241,8 @@ def _bone(fields: dict[str, tuple[int, list[str]]], *, path: str, line: int) -> 
     if len(name_words) != 1:
         raise MocapFormatError(path, name_line, f"expected one bone name, got {name_words}")
     name = name_words[0]
+    if not name.isprintable():
+        raise MocapFormatError(path, name_line, f"expected a printable bone name, got {name!r}")
     number, words = fields["direction"]
     dx, dy, dz = _floats(words, 3, path=path, line=number, what=f"the direction of {name}")
     norm = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -273,17 +299,33 @@ def _parse_hierarchy(
             parent_of[kid] = parent
         children.setdefault(parent, []).extend(kids)
     order: list[str] = []
-    stack = list(reversed(children.get("root", [])))
+    stack = [(kid, 2) for kid in reversed(children.get("root", []))]     # the root is depth 1
     while stack:
-        bone = stack.pop()
+        bone, depth = stack.pop()
+        kids = children.get(bone, [])
+        if depth + (not kids) > MAX_DEPTH:                  # a leaf bone adds its end joint
+            raise MocapFormatError(
+                path, bones[bone].line,
+                f"bone {bone!r} lies deeper than {MAX_DEPTH} joints from the root (the limit)",
+            )
+        if not kids and f"{bone}_end" in bones:
+            raise MocapFormatError(
+                path, bones[f"{bone}_end"].line,
+                f"bone name {bone}_end is also the end joint of the leaf bone {bone!r}",
+            )
         order.append(bone)
-        stack.extend(reversed(children.get(bone, [])))
+        stack.extend((kid, depth + 1) for kid in reversed(kids))
     orphans = [name for name in bones if name not in parent_of]
     if orphans or len(order) != len(bones):
         raise MocapFormatError(
             path, block[0][0] if block else None,
             "expected every bone under root in :hierarchy; not reached: "
             + ", ".join(orphans or bones),
+        )
+    joints = 1 + len(order) + sum(1 for name in order if not children.get(name))
+    if joints > MAX_JOINTS:
+        raise MocapFormatError(
+            path, None, f"the skeleton has {joints} joints, more than {MAX_JOINTS} (the limit)"
         )
     return order, [parent_of[name] for name in order]
 
@@ -344,14 +386,14 @@ def _parse_amc_fast(
     lines: list[str], start: int, asf: AsfSkeleton
 ) -> tuple[dict[str, np.ndarray], int] | None:
     first = lines[start].split()
-    if len(first) != 1 or not first[0].isdigit():
+    if len(first) != 1 or not _FRAME_NUMBER.fullmatch(first[0]):
         return None
     layout: list[tuple[str, int]] = []
     for line in lines[start + 1:]:
         words = line.split()
         if not words:
             continue
-        if len(words) == 1 and words[0].isdigit():
+        if len(words) == 1 and _FRAME_NUMBER.fullmatch(words[0]):
             break
         layout.append((words[0], len(words) - 1))
     known = {name: len(channels) for name, channels in known_channels(asf).items()}
@@ -379,7 +421,7 @@ def _parse_amc_fast(
         except ValueError:
             return None
         column += 1 + count
-    if not all(np.isfinite(v).all() for v in values.values()):
+    if not all((np.abs(v) <= MAX_ABS_VALUE).all() for v in values.values()):
         return None
     if any(channels and name not in values for name, channels in known_channels(asf).items()):
         return None
@@ -415,7 +457,7 @@ def parse_amc_lines(
         words = lines[index].split()
         if not words:
             continue
-        if len(words) == 1 and words[0].lstrip("-").isdigit():
+        if len(words) == 1 and _FRAME_NUMBER.fullmatch(words[0]):
             if expected_number is not None:
                 close_frame()
                 if int(words[0]) != expected_number + 1:
@@ -451,9 +493,11 @@ def parse_amc_lines(
                 raise MocapFormatError(
                     path, number, f"expected a number for {name} {channel}, got {word!r}"
                 ) from None
-            if not math.isfinite(value):
+            if not abs(value) <= MAX_ABS_VALUE:
                 raise MocapFormatError(
-                    path, number, f"expected a finite number for {name} {channel}, got {word!r}"
+                    path, number,
+                    f"expected a finite number of magnitude at most {MAX_ABS_VALUE:g} for "
+                    f"{name} {channel}, got {word!r}",
                 )
             row.append(value)
         seen.add(name)
@@ -505,7 +549,7 @@ def asf_to_skeleton(
         rest_rotations=rest,
         semantic=semantic,
     )
-    return skeleton, scale
+    return checked(skeleton, path=asf.path), scale
 
 
 def _bone_vector(asf: AsfSkeleton, name: str) -> np.ndarray:
@@ -530,6 +574,12 @@ def amc_to_motion(
     degrees = asf.degrees if amc.degrees is None else amc.degrees
     frames = amc.frames
     joints = len(skeleton.joint_names)
+    if frames * joints > MAX_FRAME_JOINTS:
+        raise MocapFormatError(
+            path, None,
+            f"{frames} frames of {joints} joints are more than {MAX_FRAME_JOINTS} "
+            "frame-joints (the limit)",
+        )
     rotations = np.zeros((frames, joints, 4))
     rotations[..., 0] = 1.0
     position = {n: j for j, n in enumerate(skeleton.joint_names)}

@@ -4,7 +4,7 @@ A ``units`` option is a name of `UNIT_SCALES` (``m``, ``cm``, ``mm``, ``in``, ``
 aliases such as ``metres`` or ``inches``) or a positive number of metres per file unit.
 ASF files state their unit (``:units length 0.45`` -> metres = value * 0.0254 / 0.45, the CMU
 unit); BVH files do not, so `infer_scale` picks the unit that makes the skeleton's standing
-height (`motion.bone_height`) most plausible for a human: the candidate whose height is
+height (`motion.standing_height`) most plausible for a human: the candidate whose height is
 closest, in ratio, to `TYPICAL_HEIGHT_M`. Neighbouring candidates are at least a factor 2.2
 apart (inch and CMU unit), so a skeleton between 1.15 and 2.5 m tall gets the right unit.
 """
@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+
+from .errors import MocapFormatError
 
 UNIT_SCALES: dict[str, float] = {
     "m": 1.0,
@@ -70,19 +72,22 @@ def infer_scale(
 ) -> float:
     """Metres per file unit: from ``units`` when given, else inferred from ``height``.
 
-    ``height`` is the skeleton's `motion.bone_height` in file units.
+    ``height`` is the skeleton's `motion.standing_height` in file units.
 
     Raises
     ------
     ValueError
-        For a bad ``units``, or when ``units`` is None and ``height`` is not positive.
+        For a bad ``units``.
+    MocapFormatError
+        When ``units`` is None and ``height`` is not positive.
     """
     if units is not None:
         return unit_scale(units)
     if not (math.isfinite(height) and height > 0):
-        raise ValueError(
-            f"{source}: cannot infer the length unit of a skeleton of height {height}; "
-            "pass units (e.g. units='cm')"
+        raise MocapFormatError(
+            source, None,
+            f"cannot infer the length unit of a skeleton of height {height}; "
+            "pass units (e.g. units='cm')",
         )
     return min(
         (UNIT_SCALES[name] for name in _INFERRED),

@@ -59,12 +59,12 @@ from .anthropometry import (
     Anatomy,
     SegmentParameters,
     analyse,
-    ancestors,
-    children_of,
-    descendants,
     trunk_length,
     zero_pose,
 )
+from .mujoco_log import route_warnings
+
+route_warnings()  # a body that provokes MuJoCo warnings must not write MUJOCO_LOG.TXT
 
 BODIES: tuple[str, ...] = ("canonical", "actor")
 """The body modes (see the module docstring)."""
@@ -83,6 +83,14 @@ FOOT_REACH = 0.78
 
 _MIN_RADIUS = 0.01
 """Isotropic inertia floor, metres of radius of gyration, so that no moving body is singular."""
+
+MAX_BONE_M = 3.0
+"""Longest bone (offset of a non-root joint), metres (the shared data: 0.49 m). Longer ones
+are refused: the skeleton is not human, or not in metres."""
+
+MIN_SEGMENT_M = 0.02
+"""Shortest thigh, shank, upper arm, forearm (bones along the tree between their joints)
+and trunk (mid-hip to cervicale), metres (the shared data: 0.16 m, a forearm)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -191,11 +199,11 @@ class _Geometry:
         self.skeleton = skeleton
         self.anatomy = anatomy
         self.parents = np.asarray(skeleton.parents)
-        self.children = children_of(self.parents)
+        self.children = skeleton.children()
         self.offsets = offsets
         self.rest = Rotation.from_quat(np.asarray(skeleton.rest_rotations), scalar_first=True)
         self.positions, self.frames = zero_pose(skeleton, offsets)
-        self.chain = _chain_lengths(self.parents, offsets)
+        self.chain = skeleton.root_distances(offsets)
         hips = self.positions[list(anatomy.hip)]
         self.midhip = hips.mean(axis=0)
         self.cervicale = self.positions[anatomy.cervicale]
@@ -207,7 +215,7 @@ class _Geometry:
 
     def carrier(self, joint: int) -> int:
         """The joint itself if it has a body, else its nearest ancestor with one."""
-        return next(j for j in ancestors(self.parents, joint) if self.anatomy.moving[j])
+        return next(j for j in self.skeleton.ancestors(joint) if self.anatomy.moving[j])
 
     def local(self, body: int, point: np.ndarray) -> np.ndarray:
         """A zero-pose world point in the frame of ``body``'s joint."""
@@ -225,8 +233,8 @@ class _Geometry:
 
     def path(self, a: int, b: int) -> list[int]:
         """``a`` and the joints below it on the way to ``b`` (excluding ``b``)."""
-        chain = ancestors(self.parents, b)
-        return chain[1 : chain.index(a) + 1][::-1]
+        chain = self.skeleton.ancestors(b)
+        return list(chain[1 : chain.index(a) + 1][::-1])
 
     def length(self, a: int, b: int) -> float:
         """Bone length along the tree from ``a`` down to its descendant ``b``."""
@@ -244,7 +252,7 @@ class _Geometry:
 
     def spread(self, joint: int) -> np.ndarray:
         """Mean position of a joint's descendants relative to it, in its frame (zero pose)."""
-        below = descendants(self.children, joint)[1:]
+        below = list(self.skeleton.descendants(joint)[1:])
         if not below:
             return np.zeros(3)
         return self.local(joint, self.positions[below].mean(axis=0))
@@ -256,12 +264,12 @@ class _Geometry:
     def foot(self, side: int) -> tuple[int, int]:
         """The toe tip (furthest end site below the ankle) and ball (toe joint, or the tip)."""
         ankle = self.anatomy.ankle[side]
-        below = descendants(self.children, ankle)[1:]
+        below = self.skeleton.descendants(ankle)[1:]
         leaves = [j for j in below if not self.children[j]]
         if not leaves:
             return ankle, ankle
         tip = max(leaves, key=lambda j: self.chain[j])
-        on_path = [j for j in ancestors(self.parents, tip) if j in below and self.children[j]]
+        on_path = [j for j in self.skeleton.ancestors(tip) if j in below and self.children[j]]
         return tip, (on_path[-1] if on_path else tip)
 
     def foot_line(self, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -280,21 +288,44 @@ class _Geometry:
         return axis, -(1.0 - FOOT_REACH) * length * axis, ball_point, length
 
 
-def _chain_lengths(parents: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    lengths = np.linalg.norm(offsets, axis=1)
-    distance = np.zeros(len(parents))
-    for j, parent in enumerate(parents.tolist()):
-        if parent >= 0:
-            distance[j] = distance[parent] + lengths[j]
-    return distance
+def _check_bones(skeleton: Skeleton) -> None:
+    """Refuse (``ValueError``) a bone longer than `MAX_BONE_M`."""
+    with np.errstate(over="ignore"):
+        bones = np.linalg.norm(np.asarray(skeleton.offsets)[1:], axis=1)
+    if bones.size and float(bones.max()) > MAX_BONE_M:
+        j = int(np.argmax(bones)) + 1
+        raise ValueError(
+            f"skeleton {skeleton.name!r}: the bone to {skeleton.joint_names[j]} is "
+            f"{bones[j - 1]:.4g} m, at most {MAX_BONE_M} m (offsets are in metres)"
+        )
 
 
-def _canonical_offsets(
-    skeleton: Skeleton, anatomy: Anatomy, sex: str
-) -> tuple[np.ndarray, float]:
-    """Bone offsets scaled to de Leva's mean segment lengths, and the root position scale."""
+def _check_segments(geo: _Geometry) -> None:
+    """Refuse (``ValueError``) a limb segment or trunk shorter than `MIN_SEGMENT_M` on the
+    skeleton's own offsets, before anything is scaled by them."""
+    skeleton, anatomy = geo.skeleton, geo.anatomy
+    segments = {"trunk": geo.trunk_length}
+    for side, prefix in enumerate("lr"):
+        for kind, (a, b) in {
+            "thigh": (anatomy.hip[side], anatomy.knee[side]),
+            "shank": (anatomy.knee[side], anatomy.ankle[side]),
+            "upper_arm": (anatomy.shoulder[side], anatomy.elbow[side]),
+            "forearm": (anatomy.elbow[side], anatomy.wrist[side]),
+        }.items():
+            segments[f"{prefix}_{kind}"] = geo.length(a, b)
+    for name, length in segments.items():
+        if not length >= MIN_SEGMENT_M:
+            raise ValueError(
+                f"skeleton {skeleton.name!r}: the {name} is {length:.4g} m long, "
+                f"at least {MIN_SEGMENT_M} m"
+            )
+
+
+def _canonical_offsets(geo: _Geometry, sex: str) -> tuple[np.ndarray, float]:
+    """Bone offsets scaled to de Leva's mean segment lengths, and the root position scale,
+    from the geometry of the skeleton's own offsets."""
+    skeleton, anatomy = geo.skeleton, geo.anatomy
     table = DE_LEVA[sex]
-    geo = _Geometry(skeleton, anatomy, np.asarray(skeleton.offsets, dtype=np.float64))
     trunk = trunk_length(sex) / max(geo.trunk_length, 1e-3)
     scale_of = {"trunk": trunk, "lower_trunk": trunk, "upper_trunk": trunk, "head": trunk}
     legs = []
@@ -579,8 +610,15 @@ def _write_mjcf(
         "  <worldbody>",
     ]
 
-    def body(j: int, depth: int) -> None:
-        pad = "  " * depth
+    open_bodies: list[int] = []  # the bodies enclosing the next one, outermost first
+    for j in skeleton.preorder():
+        if not geo.anatomy.moving[j]:
+            continue
+        while open_bodies and open_bodies[-1] != geo.parents[j]:
+            open_bodies.pop()
+            lines.append(f"{'  ' * (2 + len(open_bodies))}</body>")
+        pad = "  " * (2 + len(open_bodies))
+        open_bodies.append(j)
         name = quoteattr(skeleton.joint_names[j])
         pos = geo.offsets[j] if geo.parents[j] >= 0 else np.zeros(3)
         rest = np.asarray(skeleton.rest_rotations[j], dtype=np.float64)
@@ -604,12 +642,9 @@ def _write_mjcf(
                 )
         for site, where in sites.get(j, []):
             lines.append(f'{pad}  <site name={quoteattr(site)} pos="{_fmt(where)}" size="0.01"/>')
-        for k in geo.children[j]:
-            if geo.anatomy.moving[k]:
-                body(k, depth + 1)
-        lines.append(f"{pad}</body>")
-
-    body(0, 2)
+    while open_bodies:
+        open_bodies.pop()
+        lines.append(f"{'  ' * (2 + len(open_bodies))}</body>")
     lines += ["  </worldbody>", "</mujoco>", ""]
     return "\n".join(lines)
 
@@ -620,10 +655,13 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
     Raises
     ------
     ValueError
-        If the skeleton's semantic joints do not form a humanoid (see `anthropometry.analyse`)
-        or MuJoCo rejects the model.
+        Before any MuJoCo work, if the skeleton fails `Skeleton.check` (size, depth, tree,
+        finite numbers, names), its semantic joints do not form a humanoid (see
+        `anthropometry.analyse`), or a bone or segment is out of `MAX_BONE_M` /
+        `MIN_SEGMENT_M`; after, if MuJoCo rejects the model.
     """
     config = BodyConfig() if config is None else config
+    skeleton.check()
     skeleton = dataclasses.replace(
         skeleton,
         parents=np.array(skeleton.parents, dtype=np.int32),
@@ -631,12 +669,15 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
         rest_rotations=np.array(skeleton.rest_rotations, dtype=np.float64),
         semantic=np.array(skeleton.semantic, dtype=np.int32),
     )
+    _check_bones(skeleton)
     anatomy = analyse(skeleton)
+    geo = _Geometry(skeleton, anatomy, np.asarray(skeleton.offsets))
+    _check_segments(geo)
     if config.body == "canonical":
-        offsets, root_scale = _canonical_offsets(skeleton, anatomy, config.sex)
+        offsets, root_scale = _canonical_offsets(geo, config.sex)
+        geo = _Geometry(skeleton, anatomy, offsets)
     else:
-        offsets, root_scale = np.array(skeleton.offsets, dtype=np.float64), 1.0
-    geo = _Geometry(skeleton, anatomy, offsets)
+        offsets, root_scale = np.array(skeleton.offsets), 1.0
     items, masses, points = _segment_items(geo, config)
     inertials = {j: _combine(parts) for j, parts in items.items()}
 
@@ -678,12 +719,9 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
         [find(mujoco.mjtObj.mjOBJ_BODY, names[c.joint]) for c in contacts], dtype=np.int64
     )
     in_subtree = np.zeros((len(balls), len(contacts)), dtype=bool)
-    for c, b in enumerate(contact_body.tolist()):
-        chain = set()
-        while b > 0:
-            chain.add(b)
-            b = int(model.body_parentid[b])
-        in_subtree[:, c] = [int(k) in chain for k in ball_body.tolist()]
+    for c, contact in enumerate(contacts):
+        chain = set(skeleton.ancestors(contact.joint))
+        in_subtree[:, c] = [j in chain for j in balls]
     root_rotation = geo.frames[0].as_matrix()
     return BodyModel(
         skeleton=skeleton,

@@ -3,6 +3,8 @@ metres) with a smooth synthetic motion, and real clips of the data folder (one p
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +66,21 @@ def make_skeleton(root_rest: Rotation | None = None) -> Skeleton:
                     rest_rotations=rest, semantic=semantic)
 
 
+def chain_under(skeleton: Skeleton, joint: int, extra: int) -> Skeleton:
+    """``skeleton`` with a chain of ``extra`` 1 cm bones added below joint ``joint``."""
+    count = len(skeleton.joint_names)
+    parents = np.concatenate([skeleton.parents, np.arange(count - 1, count + extra - 1)])
+    parents[count] = joint
+    return dataclasses.replace(
+        skeleton, name=f"{skeleton.name} + {extra}",
+        joint_names=(*skeleton.joint_names, *(f"link{i}" for i in range(extra))),
+        parents=parents.astype(np.int32),
+        offsets=np.concatenate([skeleton.offsets, np.tile([0.0, 0.0, 0.01], (extra, 1))]),
+        rest_rotations=np.concatenate([skeleton.rest_rotations,
+                                       np.tile([1.0, 0.0, 0.0, 0.0], (extra, 1))]),
+    )
+
+
 def make_motion(skeleton: Skeleton, frames: int = 240, rate_hz: float = 120.0,
                 seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Smooth joint rotations (< 0.3 rad at < 1.5 Hz) and a slowly moving root."""
@@ -82,6 +99,19 @@ def make_motion(skeleton: Skeleton, frames: int = 240, rate_hz: float = 120.0,
     root[:, 0] = 0.5 * t[:, 0, 0]
     root[:, 2] = 0.95 + 0.02 * np.sin(2 * np.pi * t[:, 0, 0])
     return root, rotations
+
+
+CHECKOUT = Path(__file__).resolve().parents[4]
+
+
+@pytest.fixture(autouse=True)
+def no_mujoco_log_in_the_checkout() -> Iterator[None]:
+    """MuJoCo's default warning handler appends to MUJOCO_LOG.TXT in the working directory;
+    `mujoco_log.route_warnings` must keep every test of the estimator from writing one."""
+    log = CHECKOUT / "MUJOCO_LOG.TXT"
+    before = log.exists()
+    yield
+    assert before or not log.exists(), f"the test wrote {log}"
 
 
 @pytest.fixture(scope="session")
