@@ -40,6 +40,7 @@ from tools.launch_engine.supervisor import ProcessSpec, Supervisor
 logger = logging.getLogger(__name__)
 
 BUS_READY_TIMEOUT_S = 5.0
+MAX_PRINTED_PROBLEMS = 100
 _ASSIGNMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_]*):=(.*)\Z", re.DOTALL)
 
 
@@ -157,8 +158,11 @@ def main(args: argparse.Namespace) -> int:
         endpoints = (BusEndpoints.parse(args.bus) if args.bus
                      else BusEndpoints.from_environment())
     except LaunchError as error:
-        for problem in error.problems:
+        for problem in error.problems[:MAX_PRINTED_PROBLEMS]:
             print(f"error: {problem}", file=sys.stderr)
+        if len(error.problems) > MAX_PRINTED_PROBLEMS:
+            print(f"error: {args.file}: {len(error.problems) - MAX_PRINTED_PROBLEMS} more "
+                  "problem(s) not shown", file=sys.stderr)
         return 2
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
-import yaml
+from yaml.constructor import SafeConstructor
 
-from tools.launch_engine.errors import LaunchError, Problem
+from tools.launch_engine.errors import LaunchError, LaunchLimitError, Problem
+from tools.launch_engine.limits import MAX_INCLUDES, MAX_NODES, MAX_VALUE_CHARS
 from tools.launch_engine.substitutions import Text, perform
 
 if TYPE_CHECKING:
@@ -64,10 +65,14 @@ class LaunchGraph:
     nodes: tuple[NodeSpec, ...]
 
 
+_BOOL = re.compile(r"yes|Yes|YES|no|No|NO|true|True|TRUE|false|False|FALSE|on|On|ON|off|Off|OFF")
+"""YAML 1.1 booleans, as PyYAML's safe loader resolves them."""
+
+
 def parse_bool(text: str) -> bool | None:
     """``text`` as a YAML boolean (``true``, ``False``...), or ``None`` if it is not one."""
-    value = yaml.safe_load(text) if text.strip() else None
-    return value if isinstance(value, bool) else None
+    word = text.strip()
+    return SafeConstructor.bool_values[word.lower()] if _BOOL.fullmatch(word) else None
 
 
 def join_namespace(outer: str, inner: str) -> str:
@@ -115,19 +120,44 @@ class LaunchContext:
     packages: Collection[str]           # node packages that exist under nodes/
     nodes: list[NodeSpec] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
+    includes: int = 0                   # include actions resolved so far
 
     def perform(self, text: Text, scope: Scope, entity: Entity, attribute: str) -> str:
-        """Perform ``text`` in ``scope``, as an error of ``entity``'s ``attribute`` if it fails."""
+        """Perform ``text`` in ``scope``, as an error of ``entity``'s ``attribute`` if it fails
+        or is longer than ``MAX_VALUE_CHARS``."""
         try:
-            return perform(text, variables=scope.variables, environ=self.environ)
+            value = perform(text, variables=scope.variables, environ=self.environ)
         except ValueError as error:
             raise entity.error(str(error), attribute=attribute) from error
+        if len(value) > MAX_VALUE_CHARS:
+            raise entity.error(f"is {len(value)} characters once substituted; the limit is "
+                               f"{MAX_VALUE_CHARS}", attribute=attribute)
+        return value
+
+    def add_node(self, node: NodeSpec, entity: Entity) -> None:
+        """Add ``node`` to the graph, refusing the node past ``MAX_NODES``."""
+        if len(self.nodes) >= MAX_NODES:
+            raise LaunchLimitError(entity.error(
+                f"is node number {MAX_NODES + 1}; a launch graph has at most {MAX_NODES} nodes"
+            ).problems)
+        self.nodes.append(node)
+
+    def count_include(self, entity: Entity) -> None:
+        """Count one resolved ``include``, refusing the one past ``MAX_INCLUDES``."""
+        self.includes += 1
+        if self.includes > MAX_INCLUDES:
+            raise LaunchLimitError(entity.error(
+                f"is include number {self.includes}; a launch description resolves at most "
+                f"{MAX_INCLUDES} includes", attribute="file",
+            ).problems)
 
     def resolve_all(self, actions: list[Action], scope: Scope) -> Scope:
         """Resolve ``actions`` in order, collecting problems instead of stopping at the first."""
         for action in actions:
             try:
                 scope = action.resolve(self, scope)
+            except LaunchLimitError:
+                raise
             except LaunchError as error:
                 self.problems.extend(error.problems)
         return scope

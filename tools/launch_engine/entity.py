@@ -1,7 +1,8 @@
 """The YAML side of a launch file: entities that remember where they are written.
 
-A launch file is loaded with PyYAML's safe composer, which keeps each node's position, so
-every attribute error can say file, line, entity and attribute. An ``Entity`` wraps one
+A launch file is composed by a PyYAML safe loader that keeps each node's position, so
+every attribute error can say file, line, entity and attribute, and that refuses anchors,
+aliases and deep nesting (``limits``) before they can cost memory or time. An ``Entity`` wraps one
 mapping (an action such as ``node:``, or an item of a list attribute such as a ``param``);
 actions read their attributes through it and then call ``check_unknown`` so that a
 misspelt attribute is an error rather than silently ignored.
@@ -9,12 +10,13 @@ misspelt attribute is an error rather than silently ignored.
 
 from __future__ import annotations
 
-from typing import TextIO
+from collections.abc import Mapping
 
 import yaml
 from yaml.constructor import ConstructorError, SafeConstructor
 
 from tools.launch_engine.errors import LaunchError, Problem
+from tools.launch_engine.limits import MAX_YAML_DEPTH
 from tools.launch_engine.substitutions import Literal, Text, parse_text
 
 Scalar = str | int | float | bool
@@ -30,8 +32,46 @@ def scalar_text(value: Scalar) -> str:
     return str(value)
 
 
+_UNREADABLE = (ConstructorError, ValueError, OverflowError)
+"""What constructing a scalar may raise: a bad tag, an int beyond Python's digit limit, an
+impossible date."""
+
+
 def _construct_scalar(node: yaml.Node) -> object:
     return SafeConstructor().construct_object(node, deep=True)
+
+
+class _Refused(yaml.MarkedYAMLError):
+    """YAML that is valid but not allowed in a launch file; ``problem`` says why."""
+
+
+class _LaunchLoader(yaml.SafeLoader):
+    """The safe loader, refusing anchors, aliases and nesting deeper than ``MAX_YAML_DEPTH``
+    as it composes (so neither recursion nor alias expansion can run away)."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node | None:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            raise _Refused(problem=f"uses the alias '*{event.anchor}'; anchors and aliases are "
+                                   "not allowed in launch files", problem_mark=event.start_mark)
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            raise _Refused(problem=f"defines the anchor '&{anchor}'; anchors and aliases are "
+                                   "not allowed in launch files", problem_mark=event.start_mark)
+        if not isinstance(event, yaml.CollectionStartEvent):
+            return super().compose_node(parent, index)
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise _Refused(problem=f"nests collections deeper than {MAX_YAML_DEPTH} levels",
+                               problem_mark=event.start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
 
 
 class Entity:
@@ -64,7 +104,7 @@ class Entity:
             try:
                 key = (_construct_scalar(key_node) if isinstance(key_node, yaml.ScalarNode)
                        else None)
-            except ConstructorError:
+            except _UNREADABLE:
                 key = None
             if not isinstance(key, str):
                 written = key_node.value if isinstance(key_node, yaml.ScalarNode) else key_node.id
@@ -122,6 +162,8 @@ class Entity:
             value = _construct_scalar(node)
         except ConstructorError as error:
             raise self.error(f"cannot be read: {error.problem}", attribute=name) from error
+        except (ValueError, OverflowError) as error:
+            raise self.error(f"cannot be read: {error}", attribute=name) from error
         if not isinstance(value, str | int | float | bool):
             raise self.error(
                 f"must be a string, number or boolean, got {type(value).__name__}", attribute=name
@@ -188,13 +230,17 @@ class Entity:
         where = f"{self.label}: attribute '{name}'"
         return actions_of(self._values[name], file=self.file, where=where)
 
-    def check_unknown(self, known: tuple[str, ...]) -> None:
-        """Raise if the entity has attributes no one read: they are misspelt or unsupported."""
+    def check_unknown(self, known: tuple[str, ...], *,
+                      hints: Mapping[str, str] | None = None) -> None:
+        """Raise, naming each, if the entity has attributes no one read: they are misspelt or
+        unsupported. ``hints`` gives a better message for attributes often written by mistake."""
         unknown = [key for key in self._values if key not in self._used]
         if unknown:
-            key = unknown[0]
-            raise self.error(f"is not known; {self.type_name} takes {', '.join(known)}",
-                             attribute=key)
+            takes = f"is not known; {self.type_name} takes {', '.join(known)}"
+            raise LaunchError([
+                problem for key in unknown
+                for problem in self.error((hints or {}).get(key, takes), attribute=key).problems
+            ])
 
 
 def actions_of(node: yaml.Node, *, file: str, where: str) -> list[Entity]:
@@ -206,28 +252,40 @@ def actions_of(node: yaml.Node, *, file: str, where: str) -> list[Entity]:
             message="must be a list of actions such as '- node: {...}'",
         )])
     entities = []
+    problems = []
     for item in node.value:
         item_line = item.start_mark.line + 1
         if not isinstance(item, yaml.MappingNode) or len(item.value) != 1:
-            raise LaunchError([Problem(
+            problems.append(Problem(
                 file=file, line=item_line, entity=where, attribute="",
                 message="each action is a mapping with one key, such as '- node: {...}'",
-            )])
+            ))
+            continue
         ((key_node, value_node),) = item.value
-        type_name = key_node.value if isinstance(key_node, yaml.ScalarNode) else repr(key_node)
+        type_name = (key_node.value if isinstance(key_node, yaml.ScalarNode)
+                     else f"<{key_node.id}>")
         if not isinstance(value_node, yaml.MappingNode):
-            raise LaunchError([Problem(
+            problems.append(Problem(
                 file=file, line=item_line, entity=type_name, attribute="",
                 message="its attributes must be a mapping",
-            )])
+            ))
+            continue
         entities.append(Entity(value_node, type_name=type_name, file=file, line=item_line))
+    if problems:
+        raise LaunchError(problems)
     return entities
 
 
-def load_actions(stream: TextIO | str, *, file: str) -> list[Entity]:
+def load_actions(text: str, *, file: str) -> list[Entity]:
     """The top-level actions of a launch file's text (``launch:`` then a list of actions)."""
+    loader = _LaunchLoader(text)
     try:
-        root = yaml.compose(stream, Loader=yaml.SafeLoader)
+        root = loader.get_single_node()
+    except _Refused as error:
+        line = error.problem_mark.line + 1 if error.problem_mark is not None else 0
+        raise LaunchError([Problem(
+            file=file, line=line, entity="launch", attribute="", message=str(error.problem),
+        )]) from error
     except yaml.MarkedYAMLError as error:
         mark = error.problem_mark or error.context_mark
         line = mark.line + 1 if mark is not None else 0
@@ -239,6 +297,8 @@ def load_actions(stream: TextIO | str, *, file: str) -> list[Entity]:
         raise LaunchError([Problem(
             file=file, line=0, entity="launch", attribute="", message=f"is not valid YAML: {error}",
         )]) from error
+    finally:
+        loader.dispose()
     keys = (
         [key.value for key, _ in root.value if isinstance(key, yaml.ScalarNode)]
         if isinstance(root, yaml.MappingNode) else []

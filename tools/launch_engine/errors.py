@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
+
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -29,3 +33,34 @@ class LaunchError(ValueError):
             raise ValueError("LaunchError needs at least one problem")
         self.problems = tuple(problems)
         super().__init__("\n".join(str(problem) for problem in self.problems))
+
+
+class LaunchLimitError(LaunchError):
+    """A launch description exceeds one of the documented limits (``limits``); resolution
+    stops at once instead of collecting more problems."""
+
+
+class Collector:
+    """Gathers the problems of several checks so that each is reported, not only the first."""
+
+    def __init__(self) -> None:
+        self.problems: list[Problem] = []
+
+    def attempt(self, check: Callable[[], _T]) -> _T | None:
+        """``check()``, or ``None`` with its problems kept if it raises ``LaunchError``."""
+        try:
+            return check()
+        except LaunchLimitError:
+            raise
+        except LaunchError as error:
+            self.problems.extend(error.problems)
+            return None
+
+    def add(self, error: LaunchError) -> None:
+        """Keep the problems of ``error``."""
+        self.problems.extend(error.problems)
+
+    def raise_if_any(self) -> None:
+        """Raise one ``LaunchError`` with everything gathered, if anything was."""
+        if self.problems:
+            raise LaunchError(self.problems)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import stat
 from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Protocol
@@ -19,7 +20,8 @@ from tools.launch_engine.actions.include import IncludeAction
 from tools.launch_engine.actions.node import NodeAction
 from tools.launch_engine.context import Action, LaunchContext, LaunchGraph, NodeSpec, Scope
 from tools.launch_engine.entity import Entity, load_actions
-from tools.launch_engine.errors import LaunchError, Problem
+from tools.launch_engine.errors import LaunchError, LaunchLimitError, Problem
+from tools.launch_engine.limits import MAX_FILE_BYTES
 
 
 class _ActionType(Protocol):
@@ -56,6 +58,30 @@ def declared_arguments(actions: Collection[Action]) -> Iterator[DeclareArgument]
             yield from declared_arguments(action.children)
 
 
+def read_launch_file(path: Path) -> str:
+    """The text of the launch file at ``path``: a regular file of at most ``MAX_FILE_BYTES``
+    bytes of UTF-8 (a FIFO or device such as ``/dev/zero`` is refused, never read).
+
+    Raises
+    ------
+    OSError
+        If it cannot be opened or read.
+    ValueError
+        If it is not a regular file, is too large or is not UTF-8.
+    """
+    descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    with os.fdopen(descriptor, "rb") as file:
+        if not stat.S_ISREG(os.fstat(descriptor).st_mode):
+            raise ValueError("not a regular file")
+        data = file.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise ValueError(f"larger than {MAX_FILE_BYTES} bytes, the limit of a launch file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ValueError(f"not UTF-8 text ({error.reason} at byte {error.start})") from error
+
+
 class Parser:
     """Reads launch files into actions (each file once) and checks their arguments."""
 
@@ -84,6 +110,12 @@ class Parser:
 
     def parse_text(self, text: str, *, file: str) -> list[Action]:
         """The actions of a launch file's text; ``file`` names it in messages."""
+        size = len(text.encode("utf-8", "surrogatepass"))
+        if size > MAX_FILE_BYTES:
+            raise LaunchError([Problem(
+                file=file, line=0, entity="launch", attribute="",
+                message=f"is {size} bytes; a launch file has at most {MAX_FILE_BYTES}",
+            )])
         return self.parse_actions(load_actions(text, file=file))
 
     def parse_file(self, path: Path, *, entity: Entity | None = None) -> list[Action]:
@@ -91,8 +123,8 @@ class Parser:
         (the include that names it) if given."""
         if path not in self._files:
             try:
-                text = path.read_text(encoding="utf-8")
-            except (OSError, UnicodeDecodeError) as error:
+                text = read_launch_file(path)
+            except (OSError, ValueError) as error:
                 message = f"cannot read {path}: {error}"
                 if entity is not None:
                     raise entity.error(message, attribute="file") from error
@@ -162,7 +194,10 @@ def _resolve(
     )
     scope = Scope(file=Path(file).resolve(), given=dict(arguments), variables={}, namespace="/",
                   includes=())
-    final = context.resolve_all(actions, scope)
+    try:
+        final = context.resolve_all(actions, scope)
+    except LaunchLimitError as error:
+        raise LaunchLimitError([*context.problems, *error.problems]) from error
     problems = context.problems + _check_unique(context.nodes)
     if problems:
         raise LaunchError(problems)

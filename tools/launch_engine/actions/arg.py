@@ -8,10 +8,12 @@ declared, ``$(var name)`` refers to it in the actions that follow.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import TYPE_CHECKING
 
 from tools.launch_engine.context import NAME, LaunchContext, Scope
 from tools.launch_engine.entity import Entity
+from tools.launch_engine.errors import Collector
 from tools.launch_engine.substitutions import Text
 
 if TYPE_CHECKING:
@@ -31,14 +33,17 @@ class DeclareArgument:
 
     @classmethod
     def parse(cls, entity: Entity, parser: Parser) -> DeclareArgument:
-        name = entity.string("name")
-        if not NAME.match(name):
-            raise entity.error(f"must be a name (letters, digits, '_'), got {name!r}",
-                               attribute="name")
-        default = entity.optional_text("default")
-        description = entity.optional_string("description") or ""
-        entity.check_unknown(_ATTRIBUTES)
-        return cls(entity=entity, name=name, default=default, description=description)
+        problems = Collector()
+        name = problems.attempt(partial(entity.string, "name"))
+        if name is not None and not NAME.match(name):
+            problems.add(entity.error(f"must be a name (letters, digits, '_'), got {name!r}",
+                                      attribute="name"))
+        default = problems.attempt(partial(entity.optional_text, "default"))
+        description = problems.attempt(partial(entity.optional_string, "description"))
+        problems.attempt(partial(entity.check_unknown, _ATTRIBUTES))
+        problems.raise_if_any()
+        return cls(entity=entity, name=name or "", default=default,
+                   description=description or "")
 
     def resolve(self, context: LaunchContext, scope: Scope) -> Scope:
         if self.name in scope.variables:

@@ -10,6 +10,7 @@ exits, after ``respawn_delay`` seconds (default 0).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING
 
 from tools.launch_engine.context import (
@@ -22,6 +23,7 @@ from tools.launch_engine.context import (
     parse_bool,
 )
 from tools.launch_engine.entity import Entity
+from tools.launch_engine.errors import Collector
 from tools.launch_engine.substitutions import Text
 
 if TYPE_CHECKING:
@@ -49,20 +51,24 @@ class Remap:
 
 
 def _parse_parameter(entity: Entity) -> Parameter:
-    name = entity.string("name")
-    if not NAME.match(name):
-        raise entity.error(f"must be a parameter name (letters, digits, '_'), got {name!r}",
-                           attribute="name")
-    value = entity.text("value")
-    entity.check_unknown(("name", "value"))
-    return Parameter(entity=entity, name=name, value=value)
+    problems = Collector()
+    name = problems.attempt(partial(entity.string, "name"))
+    if name is not None and not NAME.match(name):
+        problems.add(entity.error(
+            f"must be a parameter name (letters, digits, '_'), got {name!r}", attribute="name"))
+    value = problems.attempt(partial(entity.text, "value"))
+    problems.attempt(partial(entity.check_unknown, ("name", "value")))
+    problems.raise_if_any()
+    return Parameter(entity=entity, name=name or "", value=value or ())
 
 
 def _parse_remap(entity: Entity) -> Remap:
-    source = entity.text("from")
-    target = entity.text("to")
-    entity.check_unknown(("from", "to"))
-    return Remap(entity=entity, source=source, target=target)
+    problems = Collector()
+    source = problems.attempt(partial(entity.text, "from"))
+    target = problems.attempt(partial(entity.text, "to"))
+    problems.attempt(partial(entity.check_unknown, ("from", "to")))
+    problems.raise_if_any()
+    return Remap(entity=entity, source=source or (), target=target or ())
 
 
 def _parse_delay(text: str) -> float | None:
@@ -94,76 +100,107 @@ class NodeAction:
 
     @classmethod
     def parse(cls, entity: Entity, parser: Parser) -> NodeAction:
-        exec_text = entity.text("exec")
-        params = tuple(_parse_parameter(item) for item in entity.get_entities("param"))
+        problems = Collector()
+        exec_text = problems.attempt(partial(entity.text, "exec"))
+        params: list[Parameter] = []
         seen: dict[str, Parameter] = {}
-        for param in params:
+        for item in problems.attempt(partial(entity.get_entities, "param")) or ():
+            param = problems.attempt(partial(_parse_parameter, item))
+            if param is None:
+                continue
             if param.name in seen:
-                raise param.entity.error(
+                problems.add(param.entity.error(
                     f"parameter {param.name!r} is set twice (first at line "
                     f"{seen[param.name].entity.line})", attribute="name",
-                )
+                ))
             seen[param.name] = param
-        action = cls(
-            entity=entity,
-            exec=exec_text,
-            name=entity.optional_text("name"),
-            namespace=entity.optional_text("namespace"),
-            params=params,
-            remaps=tuple(_parse_remap(item) for item in entity.get_entities("remap")),
-            respawn=entity.optional_text("respawn"),
-            respawn_delay=entity.optional_text("respawn_delay"),
-        )
-        entity.check_unknown(_ATTRIBUTES)
-        return action
+            params.append(param)
+        remaps = [remap for item in problems.attempt(partial(entity.get_entities, "remap")) or ()
+                  if (remap := problems.attempt(partial(_parse_remap, item))) is not None]
+        name = problems.attempt(partial(entity.optional_text, "name"))
+        namespace = problems.attempt(partial(entity.optional_text, "namespace"))
+        respawn = problems.attempt(partial(entity.optional_text, "respawn"))
+        respawn_delay = problems.attempt(partial(entity.optional_text, "respawn_delay"))
+        problems.attempt(partial(entity.check_unknown, _ATTRIBUTES))
+        problems.raise_if_any()
+        return cls(entity=entity, exec=exec_text or (), name=name, namespace=namespace,
+                   params=tuple(params), remaps=tuple(remaps), respawn=respawn,
+                   respawn_delay=respawn_delay)
 
-    def resolve(self, context: LaunchContext, scope: Scope) -> Scope:
-        entity = self.entity
-        exec_name = context.perform(self.exec, scope, entity, "exec")
+    def _resolve_exec(self, context: LaunchContext, scope: Scope) -> str:
+        exec_name = context.perform(self.exec, scope, self.entity, "exec")
         if exec_name not in context.packages:
             known = ", ".join(sorted(context.packages)) or "none"
-            raise entity.error(f"{exec_name!r} is not a node package under nodes/ (there are: "
-                               f"{known})", attribute="exec")
-        name = exec_name if self.name is None else context.perform(self.name, scope, entity, "name")
+            raise self.entity.error(f"{exec_name!r} is not a node package under nodes/ (there "
+                                    f"are: {known})", attribute="exec")
+        return exec_name
+
+    def _resolve_name(self, context: LaunchContext, scope: Scope, exec_name: str) -> str:
+        if self.name is None:
+            return exec_name
+        name = context.perform(self.name, scope, self.entity, "name")
         if not NAME.match(name):
-            raise entity.error(f"must be a node name (letters, digits, '_'), got {name!r}",
-                               attribute="name")
-        namespace = scope.namespace
-        if self.namespace is not None:
-            inner = context.perform(self.namespace, scope, entity, "namespace")
-            if (why := check_namespace(inner)) is not None:
-                raise entity.error(why, attribute="namespace")
-            namespace = join_namespace(scope.namespace, inner)
-        respawn = False
-        if self.respawn is not None:
-            text = context.perform(self.respawn, scope, entity, "respawn")
-            parsed = parse_bool(text)
-            if parsed is None:
-                raise entity.error(f"must be true or false, got {text!r}", attribute="respawn")
-            respawn = parsed
-        delay = 0.0
-        if self.respawn_delay is not None:
-            text = context.perform(self.respawn_delay, scope, entity, "respawn_delay")
-            parsed_delay = _parse_delay(text)
-            if parsed_delay is None:
-                raise entity.error(f"must be a number of seconds >= 0, got {text!r}",
-                                   attribute="respawn_delay")
-            delay = parsed_delay
-        params = tuple(
-            (param.name, context.perform(param.value, scope, param.entity, "value"))
-            for param in self.params
-        )
-        remaps = []
-        for remap in self.remaps:
-            pair = (context.perform(remap.source, scope, remap.entity, "from"),
-                    context.perform(remap.target, scope, remap.entity, "to"))
-            for attribute, topic in zip(("from", "to"), pair, strict=True):
-                if (why := _check_topic(topic)) is not None:
-                    raise remap.entity.error(why, attribute=attribute)
-            remaps.append(pair)
-        context.nodes.append(NodeSpec(
-            exec=exec_name, name=name, namespace=namespace, params=params,
-            remaps=tuple(remaps), respawn=respawn, respawn_delay=delay,
-            origin=f"{entity.file}:{entity.line}",
-        ))
+            raise self.entity.error(f"must be a node name (letters, digits, '_'), got {name!r}",
+                                    attribute="name")
+        return name
+
+    def _resolve_namespace(self, context: LaunchContext, scope: Scope) -> str:
+        if self.namespace is None:
+            return scope.namespace
+        inner = context.perform(self.namespace, scope, self.entity, "namespace")
+        if (why := check_namespace(inner)) is not None:
+            raise self.entity.error(why, attribute="namespace")
+        return join_namespace(scope.namespace, inner)
+
+    def _resolve_respawn(self, context: LaunchContext, scope: Scope) -> bool:
+        if self.respawn is None:
+            return False
+        text = context.perform(self.respawn, scope, self.entity, "respawn")
+        parsed = parse_bool(text)
+        if parsed is None:
+            raise self.entity.error(f"must be true or false, got {text!r}", attribute="respawn")
+        return parsed
+
+    def _resolve_delay(self, context: LaunchContext, scope: Scope) -> float:
+        if self.respawn_delay is None:
+            return 0.0
+        text = context.perform(self.respawn_delay, scope, self.entity, "respawn_delay")
+        delay = _parse_delay(text)
+        if delay is None:
+            raise self.entity.error(f"must be a number of seconds >= 0, got {text!r}",
+                                    attribute="respawn_delay")
+        return delay
+
+    @staticmethod
+    def _resolve_remap(context: LaunchContext, scope: Scope, remap: Remap) -> tuple[str, str]:
+        pair = (context.perform(remap.source, scope, remap.entity, "from"),
+                context.perform(remap.target, scope, remap.entity, "to"))
+        problems = Collector()
+        for attribute, topic in zip(("from", "to"), pair, strict=True):
+            if (why := _check_topic(topic)) is not None:
+                problems.add(remap.entity.error(why, attribute=attribute))
+        problems.raise_if_any()
+        return pair
+
+    def resolve(self, context: LaunchContext, scope: Scope) -> Scope:
+        problems = Collector()
+        exec_name = problems.attempt(partial(self._resolve_exec, context, scope))
+        name = problems.attempt(partial(self._resolve_name, context, scope, exec_name or ""))
+        namespace = problems.attempt(partial(self._resolve_namespace, context, scope))
+        respawn = problems.attempt(partial(self._resolve_respawn, context, scope))
+        delay = problems.attempt(partial(self._resolve_delay, context, scope))
+        params = [
+            (param.name, value) for param in self.params
+            if (value := problems.attempt(
+                partial(context.perform, param.value, scope, param.entity, "value"))) is not None
+        ]
+        remaps = [pair for remap in self.remaps
+                  if (pair := problems.attempt(
+                      partial(self._resolve_remap, context, scope, remap))) is not None]
+        problems.raise_if_any()
+        context.add_node(NodeSpec(
+            exec=exec_name or "", name=name or "", namespace=namespace or "/",
+            params=tuple(params), remaps=tuple(remaps), respawn=bool(respawn),
+            respawn_delay=delay or 0.0, origin=f"{self.entity.file}:{self.entity.line}",
+        ), self.entity)
         return scope
