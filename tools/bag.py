@@ -7,12 +7,16 @@
   frames unchanged, paced by their recorded times (divided by ``R``) on a monotonic
   clock. A bag that is cut short plays what it holds, then says on stderr where it
   stopped, and ``play`` exits with status 1 (0 for a whole bag).
-- ``info FILE``: topics, message types, counts, duration; whether the bag is complete.
+  A damaged message or a time stamp that jumps is skipped or played at once, with where it
+  is on stderr, and also gives status 1.
+- ``info FILE``: topics, message types, counts, duration; whether the bag is complete
+  (every CRC checked) and what its checksums cover.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import signal
 import sys
@@ -25,6 +29,11 @@ from protocol.bus import BusEndpoints, Publisher, Subscriber
 from protocol.codec import ProtocolError, decode_header
 from tools.arguments import add_bus_option, non_negative_float, positive_float
 
+MAX_GAP_NS = 10 * 10**9
+"""A recorded interval longer than this is a jump in time, not waited for (``Pacer``)."""
+MAX_BACK_NS = 10**9
+"""A time stamp this much earlier than the one before is played at once, not a jump (the
+recorder's wall clock may be stepped back a little)."""
 SPIN_NS = 600_000
 """The last stretch before a message is due is waited by spinning, not sleeping, so that
 playback timing is not at the mercy of the scheduler's wake-up latency."""
@@ -76,6 +85,19 @@ class _StopFlag:
             signal.signal(sig, handler)  # type: ignore[arg-type]
 
 
+@contextlib.contextmanager
+def _interrupting() -> Iterator[None]:
+    """SIGINT and SIGTERM raise ``KeyboardInterrupt`` while in the block, even in a process
+    started with SIGINT ignored (a background job of a script, ``nohup``)."""
+    previous = {sig: signal.signal(sig, signal.default_int_handler)
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def _record(args: argparse.Namespace) -> int:
     malformed = 0
     try:
@@ -124,20 +146,42 @@ def wait_until(due_ns: int) -> None:
 
 
 class Pacer:
-    """When each recorded message is due: the recorded intervals, divided by ``rate``."""
+    """When each recorded message is due: the recorded intervals, divided by ``rate``.
+
+    A time stamp more than ``MAX_GAP_NS`` after the one before, or more than ``MAX_BACK_NS``
+    before it, is a jump (a damaged stamp, or a pause in the recording): its message is due
+    at once and ``jump_ns`` says by how much it jumped. If the message after it follows on
+    from it, the recording goes on from there; otherwise the jumped stamp was damage and
+    the timing goes on from the message before it. So no stamp makes playback wait longer
+    than ``MAX_GAP_NS / rate``.
+    """
 
     def __init__(self, *, rate: float, start_ns: int) -> None:
         self.rate = rate
         self.start_ns = start_ns
-        self._first_log_ns: int | None = None
         self.last_due_ns = start_ns
+        self.jump_ns = 0
+        self._reference_ns: int | None = None
+        self._jumped_ns: int | None = None
 
     def due(self, log_time_ns: int) -> int:
         """Monotonic ns at which the message recorded at ``log_time_ns`` is due."""
-        if self._first_log_ns is None:
-            self._first_log_ns = log_time_ns
-        offset = max(log_time_ns - self._first_log_ns, 0)
-        self.last_due_ns = self.start_ns + round(offset / self.rate)
+        if self._reference_ns is None:
+            self._reference_ns = log_time_ns
+        gap = log_time_ns - self._reference_ns
+        after_jump = None if self._jumped_ns is None else log_time_ns - self._jumped_ns
+        self.jump_ns = 0
+        if -MAX_BACK_NS <= gap <= MAX_GAP_NS:
+            step = max(gap, 0)
+        elif after_jump is not None and 0 <= after_jump <= MAX_GAP_NS:
+            step = after_jump
+        else:
+            self.jump_ns = gap
+            self._jumped_ns = log_time_ns
+            return self.last_due_ns
+        self._jumped_ns = None
+        self._reference_ns = max(self._reference_ns, log_time_ns)
+        self.last_due_ns += round(step / self.rate)
         return self.last_due_ns
 
 
@@ -157,13 +201,13 @@ def _play(args: argparse.Namespace) -> int:
         return 2
     damaged = False
     published = 0
-    with Publisher(_endpoints(args), source="/bag_play") as publisher:
+    with _interrupting(), Publisher(_endpoints(args), source="/bag_play") as publisher:
         time.sleep(args.delay)
         start_ns = time.monotonic_ns()
         passes = 0
         while True:
             pacer = Pacer(rate=args.rate, start_ns=start_ns)
-            count = 0
+            count = index = 0
             try:
                 for item in _messages(args.file, topics):
                     if isinstance(item, BagReader):
@@ -172,8 +216,23 @@ def _play(args: argparse.Namespace) -> int:
                             print(f"bag play: {args.file}: {item.damage}; played the "
                                   f"{count} messages before it", file=sys.stderr)
                         continue
-                    wait_until(pacer.due(item.log_time_ns))
-                    publisher.publish_frames(item.topic, item.frames)
+                    index += 1
+                    due = pacer.due(item.log_time_ns)
+                    if pacer.jump_ns and passes == 0:
+                        damaged = True
+                        print(f"bag play: {args.file}: message {index} on {item.topic}: its "
+                              f"time stamp jumps {pacer.jump_ns / 1e9:+.3f} s from the one "
+                              "before; played without waiting (a damaged stamp, or a pause "
+                              "in the recording)", file=sys.stderr)
+                    wait_until(due)
+                    try:
+                        publisher.publish_frames(item.topic, item.frames)
+                    except ProtocolError as error:
+                        damaged = True
+                        if passes == 0:
+                            print(f"bag play: {args.file}: message {index} on {item.topic} is "
+                                  f"damaged, skipped: {error}", file=sys.stderr)
+                        continue
                     count += 1
             except BagError as error:
                 print(f"bag play: {error}", file=sys.stderr)
@@ -206,6 +265,7 @@ def _info(args: argparse.Namespace) -> int:
         f"path:      {args.file}",
         f"size:      {summary.size} bytes",
         f"complete:  {complete}",
+        f"checksums: {summary.checksums}",
         f"duration:  {summary.duration_s:.3f} s",
         f"start:     {_stamp(summary.start_ns)}",
         f"end:       {_stamp(summary.end_ns)}",

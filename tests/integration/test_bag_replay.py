@@ -3,12 +3,16 @@ real processes on a private bus."""
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
+from mcap.writer import Writer
 
 from nodes.mocap_streamer.loader import load_clip
 from protocol.bagfile import BagMessage, BagReader
@@ -113,3 +117,41 @@ def test_a_cut_bag_plays_what_it_holds_and_says_where_it_stopped(
     assert f"bag ends early at byte {damage.offset} of {len(data) * 6 // 10}" in play.stderr
     assert f"played the {damage.messages} messages before it" in play.stderr
     assert [m.frames for m in _poses(replayed)] == [m.frames for m in held]
+
+
+def _write_unchunked(path: Path, messages: list[BagMessage]) -> None:
+    """A bag as torquematch wrote them before chunks and CRCs: damage goes unnoticed by the
+    reader, so the player itself must not trust a time stamp or a frame."""
+    with open(path, "wb") as handle:
+        writer = Writer(handle, use_chunking=False)
+        writer.start(profile="torquematch")
+        schema = writer.register_schema(name="torquematch/Pose", encoding="", data=b"")
+        channel = writer.register_channel(topic="/mocap/pose", message_encoding="msgpack",
+                                          schema_id=schema, metadata={"message_type": "Pose",
+                                                                      "version": "1"})
+        for message in messages:
+            writer.add_message(channel_id=channel, log_time=message.log_time_ns,
+                               data=msgpack.packb(list(message.frames), use_bin_type=True),
+                               publish_time=message.publish_time_ns, sequence=message.sequence)
+        writer.finish()
+
+
+def test_a_jumping_stamp_and_a_damaged_frame_are_reported_not_waited_for_or_fatal(
+    bus: str, recorded: Path, tmp_path: Path,
+) -> None:
+    poses = _poses(recorded)[:30]
+    damaged = list(poses)
+    damaged[9] = replace(poses[9], log_time_ns=poses[9].log_time_ns ^ 2**40)
+    damaged[19] = replace(poses[19], frames=(b"\x97\x01",))
+    bag = tmp_path / "damaged.mcap"
+    _write_unchunked(bag, damaged)
+    replayed = tmp_path / "replayed.mcap"
+    started = time.monotonic()
+    with Recorder(bus, replayed), Command("bag", "play", str(bag), "--bus", bus) as play:
+        assert play.wait(30) == 1, play.stderr
+    assert time.monotonic() - started < 20
+    assert "Traceback" not in play.stderr
+    assert re.search(r"message 10 on /mocap/pose: its time stamp jumps [+-]1099\.5\d\d s ",
+                     play.stderr), play.stderr
+    assert "message 20 on /mocap/pose is damaged, skipped: " in play.stderr
+    assert [m.frames for m in _poses(replayed)] == [m.frames for m in poses if m is not poses[19]]

@@ -8,8 +8,10 @@ from pathlib import Path
 import msgpack
 import pytest
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 
 from protocol.bagfile import (
+    MAX_RECORD_BYTES,
     MESSAGE_ENCODING,
     PROFILE,
     BagError,
@@ -39,10 +41,31 @@ def _messages(count: int) -> list[BagMessage]:
     return out
 
 
-def _write(path: Path, messages: list[BagMessage]) -> None:
-    with BagWriter(path) as writer:
+def _write(path: Path, messages: list[BagMessage], *, chunk_bytes: int = 2048) -> None:
+    """A bag of small chunks, so that a cut or a flipped byte leaves whole chunks before it."""
+    with BagWriter(path, chunk_bytes=chunk_bytes) as writer:
         for message in messages:
             writer.write(message)
+
+
+def _write_unchunked(path: Path, messages: list[BagMessage]) -> None:
+    """A bag as torquematch wrote them before chunks and CRCs."""
+    with open(path, "wb") as handle:
+        writer = Writer(handle, use_chunking=False)
+        writer.start(profile=PROFILE)
+        schema = writer.register_schema(name="torquematch/Pose", encoding="", data=b"")
+        channels: dict[str, int] = {}
+        for message in messages:
+            if message.topic not in channels:
+                channels[message.topic] = writer.register_channel(
+                    topic=message.topic, message_encoding=MESSAGE_ENCODING, schema_id=schema,
+                    metadata={"message_type": message.message_type,
+                              "version": str(message.version)})
+            writer.add_message(channel_id=channels[message.topic],
+                               log_time=message.log_time_ns,
+                               data=msgpack.packb(list(message.frames), use_bin_type=True),
+                               publish_time=message.publish_time_ns, sequence=message.sequence)
+        writer.finish()
 
 
 def test_round_trip_is_frame_for_frame(tmp_path: Path) -> None:
@@ -132,7 +155,7 @@ def test_a_bag_cut_after_its_data_keeps_every_message(tmp_path: Path) -> None:
 def test_corrupted_message_data_stops_reading_there(tmp_path: Path) -> None:
     path = tmp_path / "a.mcap"
     messages = _messages(5)
-    _write(path, messages)
+    _write_unchunked(path, messages)
     data = bytearray(path.read_bytes())
     marker = msgpack.packb([bytes(f) for f in messages[3].frames], use_bin_type=True)
     at = bytes(data).index(marker)
@@ -142,7 +165,102 @@ def test_corrupted_message_data_stops_reading_there(tmp_path: Path) -> None:
         read = list(reader.messages())
         damage = reader.damage
     assert read == messages[:3]
-    assert damage is not None and "message 4 is damaged" in damage.reason
+    assert damage is not None and "message 4 on /mocap/pose is damaged: " in damage.reason
+    assert str(damage).startswith("bag is damaged at byte ")
+
+
+def _write_uncompressed_chunks(path: Path, messages: list[BagMessage]) -> None:
+    """A chunked bag with CRCs but no compression (as other MCAP tools may write it), so that
+    its time stamps can be found in the file."""
+    with open(path, "wb") as handle:
+        writer = Writer(handle, compression=CompressionType.NONE, enable_crcs=True)
+        writer.start(profile=PROFILE)
+        schema = writer.register_schema(name="torquematch/Pose", encoding="", data=b"")
+        channel = writer.register_channel(topic="/mocap/pose", message_encoding=MESSAGE_ENCODING,
+                                          schema_id=schema, metadata={"message_type": "Pose"})
+        for message in messages:
+            writer.add_message(channel_id=channel, log_time=message.log_time_ns,
+                               data=msgpack.packb(list(message.frames), use_bin_type=True),
+                               publish_time=message.publish_time_ns, sequence=message.sequence)
+        writer.finish()
+
+
+def test_a_flipped_bit_in_a_time_stamp_fails_the_chunk_crc(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    messages = _messages(40)
+    _write_uncompressed_chunks(path, messages)
+    data = bytearray(path.read_bytes())
+    at = bytes(data).index(struct.pack("<Q", messages[20].log_time_ns))
+    data[at + 5] ^= 0x01  # bit 40 of log_time: 18 minutes later
+    path.write_bytes(bytes(data))
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == []
+        damage = reader.damage
+    assert damage is not None and not damage.cut
+    assert damage.reason.startswith("the chunk at byte ")
+    assert "crc validation failed in Chunk" in damage.reason
+    summary = summarize(path)
+    assert not summary.complete and summary.message_count == 0
+
+
+def test_a_flipped_byte_in_compressed_data_is_damage(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    messages = _messages(200)
+    _write(path, messages)
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == messages
+        chunks = reader.checksums.chunks
+    assert chunks > 4
+    assert str(summarize(path).checksums) == f"CRC-32 on every chunk ({chunks})"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    with BagReader(path) as reader:
+        read = list(reader.messages())
+        damage = reader.damage
+    assert damage is not None and read == messages[: len(read)] and len(read) < len(messages)
+
+
+def test_a_chunk_claiming_a_huge_size_is_refused_before_decompressing(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write(path, _messages(3))
+    data = bytearray(path.read_bytes())
+    # a chunk record: opcode 0x06, length, start time, end time, uncompressed size
+    at = bytes(data).index(b"\x06")
+    struct.pack_into("<Q", data, at + 1 + 8 + 16, 2**62)
+    path.write_bytes(bytes(data))
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == []
+        damage = reader.damage
+    assert damage is not None
+    assert f"claims {2**62} bytes uncompressed, more than {MAX_RECORD_BYTES}" in damage.reason
+
+
+def test_an_unchunked_bag_of_before_still_reads_and_says_it_has_no_crc(tmp_path: Path) -> None:
+    path = tmp_path / "old.mcap"
+    messages = _messages(10)
+    _write_unchunked(path, messages)
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == messages
+    summary = summarize(path)
+    assert summary.complete and summary.message_count == 10
+    assert str(summary.checksums).startswith("no CRC")
+
+
+def test_a_record_longer_than_the_limit_is_damage(tmp_path: Path) -> None:
+    path = tmp_path / "old.mcap"
+    messages = _messages(4)
+    _write_unchunked(path, messages)
+    data = bytearray(path.read_bytes())
+    marker = msgpack.packb([bytes(f) for f in messages[2].frames], use_bin_type=True)
+    # a message record: opcode 0x05, then its length, then channel, sequence, times, data
+    at = bytes(data).index(marker) - 22 - 8 - 1
+    assert data[at] == 0x05
+    struct.pack_into("<Q", data, at + 1, MAX_RECORD_BYTES + 1)
+    path.write_bytes(bytes(data))
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == messages[:2]
+        assert reader.damage is not None and "exceeds" in reader.damage.reason
 
 
 def test_not_a_bag(tmp_path: Path) -> None:

@@ -25,8 +25,30 @@ def test_pacer_never_schedules_before_the_start() -> None:
     assert pacer.due(50) == 0
 
 
+def test_a_stamp_that_jumps_is_not_waited_for_and_timing_goes_on_from_before_it() -> None:
+    pacer = Pacer(rate=1.0, start_ns=0)
+    ms = 10**6
+    flipped = 20 * ms + 2**40  # bit 40 of one log_time: 18 minutes later
+    dues, jumps = [], []
+    for stamp in (0, 10 * ms, flipped, 30 * ms, 40 * ms):
+        dues.append(pacer.due(stamp))
+        jumps.append(pacer.jump_ns)
+    assert dues == [0, 10 * ms, 10 * ms, 30 * ms, 40 * ms]
+    assert jumps == [0, 0, flipped - 10 * ms, 0, 0]
+    backwards = Pacer(rate=1.0, start_ns=0)
+    assert [backwards.due(t) for t in (2**41, 2**41 + ms, 5 * ms, 2**41 + 2 * ms)] == [
+        0, ms, ms, 2 * ms]
+
+
+def test_a_pause_in_the_recording_is_skipped_once_then_timing_goes_on() -> None:
+    pacer = Pacer(rate=2.0, start_ns=0)
+    s = 10**9
+    dues = [pacer.due(t) for t in (0, s, 100 * s, 101 * s, 102 * s)]
+    assert dues == [0, s // 2, s // 2, s, 3 * s // 2]
+
+
 def _bag(path: Path, count: int) -> None:
-    with BagWriter(path) as writer:
+    with BagWriter(path, chunk_bytes=1024) as writer:
         for i in range(count):
             writer.write(BagMessage(topic="/mocap/pose", message_type="Pose", version=1,
                                     frames=(b"h", b"p" * 100), log_time_ns=10**18 + i * 10**7,
