@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import signal
 import sys
@@ -83,19 +82,6 @@ class _StopFlag:
     def __exit__(self, *exc: object) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]
-
-
-@contextlib.contextmanager
-def _interrupting() -> Iterator[None]:
-    """SIGINT and SIGTERM raise ``KeyboardInterrupt`` while in the block, even in a process
-    started with SIGINT ignored (a background job of a script, ``nohup``)."""
-    previous = {sig: signal.signal(sig, signal.default_int_handler)
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -201,7 +187,7 @@ def _play(args: argparse.Namespace) -> int:
         return 2
     damaged = False
     published = 0
-    with _interrupting(), Publisher(_endpoints(args), source="/bag_play") as publisher:
+    with Publisher(_endpoints(args), source="/bag_play") as publisher:
         time.sleep(args.delay)
         start_ns = time.monotonic_ns()
         passes = 0

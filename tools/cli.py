@@ -2,7 +2,8 @@
 
 Each verb lives in its own module exposing ``add_arguments(parser)`` and
 ``main(args) -> int``. Only the module of the verb being run is imported, so that
-``torquematch topic hz`` does not pay for loading MuJoCo.
+``torquematch topic hz`` does not pay for loading MuJoCo. SIGINT and SIGTERM stop every
+verb, even in a process started with SIGINT ignored (``tools.signals``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import importlib
 import logging
 import os
 import sys
+
+from tools.signals import interrupted_by_signals
 
 VERBS: dict[str, tuple[str, str]] = {
     "demo": ("tools.demo", "the main job, one command"),
@@ -50,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     module = importlib.import_module(VERBS[args.verb][0])
     try:
-        return int(module.main(args))
+        with interrupted_by_signals():
+            return int(module.main(args))
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

@@ -7,11 +7,13 @@ import re
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
 
+from protocol.bagfile import BagMessage, BagWriter
 from protocol.bus import BusEndpoints, Publisher
 from protocol.codec import topic_prefix
 from protocol.messages import Pose, Status
@@ -86,9 +88,11 @@ def test_list_shows_topics_types_and_counts(bus: str) -> None:
     assert re.fullmatch(r"topic list: \d+ malformed message\(s\) ignored", command.stderr)
 
 
-def test_echo_a_field_as_csv_and_survive_malformed_messages(bus: str) -> None:
+@pytest.mark.parametrize("sigint_ignored", [False, True])
+def test_echo_a_field_as_csv_and_survive_malformed_messages(bus: str,
+                                                           sigint_ignored: bool) -> None:
     with Command("topic", "echo", "/mocap/pose", "--field", "root_position", "--csv",
-                 "--bus", bus) as command:
+                 "--bus", bus, sigint_ignored=sigint_ignored) as command:
         command.wait_for_line(r"\(2 malformed so far\)", timeout=20, stream="err")
         time.sleep(0.2)
         command.interrupt()
@@ -129,3 +133,33 @@ def test_hz_of_the_feed(bus: str) -> None:
     assert rates and rates[-1] == pytest.approx(RATE_HZ, rel=0.05)
     assert re.search(r"min: [0-9.]+s max: [0-9.]+s std dev: [0-9.]+s window: \d+",
                      command.stdout)
+
+
+@pytest.mark.parametrize(
+    ("args", "ready", "status"),
+    [
+        (("topic", "hz", "/mocap/pose"), r"average rate", 0),
+        (("bag", "record", "-o", "{tmp}/a.mcap", "/mocap/pose"), r"recording", 0),
+        (("bag", "play", "{tmp}/a.mcap", "--loop"), r"", 0),
+        (("bus", "--bus", "{free_bus}"), r'"publish"', 0),
+    ],
+)
+def test_long_running_commands_started_with_sigint_ignored_stop_on_it(
+    bus: str, tmp_path: Path, args: tuple[str, ...], ready: str, status: int,
+) -> None:
+    if args[:2] == ("bag", "play"):
+        with BagWriter(tmp_path / "a.mcap") as writer:
+            for i in range(100):
+                writer.write(BagMessage(topic="/played", message_type="Pose", version=1,
+                                        frames=(b"x",), log_time_ns=i * 10**8,
+                                        publish_time_ns=0, sequence=i))
+    words = [arg.format(tmp=tmp_path, free_bus=free_bus()) for arg in args]
+    if words[0] != "bus":
+        words += ["--bus", bus]
+    with Command(*words, sigint_ignored=True) as command:
+        if ready:
+            command.wait_for_line(ready, timeout=20)
+        else:
+            time.sleep(1.5)
+        command.interrupt()
+        assert command.wait(5) == status, command.stderr

@@ -99,16 +99,22 @@ class Command:
         Extra environment variables (added to ``os.environ``).
     cwd : path, optional
         Working directory (default: the current one).
+    sigint_ignored : bool
+        Start it with SIGINT ignored, as a background job of a script or ``nohup`` is.
     """
 
     def __init__(self, *args: str, env: Mapping[str, str] | None = None,
-                 cwd: str | os.PathLike[str] | None = None) -> None:
+                 cwd: str | os.PathLike[str] | None = None,
+                 sigint_ignored: bool = False) -> None:
         self.args = args
         self._lines: list[tuple[str, str]] = []
         self._seen: set[int] = set()
         self._changed = threading.Condition()
+        command = [sys.executable, "-m", "tools.cli", *args]
+        if sigint_ignored:
+            command = ["/bin/sh", "-c", "trap '' INT; exec \"$@\"", "sh", *command]
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", *args],
+            command,
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}, cwd=cwd,
             start_new_session=True,

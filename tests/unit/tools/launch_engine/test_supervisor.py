@@ -23,9 +23,14 @@ from tools.launch_engine.supervisor import (
     backoff_delay,
 )
 
+INTERRUPTIBLE = "import signal\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+"""What every node does first: SIGINT raises ``KeyboardInterrupt`` even in a process that
+inherited it ignored (a test run started as a background job of a script)."""
+
 
 def _python(code: str) -> tuple[str, ...]:
-    return (sys.executable, "-c", textwrap.dedent(code))
+    """A child running ``code`` that, like a node, installs its SIGINT handler first."""
+    return (sys.executable, "-c", INTERRUPTIBLE + textwrap.dedent(code))
 
 
 def _alive(pid: int) -> bool:
@@ -171,8 +176,8 @@ def test_stop_kills_what_ignores_sigint_and_its_children_within_the_deadline(
             handle.write(f"{{os.getpid()}} {{child.pid}}")
         time.sleep(60)
     """)
-    polite = _python("import time\ntry:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
-                     "    print('bye')\n")
+    polite = _python("import time\ntry:\n    time.sleep(60)\n"
+                     "except KeyboardInterrupt:\n    print('bye')\n")
     run = running(stop_timeout=0.6).start(
         ProcessSpec(name="stubborn", argv=stubborn),
         ProcessSpec(name="polite", argv=polite),
