@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 
+from protocol.bus import BusEndpoints
+from tools.errors import CommandError
+
 
 def _number(text: str, kind: type[float] | type[int]) -> float:
     try:
@@ -46,3 +49,17 @@ def add_bus_option(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--bus", metavar="PUB,SUB",
                         help="bus endpoints (default: $TORQUEMATCH_BUS, else loopback)")
     return parser
+
+
+def bus_endpoints(args: argparse.Namespace) -> BusEndpoints:
+    """The endpoints of ``--bus``, else ``$TORQUEMATCH_BUS``, else loopback.
+
+    Raises
+    ------
+    CommandError
+        For a malformed spec, or one that leaves the host without CURVE keys.
+    """
+    try:
+        return BusEndpoints.parse(args.bus) if args.bus else BusEndpoints.from_environment()
+    except ValueError as error:
+        raise CommandError(f"--bus: {error}" if args.bus else str(error)) from error

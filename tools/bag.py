@@ -24,9 +24,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from protocol.bagfile import BagError, BagMessage, BagReader, BagWriter, summarize
-from protocol.bus import BusEndpoints, Publisher, Subscriber
+from protocol.bus import Publisher, Subscriber
 from protocol.codec import ProtocolError, decode_header
-from tools.arguments import add_bus_option, non_negative_float, positive_float
+from tools.arguments import add_bus_option, bus_endpoints, non_negative_float, positive_float
 
 MAX_GAP_NS = 10 * 10**9
 """A recorded interval longer than this is a jump in time, not waited for (``Pacer``)."""
@@ -60,8 +60,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     info.add_argument("file", metavar="FILE")
 
 
-def _endpoints(args: argparse.Namespace) -> BusEndpoints:
-    return BusEndpoints.parse(args.bus) if args.bus else BusEndpoints.from_environment()
 
 
 class _StopFlag:
@@ -96,7 +94,7 @@ def _record(args: argparse.Namespace) -> int:
         return 2
     start = time.monotonic()
     deadline = None if args.duration is None else start + args.duration
-    subscriber = Subscriber(_endpoints(args), topics=args.topics, all_topics=not args.topics)
+    subscriber = Subscriber(bus_endpoints(args), topics=args.topics, all_topics=not args.topics)
     with _StopFlag() as stop, bag, subscriber:
         what = ", ".join(args.topics) if args.topics else "all topics"
         print(f"bag record: recording {what} to {args.output}", file=sys.stderr, flush=True)
@@ -187,7 +185,7 @@ def _play(args: argparse.Namespace) -> int:
         return 2
     damaged = False
     published = 0
-    with Publisher(_endpoints(args), source="/bag_play") as publisher:
+    with Publisher(bus_endpoints(args), source="/bag_play") as publisher:
         time.sleep(args.delay)
         start_ns = time.monotonic_ns()
         passes = 0

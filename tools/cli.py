@@ -14,6 +14,7 @@ import logging
 import os
 import sys
 
+from tools.errors import CommandError
 from tools.signals import interrupted_by_signals
 
 VERBS: dict[str, tuple[str, str]] = {
@@ -55,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with interrupted_by_signals():
             return int(module.main(args))
+    except CommandError as error:
+        print(f"torquematch {args.verb}: error: {error}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

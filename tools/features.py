@@ -7,12 +7,14 @@ feature set plus contact forces, residuals and frame times (`estimator.track_arr
 them), and the settings used (``skeleton``, ``clip``, ``rate_hz``, ``input_rate_hz``,
 ``mass_kg``, ``body``, ``sex``, ``filter``, ``cutoff_hz``, ``segments``, ``skipped``); load it
 with ``np.load(OUT, allow_pickle=False)``. ``--dump-model M.xml`` writes the MJCF of the body.
-A one-line summary goes to stderr.
+A one-line summary goes to stderr; an unreadable clip or a bad option is one line there
+too, with exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import logging
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from tools.arguments import positive_float
+from tools.errors import CommandError
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="semantic joints for unknown skeletons, e.g. lwrist=LeftHand,...")
 
 
+def _write(path: Path, data: bytes) -> None:
+    try:
+        path.write_bytes(data)
+    except OSError as error:
+        raise CommandError(f"cannot write {path}: {error}") from error
+
+
 def main(args: argparse.Namespace) -> int:
     from nodes.mocap_streamer import MocapFormatError, load_clip
     from nodes.mocap_streamer.semantic import parse_joint_map
@@ -56,27 +66,26 @@ def main(args: argparse.Namespace) -> int:
     from nodes.torque_estimator.estimator import track_arrays
 
     if args.output is None and args.dump_model is None:
-        logger.error("nothing to do: give -o OUT.npz and/or --dump-model M.xml")
-        return 2
+        raise CommandError("nothing to do: give -o OUT.npz and/or --dump-model M.xml")
     try:
         joint_map = parse_joint_map(args.joint_map) if args.joint_map else None
         motion = load_clip(args.clip, units=args.units, joint_map=joint_map)
     except (OSError, MocapFormatError, ValueError) as error:
-        logger.error("%s", error)
-        return 1
+        raise CommandError(str(error)) from error
     try:
         body = build_body(motion.skeleton, BodyConfig(mass_kg=args.mass, sex=args.sex,
                                                       body=args.body))
+        config = EstimatorConfig(cutoff_hz=args.cutoff, causal=args.causal,
+                                 ground=not args.no_ground)
+        track = (None if args.output is None else
+                 estimate(body, motion.root_positions, motion.rotations, motion.rate_hz,
+                          config=config, output_rate_hz=args.rate))
     except ValueError as error:
-        logger.error("%s: %s", args.clip, error)
-        return 1
+        raise CommandError(f"{args.clip}: {error}") from error
     if args.dump_model is not None:
-        args.dump_model.write_text(body.xml, encoding="utf-8")
-    if args.output is None:
+        _write(args.dump_model, body.xml.encode("utf-8"))
+    if track is None:
         return 0
-    config = EstimatorConfig(cutoff_hz=args.cutoff, causal=args.causal, ground=not args.no_ground)
-    track = estimate(body, motion.root_positions, motion.rotations, motion.rate_hz,
-                     config=config, output_rate_hz=args.rate)
     arrays: dict[str, Any] = dict(track_arrays(track, body))
     arrays.update(
         skeleton=np.array(motion.skeleton.fingerprint()), clip=np.array(motion.name),
@@ -86,8 +95,9 @@ def main(args: argparse.Namespace) -> int:
         cutoff_hz=np.array(args.cutoff), segments=np.array(track.segments),
         skipped=np.array(track.skipped),
     )
-    with open(args.output, "wb") as handle:
-        np.savez(handle, **arrays)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    _write(args.output, buffer.getvalue())
     logger.info(
         "%s: %d input frames at %g Hz -> %d output frames at %g Hz (%d segments, %d skipped) "
         "-> %s", motion.name, track.input_frames, motion.rate_hz, len(track.frame), args.rate,

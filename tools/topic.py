@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.bus import BusEndpoints, MalformedMessage, Subscriber
+from protocol.bus import MalformedMessage, Subscriber
 from protocol.codec import ProtocolError, decode_header
-from tools.arguments import add_bus_option, positive_float, positive_int
+from tools.arguments import add_bus_option, bus_endpoints, positive_float, positive_int
 
 SUMMARY_ITEMS = 6
 """Arrays and tuples longer than this are summarised by ``echo`` unless ``--full``."""
@@ -201,14 +201,12 @@ class RateMeter:
 # --- the verbs ----------------------------------------------------------------------------
 
 
-def _endpoints(args: argparse.Namespace) -> BusEndpoints:
-    return BusEndpoints.parse(args.bus) if args.bus else BusEndpoints.from_environment()
 
 
 def _list(args: argparse.Namespace) -> int:
     seen: dict[str, tuple[str, int]] = {}
     malformed = 0
-    with Subscriber(_endpoints(args), all_topics=True) as subscriber:
+    with Subscriber(bus_endpoints(args), all_topics=True) as subscriber:
         deadline = time.monotonic() + args.duration
         while (left := deadline - time.monotonic()) > 0:
             received = subscriber.receive_frames(timeout_s=left)
@@ -236,7 +234,7 @@ def _list(args: argparse.Namespace) -> int:
 
 def _echo(args: argparse.Namespace) -> int:
     malformed = 0
-    with Subscriber(_endpoints(args), topics=[args.topic]) as subscriber:
+    with Subscriber(bus_endpoints(args), topics=[args.topic]) as subscriber:
         last = time.monotonic()
         while True:
             wait = 0.5 if args.timeout is None else args.timeout - (time.monotonic() - last)
@@ -276,7 +274,7 @@ def _hz(args: argparse.Namespace) -> int:
     deadline = None if args.duration is None else start + args.duration
     next_report = start + 1.0
     malformed = 0
-    with Subscriber(_endpoints(args), topics=[args.topic]) as subscriber:
+    with Subscriber(bus_endpoints(args), topics=[args.topic]) as subscriber:
         while deadline is None or time.monotonic() < deadline:
             now = time.monotonic()
             until = next_report if deadline is None else min(next_report, deadline)

@@ -40,8 +40,9 @@ def test_features_of_a_clip(data_dir: Path, tmp_path: Path) -> None:
 
 def test_bad_clip_and_nothing_to_do(tmp_path: Path, data_dir: Path) -> None:
     with Command("features", str(tmp_path / "missing.bvh"), "-o", str(tmp_path / "x.npz")) as c:
-        assert c.wait(60) == 1
-        assert "missing.bvh" in c.stderr and not (tmp_path / "x.npz").exists()
+        assert c.wait(60) == 2
+        assert c.stderr.count("\n") == 0 and "missing.bvh" in c.stderr
+        assert not (tmp_path / "x.npz").exists()
     with Command("features", str(data_dir / CLIP)) as c:
         assert c.wait(60) == 2
         assert "nothing to do" in c.stderr
