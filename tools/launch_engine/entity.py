@@ -53,6 +53,14 @@ class _LaunchLoader(yaml.SafeLoader):
         super().__init__(stream)
         self._depth = 0
 
+    def fetch_flow_collection_start(self, TokenClass: type) -> None:
+        # PyYAML's scanner keeps a possible key per open bracket and rechecks them all at
+        # each token: refuse deep brackets here, before that turns quadratic
+        if self.flow_level >= MAX_YAML_DEPTH:
+            raise _Refused(problem=f"nests collections deeper than {MAX_YAML_DEPTH} levels",
+                           problem_mark=self.get_mark())
+        super().fetch_flow_collection_start(TokenClass)
+
     def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node | None:
         event = self.peek_event()
         if isinstance(event, yaml.AliasEvent):
@@ -278,8 +286,9 @@ def actions_of(node: yaml.Node, *, file: str, where: str) -> list[Entity]:
 
 def load_actions(text: str, *, file: str) -> list[Entity]:
     """The top-level actions of a launch file's text (``launch:`` then a list of actions)."""
-    loader = _LaunchLoader(text)
+    loader: _LaunchLoader | None = None
     try:
+        loader = _LaunchLoader(text)
         root = loader.get_single_node()
     except _Refused as error:
         line = error.problem_mark.line + 1 if error.problem_mark is not None else 0
@@ -298,7 +307,8 @@ def load_actions(text: str, *, file: str) -> list[Entity]:
             file=file, line=0, entity="launch", attribute="", message=f"is not valid YAML: {error}",
         )]) from error
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
     keys = (
         [key.value for key, _ in root.value if isinstance(key, yaml.ScalarNode)]
         if isinstance(root, yaml.MappingNode) else []
