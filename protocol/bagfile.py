@@ -256,14 +256,23 @@ class BagWriter:
         self.close()
 
 
+_PIECE_BYTES = 1024 * 1024
+"""Decompression reads this much at a time, so a false size allocates nothing ahead."""
+
+
 def _decompress(chunk: Chunk) -> Chunk:
     """``chunk`` with its records uncompressed, never more than ``MAX_RECORD_BYTES``."""
     if chunk.uncompressed_size > MAX_RECORD_BYTES:
         raise BagError(f"it claims {chunk.uncompressed_size} bytes uncompressed, more than "
                        f"{MAX_RECORD_BYTES}")
     if chunk.compression == "zstd":
+        pieces = []
         with zstandard.ZstdDecompressor().stream_reader(chunk.data) as stream:
-            data = stream.read(chunk.uncompressed_size + 1)
+            left = chunk.uncompressed_size + 1
+            while left > 0 and (piece := stream.read(min(left, _PIECE_BYTES))):
+                pieces.append(piece)
+                left -= len(piece)
+        data = b"".join(pieces)
     elif chunk.compression == "lz4":
         data = lz4.frame.LZ4FrameDecompressor().decompress(
             chunk.data, max_length=chunk.uncompressed_size + 1)
