@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 from pathlib import Path
 
 import msgpack
@@ -11,6 +12,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from protocol.bagfile import (
+    FLUSH_INTERVAL_S,
     MAX_RECORD_BYTES,
     MESSAGE_ENCODING,
     PROFILE,
@@ -308,3 +310,22 @@ def test_sequence_wraps_in_mcap_but_frames_keep_it(tmp_path: Path) -> None:
         (read,) = list(reader.messages())
     assert read.sequence == 7
     assert read.frames == big.frames
+
+
+def test_a_recorder_that_dies_leaves_the_chunks_written_before_the_last_flush(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "a.mcap"
+    messages = _messages(6)
+    writer = BagWriter(path)
+    try:
+        for message in messages[:3]:
+            writer.write(message)
+        time.sleep(FLUSH_INTERVAL_S * 1.5)
+        writer.write(messages[3])  # due for a flush: the chunk of all four is written
+        writer.write(messages[4])
+        with BagReader(path) as reader:  # as a recorder killed now would leave it
+            assert list(reader.messages()) == messages[:4]
+            assert reader.damage is not None and reader.damage.cut
+    finally:
+        writer.close()
