@@ -186,6 +186,11 @@ class BagWriter:
 
     def __init__(self, path: str | os.PathLike[str], *, overwrite: bool = False,
                  chunk_bytes: int = CHUNK_BYTES) -> None:
+        if not 0 < chunk_bytes <= MAX_RECORD_BYTES // 4:
+            raise ValueError(f"`chunk_bytes` must be in (0, {MAX_RECORD_BYTES // 4}], got "
+                             f"{chunk_bytes}")
+        # a chunk holds up to chunk_bytes and then one more message: keep it within the limit
+        self._max_message_bytes = MAX_RECORD_BYTES - 2 * chunk_bytes
         self._file: BinaryIO = open(path, "wb" if overwrite else "xb")  # noqa: SIM115
         self._writer = Writer(self._file, chunk_size=chunk_bytes,
                               compression=CompressionType.ZSTD, enable_crcs=True,
@@ -222,9 +227,9 @@ class BagWriter:
             raise BagError(f"time stamps must be ns in [0, 2**64), got log_time_ns="
                            f"{message.log_time_ns}, publish_time_ns={message.publish_time_ns}")
         data = _pack_frames(message.frames)
-        if len(data) + len(message.topic) > MAX_RECORD_BYTES // 2:
+        if len(data) + len(message.topic) > self._max_message_bytes:
             raise BagError(f"a message of {len(data)} bytes on {message.topic} is larger than "
-                           f"a bag stores ({MAX_RECORD_BYTES // 2} bytes)")
+                           f"a bag stores ({self._max_message_bytes} bytes)")
         channel = self._channel(message.topic, message.message_type, message.version)
         self._writer.add_message(
             channel_id=channel, log_time=message.log_time_ns, data=data,

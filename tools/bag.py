@@ -111,11 +111,15 @@ def _record(args: argparse.Namespace) -> int:
                 print(f"bag record: skipping a malformed message on {topic}: {error}",
                       file=sys.stderr)
                 continue
-            bag.write(BagMessage(
-                topic=topic, message_type=header.type, version=header.version,
-                frames=tuple(frames), log_time_ns=log_time_ns,
-                publish_time_ns=header.stamp_ns, sequence=header.seq,
-            ))
+            try:
+                bag.write(BagMessage(
+                    topic=topic, message_type=header.type, version=header.version,
+                    frames=tuple(frames), log_time_ns=log_time_ns,
+                    publish_time_ns=header.stamp_ns, sequence=header.seq,
+                ))
+            except BagError as error:
+                malformed += 1
+                print(f"bag record: skipping a message on {topic}: {error}", file=sys.stderr)
     skipped = f", {malformed} malformed skipped" if malformed else ""
     print(f"bag record: {bag.count} messages in {time.monotonic() - start:.1f} s to "
           f"{args.output}{skipped}", file=sys.stderr)
