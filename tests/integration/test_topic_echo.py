@@ -162,4 +162,4 @@ def test_long_running_commands_started_with_sigint_ignored_stop_on_it(
         else:
             time.sleep(1.5)
         command.interrupt()
-        assert command.wait(5) == status, command.stderr
+        assert command.wait(10) == status, command.stderr
