@@ -291,6 +291,20 @@ def _decompress(chunk: Chunk) -> Chunk:
     return dataclasses.replace(chunk, compression="", data=data)
 
 
+class _CappedReads:
+    """A file whose ``read(n)`` never asks for more than is left in it, nor more than
+    ``MAX_RECORD_BYTES``: mcap reads a length written inside a record as it stands, and a
+    damaged one must not become an allocation of that size."""
+
+    def __init__(self, file: BinaryIO, size: int) -> None:
+        self._file = file
+        self._size = size
+
+    def read(self, length: int = -1) -> bytes:
+        left = max(self._size - self._file.tell(), 0)
+        return self._file.read(left if length < 0 else min(length, left, MAX_RECORD_BYTES))
+
+
 class BagReader:
     """Reads a bag's messages in file (= recording) order, stopping cleanly at damage.
 
@@ -331,7 +345,8 @@ class BagReader:
         self._file.seek(0)
         self.damage = None
         chunks = unchecked = loose = 0
-        records = StreamReader(self._file, emit_chunks=True, validate_crcs=True,
+        records = StreamReader(_CappedReads(self._file, self.size),  # type: ignore[arg-type]
+                               emit_chunks=True, validate_crcs=True,
                                record_size_limit=MAX_RECORD_BYTES).records
         channels: dict[int, Channel] = {}
         count = 0

@@ -329,3 +329,17 @@ def test_a_recorder_that_dies_leaves_the_chunks_written_before_the_last_flush(
             assert reader.damage is not None and reader.damage.cut
     finally:
         writer.close()
+
+
+def test_a_false_length_inside_a_record_allocates_nothing_of_its_size(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write(path, _messages(3))
+    data = bytearray(path.read_bytes())
+    # a chunk record: opcode, length, 3 times and a size, crc, compression "zstd", data length
+    at = bytes(data).index(b"\x06")
+    field = at + 1 + 8 + 24 + 4 + 4 + len("zstd")
+    struct.pack_into("<Q", data, field, 1_392_745_881_345_735_534)
+    path.write_bytes(bytes(data))
+    with BagReader(path) as reader:
+        assert list(reader.messages()) == []
+        assert reader.damage is not None
