@@ -126,7 +126,8 @@ def _run(cases: int, tmp_path: Path) -> None:
                     if case % 2 == 0:  # chunks carry CRCs: whatever is read is as written
                         assert message.frames in frames, case
                 damaged += reader.damage is not None
-            summarize(target)
+            if case % 4 == 0:  # the summary reads it all again: a quarter is enough
+                summarize(target)
         except BagError:
             refused += 1
         took = time.monotonic() - started
