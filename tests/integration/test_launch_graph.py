@@ -1,11 +1,14 @@
 """A launch file written inline, really run: group namespace, include with arguments,
-remapping and parameters reach the node process; output lines carry the node's name."""
+remapping and parameters reach the node process; output lines carry the node's name; Ctrl-C
+stops it all, also when launch was started with SIGINT ignored."""
 
 from __future__ import annotations
 
 import itertools
 import textwrap
 from pathlib import Path
+
+import pytest
 
 from protocol.bus import BusEndpoints, Subscriber
 from protocol.messages import Pose
@@ -14,8 +17,9 @@ from tools.launch_engine.testing import Command, free_bus, wait_until_gone
 CLIP = "hdm05_asfamc/bd/HDM_bd_depositFloorR_001_120.amc"
 
 
+@pytest.mark.parametrize("sigint_ignored", [False, True])
 def test_namespace_include_remap_and_params_reach_the_node(
-    tmp_path: Path, data_dir: Path,
+    tmp_path: Path, data_dir: Path, sigint_ignored: bool,
 ) -> None:
     (tmp_path / "parts").mkdir()
     (tmp_path / "parts" / "streamer.launch.yaml").write_text(textwrap.dedent("""\
@@ -45,7 +49,8 @@ def test_namespace_include_remap_and_params_reach_the_node(
         """))
     bus = free_bus()
     with Subscriber(BusEndpoints.parse(bus), ["/demo/pose", "/mocap/pose"]) as poses, \
-            Command("launch", str(main), f"clip:={data_dir / CLIP}", "--bus", bus) as launch:
+            Command("launch", str(main), f"clip:={data_dir / CLIP}", "--bus", bus,
+                    sigint_ignored=sigint_ignored) as launch:
         launch.wait_for_line(r"launched 1 node\(s\)", timeout=20)
         received = [poses.receive(timeout_s=15) for _ in range(40)]
         children = launch.descendants()
