@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,7 @@ def test_info_of_a_whole_and_of_a_cut_bag(
     assert bag.main(argparse.Namespace(bag_verb="info", file=str(path))) == 0
     out = capsys.readouterr().out
     assert "complete:  yes" in out
+    assert re.search(r"checksums: CRC-32 on every chunk \(\d+\)", out)
     assert "duration:  1.000 s" in out
     assert "messages:  101" in out
     assert "/mocap/pose      101 msgs  [Pose v1], 100.00/s" in out
