@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from protocol.bagfile import BagError, BagMessage, BagReader, BagWriter, summarize
-from protocol.bus import Publisher, Subscriber
+from protocol.bus import BusEndpoints, Publisher, Subscriber
 from protocol.codec import ProtocolError, decode_header
 from tools.arguments import add_bus_option, bus_endpoints, non_negative_float, positive_float
 
@@ -83,6 +83,14 @@ class _StopFlag:
 
 
 def _record(args: argparse.Namespace) -> int:
+    try:
+        return _record_into(args, bus_endpoints(args))
+    except OSError as error:  # the disk filled up, or the file went away
+        print(f"bag record: writing {args.output} failed: {error}", file=sys.stderr)
+        return 1
+
+
+def _record_into(args: argparse.Namespace, endpoints: BusEndpoints) -> int:
     malformed = 0
     try:
         bag = BagWriter(args.output, overwrite=args.force)
@@ -94,7 +102,7 @@ def _record(args: argparse.Namespace) -> int:
         return 2
     start = time.monotonic()
     deadline = None if args.duration is None else start + args.duration
-    subscriber = Subscriber(bus_endpoints(args), topics=args.topics, all_topics=not args.topics)
+    subscriber = Subscriber(endpoints, topics=args.topics, all_topics=not args.topics)
     with _StopFlag() as stop, bag, subscriber:
         what = ", ".join(args.topics) if args.topics else "all topics"
         print(f"bag record: recording {what} to {args.output}", file=sys.stderr, flush=True)

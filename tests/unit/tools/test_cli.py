@@ -26,6 +26,7 @@ from tools import cli
         (["bag", "info", "/dev/zero"], "bag info: /dev/zero is not an MCAP file"),
         (["bag", "play", "{tmp}/absent.mcap"], "bag play: {tmp}/absent.mcap does not exist"),
         (["bag", "record", "-o", "{tmp}/no/such/dir.mcap"], "bag record: cannot create"),
+        (["bag", "record", "-o", "{tmp}/x.mcap", "--bus", "x"], "torquematch bag: error: --bus"),
         (["features", "{tmp}/absent.bvh", "-o", "{tmp}/o.npz"],
          "torquematch features: error: [Errno 2] No such file or directory"),
         (["features", "{tmp}/bad.bvh", "-o", "{tmp}/o.npz"],
@@ -47,6 +48,7 @@ def test_bad_input_is_one_line_and_exit_2(
     err = capsys.readouterr().err
     assert err.startswith(expected.format(tmp=tmp_path)), err
     assert err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_a_bad_bus_in_the_environment_is_one_line(capsys: pytest.CaptureFixture[str],
