@@ -21,6 +21,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "topic": ("tools.topic", "list, echo or measure topics"),
     "bag": ("tools.bag", "record, play or inspect MCAP bags"),
     "features": ("tools.features", "physics-based features of a clip"),
+    "db": ("tools.db", "build or inspect a feature database"),
     "bench": ("tools.bench", "benchmarks that print JSON figures"),
 }
 
