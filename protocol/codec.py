@@ -182,6 +182,8 @@ ARRAY_FIELDS: dict[tuple[str, str], tuple[str, tuple[int | str, ...]]] = {
     ("KnnRequest", "queries"): ("<f4", ("N", "D")),
     ("KnnReply", "distances"): ("<f4", ("N", "k")),
     ("KnnReply", "rows"): ("<i8", ("N", "k")),
+    ("KnnRequest", "exclude_motions"): ("<i4", ("E",)),  # index service (issue 10)
+    ("SegmentReply", "features"): ("<f4", ("N", "D")),  # index service (issue 10)
     ("Match", "scores"): ("<f4", ("M",)),
     ("Match", "spans"): ("<i4", ("M", 2)),
 }
@@ -191,6 +193,7 @@ that must agree across the fields of one message."""
 SEQUENCE_FIELDS: dict[tuple[str, str], str] = {
     ("Skeleton", "joint_names"): "J",
     ("Match", "motions"): "M",
+    ("KnnRequest", "exclude_subjects"): "S",  # index service (issue 10)
     ("Match", "labels"): "M",
 }
 """``(type, field) -> symbol`` of the length of every ``tuple[str, ...]`` field."""

@@ -21,7 +21,7 @@ meaning or layout. Array fields state shape, dtype and unit beside them.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -144,23 +144,39 @@ def feature_vector(features: Features, name: str) -> np.ndarray:
     return np.asarray(source[: size // 3], dtype=np.float64).reshape(size)
 
 
+# ---- index service (/index/knn, /index/segment): requests and replies -----------------
+
+def _no_motions() -> np.ndarray:
+    return np.zeros(0, dtype=np.int32)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class KnnRequest:
-    """Batch k-nearest-neighbour query against the index (service ``/index/knn``)."""
+    """Batch k-nearest-neighbour query against the index (service ``/index/knn``).
+
+    Queries are raw features (the server applies the database's scaling). Exclusions leave
+    motions or subjects out of the answer (leave-one-subject-out); ``filter`` names the
+    filter the query features were made with and is refused when it differs from the
+    database's ("" skips the check).
+    """
 
     TYPE: ClassVar[str] = "KnnRequest"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     request_id: int
     feature_set: str            # a key of FEATURE_SETS
     k: int                      # neighbours per query, >= 1
     queries: np.ndarray         # (N, D) float32, D = FEATURE_SETS[feature_set]
     deadline_ns: int            # wall-clock time after which the answer is useless
+    exclude_motions: np.ndarray = field(default_factory=_no_motions)  # (E,) int32, motion ids
+    exclude_subjects: tuple[str, ...] = ()  # subject names
+    filter: str = ""            # "zero-phase", "causal" or "" (unchecked)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class KnnReply:
-    """Answer to a KnnRequest; ``error`` is empty on success."""
+    """Answer to a KnnRequest; ``error`` is empty on success. Rows are global database rows
+    (``motions.csv`` maps them to motion and frame, see the index server's client)."""
 
     TYPE: ClassVar[str] = "KnnReply"
     VERSION: ClassVar[int] = 1
@@ -169,6 +185,37 @@ class KnnReply:
     distances: np.ndarray       # (N, k) float32, inf where fewer than k poses exist
     rows: np.ndarray            # (N, k) int64, database pose rows, -1 where missing
     error: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SegmentRequest:
+    """The raw features of frames ``start .. stop - 1`` of one motion (``/index/segment``)."""
+
+    TYPE: ClassVar[str] = "SegmentRequest"
+    VERSION: ClassVar[int] = 1
+
+    request_id: int
+    feature_set: str            # a key of FEATURE_SETS
+    motion: int                 # motion index (row of motions.csv)
+    start: int                  # first frame, >= 0
+    stop: int                   # one past the last frame, <= the motion's frames
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SegmentReply:
+    """Answer to a SegmentRequest; ``error`` is empty on success."""
+
+    TYPE: ClassVar[str] = "SegmentReply"
+    VERSION: ClassVar[int] = 1
+
+    request_id: int
+    motion: int
+    start: int
+    features: np.ndarray        # (N, D) float32, raw features, N = stop - start
+    error: str
+
+
+# ---- end of the index service block --------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -205,8 +252,10 @@ class Status:
     detail: str                 # free text, e.g. the last error
 
 
-Message = Skeleton | Pose | Features | KnnRequest | KnnReply | Match | Status
+Message = (Skeleton | Pose | Features | KnnRequest | KnnReply | SegmentRequest | SegmentReply
+           | Match | Status)
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (Skeleton, Pose, Features, KnnRequest, KnnReply, Match, Status)
+    cls.TYPE: cls for cls in (Skeleton, Pose, Features, KnnRequest, KnnReply, SegmentRequest,
+                              SegmentReply, Match, Status)
 }

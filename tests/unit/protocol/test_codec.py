@@ -19,6 +19,8 @@ from protocol.messages import (
     KnnReply,
     KnnRequest,
     Match,
+    SegmentReply,
+    SegmentRequest,
     Pose,
     Skeleton,
     Status,
@@ -68,6 +70,15 @@ def knn_reply(rows: int = 4, k: int = 16) -> KnnReply:
                     rows=-np.ones((rows, k), dtype=np.int64), error="")
 
 
+def segment_request() -> SegmentRequest:
+    return SegmentRequest(request_id=3, feature_set="P30", motion=7, start=10, stop=40)
+
+
+def segment_reply(rows: int = 30) -> SegmentReply:
+    return SegmentReply(request_id=3, motion=7, start=10, error="",
+                        features=np.arange(rows * 30, dtype=np.float32).reshape(rows, 30))
+
+
 def match(count: int = 3) -> Match:
     return Match(clip="live", frame=480, time_ns=4_000_000_000,
                  motions=tuple(f"motion{i}" for i in range(count)),
@@ -84,6 +95,7 @@ def status() -> Status:
 EXAMPLES = {
     "Skeleton": skeleton(), "Pose": pose(), "Features": features(),
     "KnnRequest": knn_request(), "KnnReply": knn_reply(), "Match": match(), "Status": status(),
+    "SegmentRequest": segment_request(), "SegmentReply": segment_reply(),
 }
 
 

@@ -20,6 +20,7 @@ from protocol.codec import (
     encode,
     topic_prefix,
 )
+from protocol.messages import MESSAGE_TYPES
 from tests.unit.protocol.test_codec import EXAMPLES, knn_request
 
 PACK = msgspec.msgpack.Encoder().encode
@@ -290,9 +291,7 @@ def test_decode_header_of_bad_frames_returns_a_header_or_raises_protocol_error(
         except ProtocolError as exc:
             assert str(exc)
             continue
-        assert type(header) is Header and header.type in {"Skeleton", "Pose", "Features",
-                                                          "KnnRequest", "KnnReply", "Match",
-                                                          "Status"}
+        assert type(header) is Header and header.type in MESSAGE_TYPES
         headers += 1
     if name in ("garbage", "header"):
         assert headers == 0
