@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import csv
 import hashlib
 import json
@@ -164,10 +165,8 @@ def cache_key(data_dir: Path, clip: Clip, params: Params, versions: dict[str, st
     path = data_dir / clip.file
     files = [path]
     if ".amc" in path.name.lower():
-        try:
+        with contextlib.suppress(MocapFormatError):  # the worker reports it
             files.append(find_asf(path))
-        except MocapFormatError:
-            pass  # the worker reports the missing skeleton
     for file in files:
         digest.update(file.name.encode() + b"\0")
         with open(file, "rb") as handle:
@@ -354,14 +353,14 @@ def info(args: argparse.Namespace) -> int:
         f"frames     {db.rows} at {build_params['rate_hz']:g} Hz",
         f"subjects   {len(db.subjects)}: {', '.join(db.subjects)}",
         f"labels     {len(labels)}: " + ", ".join(f"{k} {v}" for k, v in sorted(labels.items())),
-        f"sets       " + ", ".join(f"{k} ({v})" for k, v in FEATURE_SETS.items()),
+        "sets       " + ", ".join(f"{k} ({v})" for k, v in FEATURE_SETS.items()),
         f"filter     {db.filter}",
         f"scaling    {db.scaling}",
         f"body       {build_params['body']}, {build_params['mass_kg']:g} kg, cut-off "
         f"{build_params['cutoff_hz']:g} Hz",
         f"failed     {build_params.get('failed', 0)} of {build_params.get('clips', '?')} clips",
         f"size       {folder_bytes(db.path) / 1e6:.1f} MB",
-        f"software   " + ", ".join(f"{k} {v}" for k, v in db.manifest["software"].items()),
+        "software   " + ", ".join(f"{k} {v}" for k, v in db.manifest["software"].items()),
     ]
     print("\n".join(lines))
     return 0

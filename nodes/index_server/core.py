@@ -1,0 +1,142 @@
+"""The index server's pure core: a database (or one shard of it) answering
+`KnnRequest` and `SegmentRequest` messages, no ZeroMQ.
+
+A shard ``i/n`` holds the motions whose index ``m`` has ``m % n == i``; its answers carry
+global rows, so the answers of all shards merge exactly (`index.merge`).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.messages import FEATURE_SETS, KnnReply, KnnRequest, SegmentReply, SegmentRequest
+
+from .database import SCALINGS, Database, transform
+from .index import DEFAULT_EF_SEARCH, MODES, FeatureIndex
+
+_SHARD = re.compile(r"^(\d+)/(\d+)$")
+MAX_SEGMENT_FRAMES = 1 << 20
+
+
+@dataclass(frozen=True, slots=True)
+class Shard:
+    """Shard ``index`` of ``count`` (``0/1`` is the whole database)."""
+
+    index: int = 0
+    count: int = 1
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.index < self.count:
+            raise ValueError(f"`shard` must be i/n with 0 <= i < n, got {self}")
+
+    @classmethod
+    def parse(cls, text: str) -> Shard:
+        match = _SHARD.match(text.strip())
+        if match is None:
+            raise ValueError(f"`shard` must be i/n (e.g. 0/2), got {text!r}")
+        return cls(int(match[1]), int(match[2]))
+
+    def holds(self, motion: int) -> bool:
+        return motion % self.count == self.index
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+
+class IndexCore:
+    """Answers kNN and segment requests over ``db`` (its shard ``shard``).
+
+    Feature-set indexes are built on first use (or all at once by `build_all`).
+    ``scaling`` overrides the database's own (None keeps it).
+    """
+
+    def __init__(self, db: Database, *, shard: Shard = Shard(), mode: str = "exact",
+                 scaling: str | None = None, ef_search: int = DEFAULT_EF_SEARCH) -> None:
+        if mode not in MODES:
+            raise ValueError(f"`mode` must be one of {', '.join(MODES)}, got {mode!r}")
+        scaling = db.scaling if scaling is None else scaling
+        if scaling not in SCALINGS:
+            raise ValueError(f"`scaling` must be one of {', '.join(SCALINGS)}, got {scaling!r}")
+        self.db, self.shard, self.mode, self.scaling = db, shard, mode, scaling
+        self.ef_search = ef_search
+        held = np.array([shard.holds(m) for m in range(len(db.motions))], dtype=bool)
+        self.held_motions = held
+        self.rows = np.flatnonzero(held[db.row_motion]).astype(np.int64) if db.rows else (
+            np.zeros(0, dtype=np.int64))
+        self._subject_index = {s: i for i, s in enumerate(db.subjects)}
+        self._indexes: dict[str, FeatureIndex] = {}
+
+    def index(self, feature_set: str) -> FeatureIndex:
+        """The index of ``feature_set`` (built now if needed)."""
+        if feature_set not in FEATURE_SETS:
+            raise ValueError(f"unknown feature set {feature_set!r}; known: "
+                             f"{', '.join(FEATURE_SETS)}")
+        found = self._indexes.get(feature_set)
+        if found is None:
+            points = transform(np.asarray(self.db.features[feature_set][self.rows]),
+                               self.db.scales[feature_set], self.scaling)
+            motions = self.db.row_motion[self.rows]
+            found = FeatureIndex(points, self.rows, motions, self.db.motion_subject[motions],
+                                 mode=self.mode, ef_search=self.ef_search)
+            self._indexes[feature_set] = found
+        return found
+
+    def build_all(self, feature_sets: tuple[str, ...] = tuple(FEATURE_SETS)) -> None:
+        for name in feature_sets:
+            self.index(name)
+
+    def scale(self, feature_set: str, features: np.ndarray) -> np.ndarray:
+        """Raw features ``(N, D)`` in this index's space (float32)."""
+        return transform(features, self.db.scales[feature_set], self.scaling)
+
+    def knn(self, request: KnnRequest) -> KnnReply:
+        """The answer to ``request``; `ValueError` naming the field for a request that
+        cannot be answered (the server turns it into an error reply)."""
+        if request.filter and request.filter != self.db.filter:
+            raise ValueError(f"KnnRequest.filter: queries made with the {request.filter} "
+                             f"filter, the database was built {self.db.filter}; features "
+                             f"from two filters do not compare")
+        index = self.index(request.feature_set)
+        queries = np.asarray(request.queries)
+        if queries.ndim != 2 or queries.shape[1] != index.dim:
+            raise ValueError(f"KnnRequest.queries: expected (N, {index.dim}), got "
+                             f"{queries.shape}")
+        motions = np.asarray(request.exclude_motions)
+        if motions.size and (motions.min() < 0 or motions.max() >= len(self.db.motions)):
+            raise ValueError(f"KnnRequest.exclude_motions: motion ids must be in "
+                             f"[0, {len(self.db.motions)})")
+        subjects = []
+        for name in request.exclude_subjects:
+            if name not in self._subject_index:
+                raise ValueError(f"KnnRequest.exclude_subjects: unknown subject {name!r}")
+            subjects.append(self._subject_index[name])
+        distances, rows = index.query(self.scale(request.feature_set, queries), request.k,
+                                      exclude_motions=motions.tolist(),
+                                      exclude_subjects=subjects)
+        return KnnReply(request_id=request.request_id, distances=distances, rows=rows,
+                        error="")
+
+    def segment(self, request: SegmentRequest) -> SegmentReply:
+        """Raw features of a motion's frame range (this shard's motions only)."""
+        if request.feature_set not in FEATURE_SETS:
+            raise ValueError(f"SegmentRequest.feature_set: unknown {request.feature_set!r}")
+        if not 0 <= request.motion < len(self.db.motions):
+            raise ValueError(f"SegmentRequest.motion: {request.motion} not in "
+                             f"[0, {len(self.db.motions)})")
+        if not self.held_motions[request.motion]:
+            raise ValueError(f"SegmentRequest.motion: motion {request.motion} is not in shard "
+                             f"{self.shard}")
+        motion = self.db.motions[request.motion]
+        if not 0 <= request.start <= request.stop <= motion.frames:
+            raise ValueError(f"SegmentRequest.start/stop: {request.start}..{request.stop} "
+                             f"outside 0..{motion.frames} of motion {motion.name!r}")
+        if request.stop - request.start > MAX_SEGMENT_FRAMES:
+            raise ValueError(f"SegmentRequest: at most {MAX_SEGMENT_FRAMES} frames")
+        first = motion.first_row + request.start
+        features = np.array(self.db.features[request.feature_set][
+            first:motion.first_row + request.stop], dtype=np.float32)
+        return SegmentReply(request_id=request.request_id, motion=request.motion,
+                            start=request.start, features=features, error="")

@@ -1,0 +1,119 @@
+"""``torquematch run index_server``: the kNN and segment service over a feature database.
+
+One ROUTER endpoint answers `KnnRequest` (``/index/knn``) and `SegmentRequest`
+(``/index/segment``); a request that cannot be answered gets an error reply and the
+server goes on. ``shard: i/n`` makes it hold every n-th motion (`core.Shard`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol.bus import ServiceRequest, ServiceServer
+from protocol.messages import FEATURE_SETS, KnnRequest, Message, SegmentRequest
+from protocol.node import Node
+from protocol.node import main as node_main
+
+from .core import IndexCore, Shard
+from .database import SCALINGS, DatabaseError, open_database
+from .index import MODES
+
+POLL_S = 0.02
+"""Longest wait on the service socket before timers (heartbeat, stop) get a look."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class IndexConfig:
+    db: str = ""                                  # database folder (torquematch db build)
+    endpoint: str = "tcp://127.0.0.1:5570"        # where the service binds
+    shard: str = "0/1"                            # i/n: hold motions m with m % n == i
+    mode: str = "exact"                           # exact (cKDTree) or fast (HNSW)
+    scaling: str = ""                             # raw, standard, log; "" = the database's
+    sets: str = ""                                # comma-separated sets to build; "" = all
+    ef_search: int = 128                          # HNSW search breadth (fast mode)
+
+    def __post_init__(self) -> None:
+        if not self.db:
+            raise ValueError("`db` must name a database folder")
+        Shard.parse(self.shard)
+        if self.mode not in MODES:
+            raise ValueError(f"`mode` must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.scaling and self.scaling not in SCALINGS:
+            raise ValueError(f"`scaling` must be one of {', '.join(SCALINGS)}, "
+                             f"got {self.scaling!r}")
+        unknown = [s for s in self.feature_sets if s not in FEATURE_SETS]
+        if unknown:
+            raise ValueError(f"`sets`: unknown feature set(s) {', '.join(unknown)}")
+        if not 1 <= self.ef_search <= 65536:
+            raise ValueError(f"`ef_search` must be in [1, 65536], got {self.ef_search}")
+
+    @property
+    def feature_sets(self) -> tuple[str, ...]:
+        return tuple(s.strip() for s in self.sets.split(",") if s.strip()) or tuple(
+            FEATURE_SETS)
+
+
+class IndexNode(Node):
+    NAME = "index_server"
+    Config = IndexConfig
+
+    def setup(self) -> None:
+        config: IndexConfig = self.config
+        try:
+            db = open_database(config.db)
+        except DatabaseError as exc:
+            raise ValueError(str(exc)) from exc
+        self.core = IndexCore(db, shard=Shard.parse(config.shard), mode=config.mode,
+                              scaling=config.scaling or None, ef_search=config.ef_search)
+        self.core.build_all(config.feature_sets)
+        self.server = ServiceServer(config.endpoint, source=self.name)
+        self.served = 0
+        self.errors = 0
+        self.detail = (f"shard {self.core.shard}, {len(self.core.rows)} of {db.rows} rows, "
+                       f"{config.mode}, {self.core.scaling}")
+        self.log.info("serving %s on %s (%s)", db.path, self.server.endpoint, self.detail)
+
+    def teardown(self) -> None:
+        server = getattr(self, "server", None)
+        if server is not None:
+            server.close()
+
+    def answer(self, request: ServiceRequest) -> Message:
+        """The reply to one request; `ValueError` for one that cannot be answered."""
+        message = request.message
+        if isinstance(message, KnnRequest):
+            return self.core.knn(message)
+        if isinstance(message, SegmentRequest):
+            return self.core.segment(message)
+        raise ValueError(f"unexpected request type {type(message).__name__}; this service "
+                         f"answers KnnRequest and SegmentRequest")
+
+    def handle(self, request: ServiceRequest) -> None:
+        """Answer ``request``; whatever goes wrong becomes an error reply, never a dead
+        server."""
+        self.counters.received += 1
+        try:
+            reply = self.answer(request)
+        except ValueError as exc:
+            self.errors += 1
+            self.server.reply_error(request, str(exc))
+            return
+        except Exception as exc:  # a bug must not take the service down; logged in full
+            self.errors += 1
+            self.log.exception("request %d failed", request.request_id)
+            self.server.reply_error(request, f"internal error: {type(exc).__name__}: {exc}")
+            return
+        self.server.reply(request, reply)
+        self.counters.sent += 1
+
+    def run(self) -> None:
+        while not self.stopping:
+            request = self.server.receive(POLL_S)
+            if request is not None:
+                self.handle(request)
+            self.counters.malformed = self.server.malformed
+            self.spin_once(0.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return node_main(IndexNode, argv)

@@ -1,0 +1,165 @@
+"""Exact mode against the brute-force reference, fast mode's recall, exclusions, shards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodes.index_server.core import IndexCore, Shard
+from nodes.index_server.database import Database
+from nodes.index_server.index import FeatureIndex, brute_force, recall, tune_ef_search
+from protocol.index_client import merge
+from protocol.messages import FEATURE_SETS, KnnRequest
+
+QUERIES = 1000
+
+
+def queries_for(db: Database, name: str, seed: int) -> np.ndarray:
+    """Raw queries: half perturbed database frames, half frames blended between motions."""
+    rng = np.random.default_rng(seed)
+    x = np.asarray(db.features[name], dtype=np.float64)
+    a = x[rng.integers(0, len(x), QUERIES)]
+    b = x[rng.integers(0, len(x), QUERIES)]
+    near = a + 0.02 * x.std(axis=0) * rng.normal(size=a.shape)
+    blend = 0.5 * (a + b)
+    return np.where(np.arange(QUERIES)[:, None] % 2 == 0, near, blend).astype(np.float32)
+
+
+def assert_same_answer(got: tuple[np.ndarray, np.ndarray],
+                       want: tuple[np.ndarray, np.ndarray]) -> None:
+    """Distances to 1e-5 relative; rows equal except among tied distances. ``want`` has
+    one neighbour more than ``got``, to see ties across the k-th place."""
+    gd, gr = got
+    k = gd.shape[1]
+    wd, wr = want[0][:, :k], want[1][:, :k]
+    assert gd.shape == wd.shape and gr.shape == wr.shape
+    finite = np.isfinite(wd)
+    assert np.array_equal(np.isfinite(gd), finite)
+    np.testing.assert_allclose(gd[finite], wd[finite], rtol=1e-5, atol=1e-6)
+    assert np.array_equal(gr[~finite], wr[~finite])
+    gap = np.diff(want[0], axis=1)
+    tol = 1e-5 * np.maximum(want[0][:, 1:], 1e-6)
+    tied = np.zeros_like(want[0], dtype=bool)
+    tied[:, 1:] |= gap <= tol
+    tied[:, :-1] |= gap <= tol
+    distinct = finite & ~tied[:, :k]
+    assert np.array_equal(gr[distinct], wr[distinct])
+    assert distinct.mean() > 0.95      # not vacuous (blended queries make some exact ties)
+
+
+def reference(core: IndexCore, name: str, raw: np.ndarray, k: int, *,
+              motions: tuple[int, ...] = (), subjects: tuple[str, ...] = ()
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Brute force over the whole database (all shards) with the same exclusions, ``k + 1``
+    neighbours."""
+    db = core.db
+    points = core.scale(name, np.asarray(db.features[name]))
+    row_motion = db.row_motion
+    keep = ~np.isin(row_motion, motions)
+    keep &= ~np.isin(np.array(db.subjects)[db.motion_subject[row_motion]], subjects)
+    return brute_force(points, np.arange(db.rows), core.scale(name, raw), k + 1,
+                       keep=keep)
+
+
+def request(name: str, raw: np.ndarray, k: int, *, motions: tuple[int, ...] = (),
+            subjects: tuple[str, ...] = ()) -> KnnRequest:
+    return KnnRequest(request_id=1, feature_set=name, k=k, queries=raw, deadline_ns=0,
+                      exclude_motions=np.array(motions, dtype=np.int32),
+                      exclude_subjects=subjects)
+
+
+@pytest.mark.parametrize("name", list(FEATURE_SETS))
+def test_exact_equals_brute_force_one_index_and_two_shards(synthetic_db: Database,
+                                                            name: str) -> None:
+    one = IndexCore(synthetic_db, mode="exact")
+    shards = [IndexCore(synthetic_db, shard=Shard(i, 2), mode="exact") for i in range(2)]
+    raw = queries_for(synthetic_db, name, seed=len(name) * 31 + FEATURE_SETS[name])
+    own_motion = int(synthetic_db.row_motion[17])
+    for motions, subjects in (((), ()), ((own_motion, 5), ()), ((), ("s1",)),
+                              ((2,), ("s0", "s3"))):
+        widest = reference(one, name, raw, 64, motions=motions, subjects=subjects)
+        for k in (16, 64):
+            want = widest[0][:, :k + 1], widest[1][:, :k + 1]
+            msg = request(name, raw, k, motions=motions, subjects=subjects)
+            reply = one.knn(msg)
+            assert_same_answer((reply.distances, reply.rows), want)
+            parts = [s.knn(msg) for s in shards]
+            assert_same_answer(merge([(p.distances, p.rows) for p in parts], k), want)
+
+
+def test_exclusions_leave_out_what_they_name(synthetic_db: Database) -> None:
+    core = IndexCore(synthetic_db)
+    raw = np.asarray(synthetic_db.features["T30"][:200])   # frames of motion 0 (subject s0)
+    reply = core.knn(request("T30", raw, 16, subjects=("s0",)))
+    motions, _ = synthetic_db.locate(reply.rows)
+    assert not np.isin(motions, [m for m in range(23) if m % 4 == 0]).any()
+    reply = core.knn(request("T30", raw, 16, motions=(0,)))
+    motions, _ = synthetic_db.locate(reply.rows)
+    assert (motions != 0).all()
+    plain = core.knn(request("T30", raw[:40], 1))
+    assert np.array_equal(plain.rows[:, 0], np.arange(40))     # a database frame finds itself
+    assert np.all(plain.distances[:, 0] == 0)
+
+
+def test_fewer_points_than_k_pads_with_inf_and_minus_one(synthetic_db: Database) -> None:
+    points = np.asarray(synthetic_db.features["C3"][:5])
+    index = FeatureIndex(points, np.arange(100, 105), np.zeros(5, np.int32),
+                         np.zeros(5, np.int32))
+    d, r = index.query(points[:2], 8)
+    assert np.all(np.isfinite(d[:, :5])) and np.all(np.isinf(d[:, 5:]))
+    assert set(r[0, :5]) == set(range(100, 105)) and np.all(r[:, 5:] == -1)
+    d, r = index.query(points[:2], 3, exclude_subjects=[0])
+    assert np.all(np.isinf(d)) and np.all(r == -1)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (np.zeros((3, 29), np.float32), r"\(N, 30\)"),
+    (np.full((2, 30), np.nan, np.float32), "NaN"),
+])
+def test_bad_queries_are_value_errors_naming_the_problem(synthetic_db: Database,
+                                                         bad: np.ndarray, message: str) -> None:
+    core = IndexCore(synthetic_db)
+    with pytest.raises(ValueError, match=message):
+        core.knn(request("T30", bad, 16))
+
+
+def test_bad_requests_name_the_field(synthetic_db: Database) -> None:
+    core = IndexCore(synthetic_db)
+    raw = np.zeros((1, 30), np.float32)
+    with pytest.raises(ValueError, match="exclude_subjects: unknown subject 'nobody'"):
+        core.knn(request("T30", raw, 4, subjects=("nobody",)))
+    with pytest.raises(ValueError, match="exclude_motions"):
+        core.knn(request("T30", raw, 4, motions=(99,)))
+    with pytest.raises(ValueError, match=r"`k` must be in \[1, 4096\]"):
+        core.knn(request("T30", raw, 5000))
+    with pytest.raises(ValueError, match="causal filter, the database was built zero-phase"):
+        core.knn(KnnRequest(request_id=1, feature_set="T30", k=4, queries=raw, deadline_ns=0,
+                            filter="causal"))
+
+
+def test_fast_mode_reaches_the_recall_target_and_honours_exclusions(
+        synthetic_db: Database) -> None:
+    exact = IndexCore(synthetic_db, mode="exact")
+    fast = IndexCore(synthetic_db, mode="fast")
+    raw = queries_for(synthetic_db, "T30", seed=3)
+    scaled = exact.scale("T30", raw)
+    ef, measured = tune_ef_search(fast.index("T30"), exact.index("T30"), scaled, 16)
+    assert measured >= 0.95, (ef, measured)
+    _, truth = exact.index("T30").query(scaled, 16)
+    _, rows = fast.index("T30").query(scaled, 16)
+    assert recall(rows, truth) == pytest.approx(measured)
+    reply = fast.knn(request("T30", raw, 16, subjects=("s2",), motions=(0,)))
+    motions, _ = synthetic_db.locate(reply.rows)
+    assert not np.isin(motions, [0, *range(2, 23, 4)]).any()
+
+
+def test_recall_counts_found_exact_neighbours() -> None:
+    exact = np.array([[1, 2, 3, 4], [5, 6, -1, -1]])
+    assert recall(np.array([[4, 3, 9, 8], [6, 5, -1, -1]]), exact) == pytest.approx(4 / 6)
+
+
+def test_shard_parse() -> None:
+    assert Shard.parse("1/3") == Shard(1, 3) and Shard(1, 3).holds(4)
+    for bad in ("3/3", "a/2", "1"):
+        with pytest.raises(ValueError, match="shard"):
+            Shard.parse(bad)
