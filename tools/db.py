@@ -196,10 +196,13 @@ def clip_features(path: Path, params: Params, out: Path) -> int:
     return len(track.frame)
 
 
-def _worker(path: str, params: Params, out: str) -> tuple[int, float]:
-    start = time.perf_counter()
-    frames = clip_features(Path(path), params, Path(out))
-    return frames, time.perf_counter() - start
+def _worker(path: str, params: Params, out: str) -> tuple[int, str]:
+    """``(frames, "")``, or ``(0, error)`` for a clip that fails: the error travels as text
+    because not every exception class survives pickling back to the parent."""
+    try:
+        return clip_features(Path(path), params, Path(out)), ""
+    except Exception as error:  # a clip's failure is reported, not fatal
+        return 0, f"{type(error).__name__}: {error}"
 
 
 def load_cached(path: Path) -> dict[str, np.ndarray]:
@@ -260,15 +263,16 @@ def build(args: argparse.Namespace) -> int:
     frames: dict[int, int] = {}
     failures: list[tuple[str, str]] = []
     todo: dict[int, Path] = {}
+    entry_of: dict[int, Path] = {}
     for i, clip in enumerate(clips):
         try:
-            entry = cache / f"{cache_key(data_dir, clip, params, versions)}.npz"
+            entry_of[i] = cache / f"{cache_key(data_dir, clip, params, versions)}.npz"
         except OSError as error:
             failures.append((clip.file, f"{type(error).__name__}: {error}"))
             continue
-        count = cached_frames(entry)
+        count = cached_frames(entry_of[i])
         if count is None:
-            todo[i] = entry
+            todo[i] = entry_of[i]
         else:
             frames[i] = count
     reused = len(frames)
@@ -284,12 +288,15 @@ def build(args: argparse.Namespace) -> int:
             for future in concurrent.futures.as_completed(futures):
                 i = futures[future]
                 try:
-                    frames[i], _ = future.result()
-                    done_frames += frames[i]
-                except Exception as error:  # a clip's failure is reported, not fatal
-                    failures.append((clips[i].file, f"{type(error).__name__}: {error}"))
-                    bar.write(f"error: {clips[i].file}: {type(error).__name__}: {error}",
-                              file=sys.stderr)
+                    count, error = future.result()
+                except concurrent.futures.process.BrokenProcessPool as broken:
+                    count, error = 0, f"worker process died: {broken}"
+                if not error:
+                    frames[i] = count
+                    done_frames += count
+                else:
+                    failures.append((clips[i].file, error))
+                    bar.write(f"error: {clips[i].file}: {error}", file=sys.stderr)
                     if args.strict:
                         stopped = True
                         for other in futures:
@@ -299,6 +306,8 @@ def build(args: argparse.Namespace) -> int:
                 rate = done_frames / max(time.perf_counter() - compute_start, 1e-9)
                 bar.set_postfix_str(f"{rate:,.0f} frames/s", refresh=False)
     bar.close()
+    if args.strict and failures and not stopped:
+        stopped = True
     if stopped:
         logger.error("stopped at the first failing clip (--strict); %s left unchanged",
                      args.output)
@@ -311,8 +320,7 @@ def build(args: argparse.Namespace) -> int:
                               label=clip.label, first_row=first, frames=frames[i],
                               rate_hz=params.rate_hz))
         first += frames[i]
-    entries = [todo.get(i) or cache / f"{cache_key(data_dir, clips[i], params, versions)}.npz"
-               for i in built]
+    entries = [entry_of[i] for i in built]
 
     def parts() -> Iterator[dict[str, np.ndarray]]:
         for entry in entries:

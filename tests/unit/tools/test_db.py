@@ -1,0 +1,157 @@
+"""``torquematch db build/info`` on a few short real clips (linked from TORQUEMATCH_DATA
+into a temporary folder), plus a malformed file: layout, labels, cache reuse, failure
+reporting, --strict, the filter recorded, and a build killed midway."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nodes.index_server.database import DatabaseError, open_database
+from protocol.messages import FEATURE_SETS
+from tools.cli import main as cli
+
+CLIPS = (
+    "bandai_bvh/dataset-1/dataset-1_dash_normal_001.bvh",
+    "bandai_bvh/dataset-1/dataset-1_walk_normal_002.bvh",
+    "hdm05_asfamc/bk/HDM_bk_hopBothLegs1hops_020_120.amc",
+)
+
+
+@pytest.fixture
+def data(data_dir: Path, tmp_path: Path) -> Path:
+    """A data folder of three short clips (and the HDM05 skeleton), labels for them, and a
+    malformed BVH file that is labelled too."""
+    folder = tmp_path / "data"
+    with open(data_dir / "labels.csv", newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        rows = [r for r in reader if r["file"] in CLIPS]
+        fields = reader.fieldnames
+    assert len(rows) == len(CLIPS)
+    for clip in CLIPS:
+        (folder / clip).parent.mkdir(parents=True, exist_ok=True)
+        (folder / clip).symlink_to(data_dir / clip)
+    (folder / "hdm05_asfamc/bk/HDM_bk.asf").symlink_to(data_dir / "hdm05_asfamc/bk/HDM_bk.asf")
+    (folder / "broken").mkdir()
+    (folder / "broken/bad.bvh").write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0\n",
+                                           encoding="utf-8")
+    rows.append({**rows[0], "file": "broken/bad.bvh", "clip_id": "bad", "subject": "nobody"})
+    with open(folder / "labels.csv", "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    return folder
+
+
+def build(data: Path, out: Path, cache: Path, *extra: str) -> int:
+    return cli(["db", "build", str(data), "-o", str(out), "--cache", str(cache), "--jobs", "2",
+                "--no-progress", *extra])
+
+
+def test_build_writes_every_clip_reports_the_bad_one_and_reuses_the_cache(
+        data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, cache = tmp_path / "db", tmp_path / "cache"
+    assert build(data, out, cache) == 0
+    err = capsys.readouterr().err
+    assert "broken/bad.bvh" in err and "1 failed" in err and "0 from cache" in err
+    db = open_database(out)
+    assert [m.file for m in db.motions] == sorted(CLIPS)
+    assert db.filter == "zero-phase" and db.scaling == "standard"
+    assert db.manifest["build"]["failed"] == 1
+    assert db.manifest["failures"][0]["file"] == "broken/bad.bvh"
+    assert {m.subject for m in db.motions} == {"bandai_unknown_actor", "hdm05_bk"}
+    with open(data / "labels.csv", newline="", encoding="utf-8") as handle:
+        labelled = {r["file"]: (r["clip_id"], r["class"]) for r in csv.DictReader(handle)}
+    assert all(labelled[m.file] == (m.name, m.label) for m in db.motions)
+    for name, dim in FEATURE_SETS.items():
+        matrix = db.features[name]
+        assert isinstance(matrix, np.memmap) and matrix.dtype == np.float32
+        assert matrix.shape == (db.rows, dim) and np.all(np.isfinite(matrix))
+    assert sum(m.frames for m in db.motions) == db.rows > 30
+    first = {name: np.array(db.features[name]) for name in FEATURE_SETS}
+
+    assert build(data, out, cache) == 0
+    err = capsys.readouterr().err
+    assert f"{len(CLIPS)} from cache, 1 computed" in err     # failures are retried
+    again = open_database(out)
+    for name in FEATURE_SETS:
+        assert np.array_equal(np.asarray(again.features[name]), first[name])
+
+    assert cli(["db", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"motions    {len(CLIPS)}" in text and "filter     zero-phase" in text
+    assert f"frames     {db.rows} at 30 Hz" in text and "failed     1 of 4 clips" in text
+
+
+def test_causal_build_is_recorded_and_does_not_reuse_zero_phase_results(
+        data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "cache"
+    assert build(data, tmp_path / "zp", cache) == 0
+    assert build(data, tmp_path / "causal", cache, "--filter", "causal") == 0
+    assert "0 from cache" in capsys.readouterr().err
+    zp, causal = open_database(tmp_path / "zp"), open_database(tmp_path / "causal")
+    assert causal.filter == "causal" and causal.rows == zp.rows
+    assert not np.allclose(np.asarray(causal.features["T30"]), np.asarray(zp.features["T30"]))
+
+
+def test_strict_stops_and_leaves_the_previous_database(
+        data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, cache = tmp_path / "db", tmp_path / "cache"
+    labels = tmp_path / "good.csv"
+    lines = (data / "labels.csv").read_text(encoding="utf-8").splitlines()
+    labels.write_text("\n".join(line for line in lines if "broken" not in line) + "\n",
+                      encoding="utf-8")
+    assert build(data, out, cache, "--labels", str(labels)) == 0
+    before = (out / "manifest.json").read_bytes()
+    assert build(data, out, cache, "--strict") == 1
+    assert "broken/bad.bvh" in capsys.readouterr().err
+    assert (out / "manifest.json").read_bytes() == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".db.")]
+
+
+def test_a_build_killed_midway_leaves_the_previous_database_whole(
+        data: Path, tmp_path: Path) -> None:
+    """SIGKILL once the new database is being written beside the old one (a causal build,
+    so a build that got through would change the manifest)."""
+    out, cache = tmp_path / "db", tmp_path / "cache"
+    assert build(data, out, cache) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "db", "build", str(data), "-o", str(out),
+         "--cache", str(cache), "--jobs", "1", "--no-progress", "--filter", "causal"],
+        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        end = time.monotonic() + 60
+        while not list(tmp_path.glob(".db.building-*")) and process.poll() is None:
+            assert time.monotonic() < end, "the build never started writing"
+            time.sleep(0.001)
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait(timeout=10)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=10)
+    assert process.returncode == -signal.SIGKILL       # killed, not finished
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert open_database(out).filter == "zero-phase"
+
+
+def test_open_database_names_the_broken_file(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "db"
+    assert build(data, out, tmp_path / "cache") == 0
+    np.save(out / "T30.npy", np.zeros((3, 30), dtype=np.float32))
+    with pytest.raises(DatabaseError, match=r"T30\.npy: expected \(\d+, 30\) float32"):
+        open_database(out)
+    (out / "manifest.json").write_text("{", encoding="utf-8")
+    with pytest.raises(DatabaseError, match=r"manifest\.json"):
+        open_database(out)
+    with pytest.raises(DatabaseError, match="not a database"):
+        open_database(tmp_path)
