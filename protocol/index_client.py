@@ -87,7 +87,7 @@ class IndexClient:
         except ServiceTimeout as exc:
             raise ServiceTimeout(f"{self._name(shard)}: no answer within {timeout_s} s") from exc
         except ServiceError as exc:
-            raise ServiceError(f"{self._name(shard)}: {exc}") from exc
+            raise ServiceError(f"index shard {shard}/{len(self.endpoints)} {exc}") from exc
         return reply
 
     def knn(self, feature_set: str, queries: np.ndarray, k: int, *,

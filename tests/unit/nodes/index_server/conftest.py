@@ -44,6 +44,6 @@ def write_synthetic(path: Path, frames: list[int], *, filter: str = "zero-phase"
 
 @pytest.fixture(scope="session")
 def synthetic_db(tmp_path_factory: pytest.TempPathFactory) -> Database:
-    """23 motions of 40-260 frames (about 3,400 rows), subjects s0..s3."""
+    """23 motions of 40-260 frames (2,988 rows), subjects s0..s3."""
     lengths = [int(40 + (i * 37) % 221) for i in range(23)]
     return write_synthetic(tmp_path_factory.mktemp("db") / "synthetic", lengths)
