@@ -9,6 +9,8 @@ import importlib.util
 BENCHES: dict[str, tuple[str, str]] = {
     "bus": ("tools.bench_bus", "pose throughput and latency through the bus, beside raw pyzmq"),
     "features": ("tools.bench_features", "input frames per second of the feature pipeline"),
+    "knn": ("tools.bench_knn", "kNN query times per feature set, beside brute force and the "
+            "paper"),
 }
 
 

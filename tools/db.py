@@ -40,7 +40,7 @@ from nodes.index_server.database import (
     write_database,
 )
 from protocol.messages import FEATURE_SETS
-from tools.arguments import positive_float
+from tools.arguments import positive_float, positive_int
 
 logger = logging.getLogger(__name__)
 
@@ -48,13 +48,6 @@ CACHE_VERSION = 1
 """Bump when the per-clip cache layout or the pipeline's meaning changes."""
 CLIP_SUFFIXES = (".bvh", ".amc", ".bvh.gz", ".amc.gz")
 MAX_LABEL_ROWS = 1_000_000
-
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -235,6 +228,15 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
 
 
+def _built_from(path: Path, inputs: str) -> bool:
+    """Whether ``path`` is a readable database built from exactly ``inputs`` (the digest of
+    the clips' cache keys, labels and scaling)."""
+    try:
+        return bool(open_database(path).manifest["build"].get("inputs") == inputs)
+    except DatabaseError:
+        return False
+
+
 def build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -276,6 +278,13 @@ def build(args: argparse.Namespace) -> int:
         else:
             frames[i] = count
     reused = len(frames)
+    inputs = hashlib.sha256(json.dumps(
+        [args.scaling, [(c.file, c.name, c.subject, c.label, entry_of[i].stem)
+                        for i, c in enumerate(clips) if i in entry_of]]).encode()).hexdigest()
+    if not todo and not failures and _built_from(args.output, inputs):
+        print(f"db build: {args.output} is up to date ({len(clips)} clips unchanged, "
+              f"{time.perf_counter() - started:.1f} s)", file=sys.stderr)
+        return 0
     bar = tqdm(total=len(clips), initial=reused, unit="clip", disable=args.no_progress,
                file=sys.stderr, dynamic_ncols=True)
     done_frames, compute_start = 0, time.perf_counter()
@@ -328,7 +337,7 @@ def build(args: argparse.Namespace) -> int:
 
     manifest = {"build": {**params.as_dict(), "data_dir": str(data_dir.resolve()),
                           "labels": str(labels_path) if labels is not None else "",
-                          "clips": len(clips), "failed": len(failures)},
+                          "clips": len(clips), "failed": len(failures), "inputs": inputs},
                 "scaling": args.scaling, "software": versions,
                 "failures": [{"file": f, "error": e} for f, e in failures]}
     try:

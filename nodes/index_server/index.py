@@ -25,6 +25,7 @@ MODES = ("exact", "fast")
 MAX_K = 4096
 MAX_QUERIES = 1 << 16
 HNSW_M = 32
+HNSW_EF_CONSTRUCTION = 40
 DEFAULT_EF_SEARCH = 128
 _COMPLEMENT_CACHE = 4
 
@@ -127,7 +128,7 @@ class FeatureIndex:
         import faiss
 
         index = faiss.IndexHNSWFlat(self.dim, HNSW_M)
-        index.hnsw.efConstruction = 80
+        index.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
         if len(self.points):
             index.add(self.points)
         return index

@@ -85,10 +85,21 @@ def test_build_writes_every_clip_reports_the_bad_one_and_reuses_the_cache(
     for name in FEATURE_SETS:
         assert np.array_equal(np.asarray(again.features[name]), first[name])
 
+    (data / "broken/bad.bvh").unlink()
+    labels = (data / "labels.csv").read_text(encoding="utf-8").splitlines()
+    (data / "labels.csv").write_text("\n".join(x for x in labels if "broken" not in x) + "\n",
+                                     encoding="utf-8")
+    assert build(data, out, cache) == 0
+    assert "0 failed, 3 from cache, 0 computed" in capsys.readouterr().err
+    stamp = (out / "manifest.json").stat().st_mtime_ns
+    assert build(data, out, cache) == 0
+    assert "is up to date (3 clips unchanged" in capsys.readouterr().err
+    assert (out / "manifest.json").stat().st_mtime_ns == stamp
+
     assert cli(["db", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert f"motions    {len(CLIPS)}" in text and "filter     zero-phase" in text
-    assert f"frames     {db.rows} at 30 Hz" in text and "failed     1 of 4 clips" in text
+    assert f"frames     {db.rows} at 30 Hz" in text and "failed     0 of 3 clips" in text
 
 
 def test_causal_build_is_recorded_and_does_not_reuse_zero_phase_results(
