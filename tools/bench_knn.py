@@ -35,7 +35,13 @@ from typing import Any
 import numpy as np
 
 from nodes.index_server.core import IndexCore
-from nodes.index_server.database import Database, Motion, open_database, write_database
+from nodes.index_server.database import (
+    SCALINGS,
+    Database,
+    Motion,
+    open_database,
+    write_database,
+)
 from nodes.index_server.index import DEFAULT_EF_SEARCH, FeatureIndex, recall, tune_ef_search
 from protocol.messages import END_EFFECTORS, FEATURE_SETS, SEMANTIC_JOINTS
 from tools.arguments import positive_int
@@ -79,6 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", type=positive_int, default=200,
                         help="queries checked against float64 brute force (default 200)")
     parser.add_argument("--no-service", action="store_true", help="skip the service figure")
+    parser.add_argument("--scaling", choices=SCALINGS,
+                        help="distance space (default: the database's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep", type=Path, metavar="DIR",
                         help="write the augmented database under DIR and keep it")
@@ -160,7 +168,7 @@ def augmented_parts(db: Database, base: list[int], plan: list[tuple[int, bool, f
 
 
 def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
-                    seed: int) -> Database:
+                    seed: int, scaling: str | None = None) -> Database:
     """A database of ``frames`` rows from the motions of subjects not in ``holdout``."""
     base = [i for i, m in enumerate(db.motions) if m.subject not in holdout and m.frames > 0]
     plan = augmentation_plan([db.motions[i] for i in base], frames, seed)
@@ -175,7 +183,7 @@ def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
     spread = {name: db.scales[name].std for name in FEATURE_SETS}
     manifest = {"build": {**db.manifest["build"], "augmented_from": str(db.path),
                           "augmentation": NOTE},
-                "scaling": db.scaling, "software": db.manifest["software"]}
+                "scaling": scaling or db.scaling, "software": db.manifest["software"]}
     write_database(folder, motions=motions, parts=augmented_parts(db, base, plan, spread),
                    manifest=manifest)
     return open_database(folder)
@@ -338,7 +346,7 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     rng = np.random.default_rng(args.seed)
     started = time.perf_counter()
-    aug = build_augmented(db, holdout, frames, folder, args.seed)
+    aug = build_augmented(db, holdout, frames, folder, args.seed, args.scaling)
     build_s = time.perf_counter() - started
     unseen_rows = np.flatnonzero(np.isin(np.array([m.subject for m in db.motions]),
                                          sorted(holdout))[db.row_motion])
@@ -447,7 +455,8 @@ def main(args: argparse.Namespace) -> int:
         holdout = set(db.subjects[::10])
     sizes = sorted(PAPER_SIZES.values(), reverse=True) if args.sizes else [args.frames]
     report: dict[str, Any] = {
-        "note": NOTE, "db": str(args.db), "db_frames": db.rows, "scaling": db.scaling,
+        "note": NOTE, "db": str(args.db), "db_frames": db.rows,
+        "scaling": args.scaling or db.scaling,
         "filter": db.filter, "holdout_subjects": sorted(holdout),
         "queries": {"unseen": "frames of the held-out subjects, not in the database",
                     "perturbed": "augmented database rows plus 1% noise (flatters any index)"},

@@ -63,8 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="worker processes (default: all cores)")
     build.add_argument("--filter", choices=FILTERS, default="zero-phase",
                        help="zero-phase (offline, default) or causal (what the live node sees)")
-    build.add_argument("--scaling", choices=SCALINGS, default="standard",
-                       help="distance space of the index (default standard)")
+    build.add_argument("--scaling", choices=SCALINGS, default="log",
+                       help="distance space of the index: raw, standard (per-dimension z) or "
+                            "log (sign(x)·log1p(|x|/median|x|), then z; the default)")
     build.add_argument("--mass", type=positive_float, default=70.0, help="body mass, kg")
     build.add_argument("--body", choices=("canonical", "actor"), default="canonical")
     build.add_argument("--cutoff", type=positive_float, default=6.0, help="low-pass, Hz")

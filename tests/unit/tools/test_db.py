@@ -64,7 +64,7 @@ def test_build_writes_every_clip_reports_the_bad_one_and_reuses_the_cache(
     assert "broken/bad.bvh" in err and "1 failed" in err and "0 from cache" in err
     db = open_database(out)
     assert [m.file for m in db.motions] == sorted(CLIPS)
-    assert db.filter == "zero-phase" and db.scaling == "standard"
+    assert db.filter == "zero-phase" and db.scaling == "log"
     assert db.manifest["build"]["failed"] == 1
     assert db.manifest["failures"][0]["file"] == "broken/bad.bvh"
     assert {m.subject for m in db.motions} == {"bandai_unknown_actor", "hdm05_bk"}
