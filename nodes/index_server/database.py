@@ -100,10 +100,12 @@ def transform(x: np.ndarray, scale: SetScale, scaling: str) -> np.ndarray:
         return np.ascontiguousarray(x, dtype=np.float32)
     x64 = np.asarray(x, dtype=np.float64)
     if scaling == "standard":
-        return ((x64 - scale.mean) / scale.std).astype(np.float32)
+        z: np.ndarray = (x64 - scale.mean) / scale.std
+        return z.astype(np.float32)
     if scaling == "log":
         y = np.sign(x64) * np.log1p(np.abs(x64) / scale.median_abs)
-        return ((y - scale.log_mean) / scale.log_std).astype(np.float32)
+        zlog: np.ndarray = (y - scale.log_mean) / scale.log_std
+        return zlog.astype(np.float32)
     raise ValueError(f"unknown scaling {scaling!r}; known: {', '.join(SCALINGS)}")
 
 
