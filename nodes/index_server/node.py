@@ -56,6 +56,8 @@ class IndexConfig:
 class IndexNode(Node):
     NAME = "index_server"
     Config = IndexConfig
+    rejected = 0
+    """Requests answered with an error (counted as malformed, with undecodable ones)."""
 
     def setup(self) -> None:
         config: IndexConfig = self.config
@@ -67,8 +69,6 @@ class IndexNode(Node):
                               scaling=config.scaling or None, ef_search=config.ef_search)
         self.core.build_all(config.feature_sets)
         self.server = ServiceServer(config.endpoint, source=self.name)
-        self.served = 0
-        self.errors = 0
         self.detail = (f"shard {self.core.shard}, {len(self.core.rows)} of {db.rows} rows, "
                        f"{config.mode}, {self.core.scaling}")
         self.log.info("serving %s on %s (%s)", db.path, self.server.endpoint, self.detail)
@@ -95,11 +95,11 @@ class IndexNode(Node):
         try:
             reply = self.answer(request)
         except ValueError as exc:
-            self.errors += 1
+            self.rejected += 1
             self.server.reply_error(request, str(exc))
             return
         except Exception as exc:  # a bug must not take the service down; logged in full
-            self.errors += 1
+            self.rejected += 1
             self.log.exception("request %d failed", request.request_id)
             self.server.reply_error(request, f"internal error: {type(exc).__name__}: {exc}")
             return
@@ -111,7 +111,7 @@ class IndexNode(Node):
             request = self.server.receive(POLL_S)
             if request is not None:
                 self.handle(request)
-            self.counters.malformed = self.server.malformed
+            self.counters.malformed = self.server.malformed + self.rejected
             self.spin_once(0.0)
 
 
