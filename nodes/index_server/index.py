@@ -112,10 +112,14 @@ class FeatureIndex:
         self._complements: OrderedDict[frozenset[int], tuple[Any, np.ndarray]] = OrderedDict()
         self._tree: Any = None
         self._hnsw: Any = None
+        self._params: Any = None
         if mode == "exact":
             self._tree = self._kdtree(np.arange(len(points)))
         else:
+            import faiss
+
             self._hnsw = self._build_hnsw()
+            self._params = faiss.SearchParametersHNSW()
 
     def __len__(self) -> int:
         return len(self.points)
@@ -189,6 +193,11 @@ class FeatureIndex:
 
     def _from_tree(self, tree: Any, local: np.ndarray | None, queries: np.ndarray, k: int,
                    workers: int) -> tuple[np.ndarray, np.ndarray]:
+        if local is None and k <= tree.n:      # the common case, without the bookkeeping
+            d, i = tree.query(queries, k=k, workers=workers)
+            shape = (len(queries), k)
+            return (np.asarray(d, dtype=np.float32).reshape(shape),
+                    self.rows[np.asarray(i).reshape(shape)])
         d, i = self._tree_query(tree, local, queries, k, workers)
         rows = np.where(i < 0, -1, self.rows[np.maximum(i, 0)])
         return d.astype(np.float32), rows
@@ -219,10 +228,10 @@ class FeatureIndex:
 
         if len(self.points) == 0:
             return _empty(len(queries), k)
-        params = faiss.SearchParametersHNSW()
+        excluding = bool(motions or subjects)
+        params = faiss.SearchParametersHNSW() if excluding else self._params
         params.efSearch = max(self.ef_search, k)
-        selector = None
-        if motions or subjects:
+        if excluding:
             excluded = np.isin(self.motions, list(motions)) | np.isin(self.subjects,
                                                                        list(subjects))
             bitmap = np.packbits(~excluded, bitorder="little")
@@ -230,6 +239,8 @@ class FeatureIndex:
             params.sel = selector
         d2, i = self._hnsw.search(queries, k, params=params)
         missing = i < 0
+        if not missing.any():
+            return np.sqrt(np.maximum(d2, 0.0)).astype(np.float32), self.rows[i]
         rows = np.where(missing, -1, self.rows[np.maximum(i, 0)])
         distances = np.where(missing, np.inf, np.sqrt(np.maximum(d2, 0.0)))
         return distances.astype(np.float32), rows.astype(np.int64)
