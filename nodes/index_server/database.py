@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.index_client import locate
 from protocol.messages import FEATURE_SETS
 
 FORMAT_VERSION = 1
@@ -146,6 +147,7 @@ class Database:
         self.features = features
         self.scales = scales
         self.first_rows = np.array([m.first_row for m in motions], dtype=np.int64)
+        self.frames = np.array([m.frames for m in motions], dtype=np.int64)
         self.row_motion = np.repeat(np.arange(len(motions), dtype=np.int32),
                                     [m.frames for m in motions])
         subjects = sorted({m.subject for m in motions})
@@ -168,20 +170,7 @@ class Database:
     def locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Motion index and frame within the motion of database ``rows`` (any shape, int);
         ``-1`` rows (missing neighbours) give ``-1`` for both."""
-        rows = np.asarray(rows, dtype=np.int64)
-        valid = (rows >= 0) & (rows < self.rows)
-        safe = np.where(valid, rows, 0)
-        motion = np.where(valid, self.row_motion[safe] if self.rows else 0, -1).astype(np.int32)
-        frame = np.where(valid, safe - self.first_rows[np.maximum(motion, 0)] if self.rows
-                         else 0, -1).astype(np.int32)
-        return motion, frame
-
-    def motion_index(self, name: str) -> int:
-        """The index of the motion called ``name``; `KeyError` naming it if absent."""
-        for i, motion in enumerate(self.motions):
-            if motion.name == name:
-                return i
-        raise KeyError(f"{self.path}: no motion named {name!r}")
+        return locate(rows, self.first_rows, self.frames)
 
 
 def _load_manifest(path: Path) -> dict[str, Any]:
