@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import zmq
 
-from protocol.bus import ServiceClient, ServiceError, ServiceTimeout
 from protocol.messages import KnnReply, KnnRequest, SegmentReply, SegmentRequest
+from protocol.services import ServiceClient, ServiceError, ServiceTimeout
 
 __all__ = ["IndexClient", "ServiceError", "ServiceTimeout", "locate", "merge"]
 

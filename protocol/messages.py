@@ -125,15 +125,15 @@ class Skeleton:
             raise ValueError(
                 f"Skeleton.joint_names: {count} joints, a skeleton has 1 to {MAX_JOINTS}"
             )
-        for field, shape in (("parents", (count,)), ("offsets", (count, 3)),
+        for name, shape in (("parents", (count,)), ("offsets", (count, 3)),
                              ("rest_rotations", (count, 4)),
                              ("semantic", (len(SEMANTIC_JOINTS),))):
-            array = np.asarray(getattr(self, field))
+            array = np.asarray(getattr(self, name))
             if array.shape != shape:
-                raise ValueError(f"Skeleton.{field}: shape must be {shape}, got {array.shape}")
-        for field in ("parents", "semantic"):
-            if np.asarray(getattr(self, field)).dtype.kind not in "iu":
-                raise ValueError(f"Skeleton.{field}: must be integers")
+                raise ValueError(f"Skeleton.{name}: shape must be {shape}, got {array.shape}")
+        for name in ("parents", "semantic"):
+            if np.asarray(getattr(self, name)).dtype.kind not in "iu":
+                raise ValueError(f"Skeleton.{name}: must be integers")
         parents = np.asarray(self.parents)
         if parents[0] != -1:
             raise ValueError(f"Skeleton.parents: the root's parent must be -1, got {parents[0]}")
@@ -154,12 +154,12 @@ class Skeleton:
             )
         offsets = np.asarray(self.offsets, dtype=np.float64)
         rest = np.asarray(self.rest_rotations, dtype=np.float64)
-        for field, values in (("offsets", offsets), ("rest_rotations", rest)):
+        for name, values in (("offsets", offsets), ("rest_rotations", rest)):
             bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
             if bad.size:
                 j = int(bad[0])
                 raise ValueError(
-                    f"Skeleton.{field}: joint {j} ({self.joint_names[j]!r}) is not finite: "
+                    f"Skeleton.{name}: joint {j} ({self.joint_names[j]!r}) is not finite: "
                     f"{values[j].tolist()}"
                 )
         with np.errstate(over="ignore"):

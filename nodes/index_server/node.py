@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.bus import ServiceRequest, ServiceServer
 from protocol.messages import FEATURE_SETS, KnnRequest, Message, SegmentRequest
 from protocol.node import Node
-from protocol.node import main as node_main
+from protocol.process import main as node_main
+from protocol.services import ServiceRequest, ServiceServer
 
 from .core import IndexCore, Shard
 from .database import SCALINGS, DatabaseError, open_database

@@ -31,9 +31,9 @@ from protocol.messages import (
     KnnReply,
     KnnRequest,
     Match,
+    Pose,
     SegmentReply,
     SegmentRequest,
-    Pose,
     Skeleton,
     Status,
     feature_vector,
@@ -717,7 +717,8 @@ def test_any_object_as_a_frame_decodes_or_is_a_protocol_error(odd: object) -> No
 
 def test_a_big_payload_is_not_decoded_again_to_name_its_error() -> None:
     """A shape of 4 million nils: the error names the field without building the list."""
-    frame = PACK(["KnnRequest", 1, 0, 0, "/t", [9, "T30", 16, ["<f4", None, 0], 0]])
+    frame = PACK(["KnnRequest", KnnRequest.VERSION, 0, 0, "/t",
+                  [9, "T30", 16, ["<f4", None, 0], 0, ["<i4", [0], b""], [], ""]])
     assert frame.count(b"\xc0") == 1
     nil_shape = b"\xdd" + (4 * 2**20).to_bytes(4, "big") + b"\xc0" * (4 * 2**20)
     frame = frame.replace(b"\xc0", nil_shape)

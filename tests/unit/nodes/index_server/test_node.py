@@ -9,10 +9,10 @@ import pytest
 from nodes.index_server.core import IndexCore
 from nodes.index_server.database import Database
 from nodes.index_server.node import IndexConfig, IndexNode
-from protocol.bus import ServiceRequest
 from protocol.codec import Header
 from protocol.messages import KnnReply, KnnRequest, Message, SegmentReply, SegmentRequest, Status
-from protocol.node import FakeBus
+from protocol.services import ServiceRequest
+from protocol.testing import FakeBus
 
 
 class RecordingServer:
