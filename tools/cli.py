@@ -22,6 +22,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "bag": ("tools.bag", "record, play or inspect MCAP bags"),
     "features": ("tools.features", "physics-based features of a clip"),
     "db": ("tools.db", "build or inspect a feature database"),
+    "query": ("tools.query", "rank database motions by similarity to a clip"),
+    "eval": ("tools.eval", "measure retrieval quality over a database"),
     "bench": ("tools.bench", "benchmarks that print JSON figures"),
 }
 

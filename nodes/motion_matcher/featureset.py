@@ -1,0 +1,114 @@
+"""Feature specifications: a named set, or a weighted combination of sets (``T10+P15``,
+``T10:log*0.5+P15``), wherever a feature set is named.
+
+Grammar: ``PART ('+' PART)*`` with ``PART = SET [':' SCALING] ['*' WEIGHT]``; ``SET`` is
+one of `protocol.messages.FEATURE_SETS`, ``SCALING`` one of ``raw``, ``standard``, ``log``
+(default: `DEFAULT_SCALING` of the set), ``WEIGHT`` a finite number > 0 (default 1).
+
+Combining: each part's scaled block ``(N, D_p)`` is multiplied by ``w_p / √D_p`` and the
+blocks are joined side by side, so at equal weights every part carries the same total
+variance whatever its width (a z-scored block has ``E‖x − μ‖² = D_p``). Distances in the
+combined space are therefore RMS-per-dimension units of the scaled features.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.messages import FEATURE_SETS
+
+SCALINGS = ("raw", "standard", "log")
+DEFAULT_SCALING: dict[str, str] = {
+    "C3": "standard", "T5": "log", "T10": "log", "T15": "log", "T30": "log",
+    "P15": "standard", "P30": "standard", "J15": "standard", "J30": "standard",
+}
+"""Scaling of a part that names none (log tames the torques' heavy tails)."""
+
+_PART = re.compile(r"^(?P<set>[A-Z]\d+)(?::(?P<scaling>[a-z]+))?(?:\*(?P<weight>[^*:+]+))?$")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeaturePart:
+    """One feature set inside a specification."""
+
+    name: str         # a key of FEATURE_SETS
+    scaling: str      # raw | standard | log
+    weight: float     # > 0
+
+    @property
+    def dim(self) -> int:
+        return FEATURE_SETS[self.name]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeatureSpec:
+    """A parsed specification: its parts in order, and the text it was written as."""
+
+    parts: tuple[FeaturePart, ...]
+
+    @property
+    def dim(self) -> int:
+        """Width of the combined features."""
+        return sum(part.dim for part in self.parts)
+
+    def __str__(self) -> str:
+        return "+".join(f"{p.name}:{p.scaling}" + ("" if p.weight == 1 else f"*{p.weight:g}")
+                        for p in self.parts)
+
+    def combine(self, blocks: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Join the scaled blocks of every part: ``blocks[name]`` ``(N, D_p)`` -> ``(N, D)``
+        float64 (module docstring for the weights)."""
+        arrays = []
+        for part in self.parts:
+            block = np.asarray(blocks[part.name], dtype=np.float64)
+            if block.ndim != 2 or block.shape[1] != part.dim:
+                raise ValueError(f"block {part.name} must be (N, {part.dim}), got {block.shape}")
+            arrays.append(block * (part.weight / math.sqrt(part.dim)))
+        rows = {len(a) for a in arrays}
+        if len(rows) != 1:
+            raise ValueError(f"blocks of {self} differ in rows: {sorted(rows)}")
+        return np.ascontiguousarray(np.concatenate(arrays, axis=1))
+
+
+def parse_feature_spec(text: str, *, scaling: str | None = None) -> FeatureSpec:
+    """Parse ``text`` (module grammar); `scaling`, when given, replaces the default scaling
+    of the parts that name none.
+
+    Raises
+    ------
+    ValueError
+        Naming the offending part: unknown set or scaling, a bad weight, a set named twice.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"feature set must be a name such as T30 or T10+P15, got {text!r}")
+    if scaling is not None and scaling not in SCALINGS:
+        raise ValueError(f"unknown scaling {scaling!r}; known: {', '.join(SCALINGS)}")
+    parts: list[FeaturePart] = []
+    for raw in text.replace(" ", "").split("+"):
+        match = _PART.match(raw)
+        if match is None or match["set"] not in FEATURE_SETS:
+            raise ValueError(f"feature set {text!r}: part {raw!r} is not SET[:SCALING][*WEIGHT] "
+                             f"with SET one of {', '.join(FEATURE_SETS)}")
+        name = match["set"]
+        chosen = match["scaling"] or scaling or DEFAULT_SCALING[name]
+        if chosen not in SCALINGS:
+            raise ValueError(f"feature set {text!r}: unknown scaling {chosen!r} in {raw!r}; "
+                             f"known: {', '.join(SCALINGS)}")
+        weight = 1.0
+        if match["weight"] is not None:
+            try:
+                weight = float(match["weight"])
+            except ValueError:
+                weight = math.nan
+            if not (math.isfinite(weight) and weight > 0):
+                raise ValueError(f"feature set {text!r}: weight in {raw!r} must be a finite "
+                                 f"number > 0")
+        if any(p.name == name for p in parts):
+            raise ValueError(f"feature set {text!r}: {name} named twice")
+        parts.append(FeaturePart(name=name, scaling=chosen, weight=weight))
+    return FeatureSpec(parts=tuple(parts))
