@@ -113,8 +113,11 @@ class Retrieval:
               exclude_motions: Sequence[int] = ()) -> Aligned:
         """Candidates of query ``X (n, D)`` and their alignments (see `QueryOptions`)."""
         subjects = self.subject_ids(exclude_subjects)
+        # a motion of an excluded subject is already out of the tree: asking the index to
+        # drop it too would only make it search for more neighbours
+        lone = [m for m in exclude_motions if self.db.motion_subject[m] not in subjects]
         _, rows = self.index.query(X.astype(np.float32), options.k,
-                                   exclude_motions=exclude_motions, exclude_subjects=subjects)
+                                   exclude_motions=lone, exclude_subjects=subjects)
         found = candidate_motions(rows, self.db.row_motion, self.db.first_rows,
                                   exclude_motions=exclude_motions, cap=options.cap)
         segments = []

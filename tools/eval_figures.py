@@ -1,0 +1,57 @@
+"""The evaluation's figures (matplotlib, written as PNG): the paper's class-distance matrix
+(mean distance from the queries of one class to the database motions of another, darker is
+closer) and the classification confusion matrix (top-1 class against true class)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _figure(matrix: np.ndarray, classes: Sequence[str], *, title: str, colour_label: str,
+            cmap: str, xlabel: str, ylabel: str, out: Path, annotate: bool) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    size = 3.0 + 0.32 * len(classes)
+    fig, ax = plt.subplots(figsize=(size + 1.2, size), dpi=110)
+    shown = np.ma.masked_invalid(matrix)
+    colours = matplotlib.colormaps[cmap].copy()
+    colours.set_bad("#d0d0d0")
+    image = ax.imshow(shown, cmap=colours, interpolation="nearest")
+    ticks = np.arange(len(classes))
+    ax.set_xticks(ticks, labels=list(classes), rotation=60, ha="right", fontsize=8)
+    ax.set_yticks(ticks, labels=list(classes), fontsize=8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    if annotate:
+        for (i, j), value in np.ndenumerate(matrix):
+            if np.isfinite(value) and value > 0:
+                ax.text(j, i, f"{100 * value:.0f}", ha="center", va="center", fontsize=6,
+                        color="white" if value > 0.5 else "black")
+    fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label=colour_label)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def class_distance_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str,
+                          out: Path) -> None:
+    """``matrix (C, C)``: mean distance from queries of class i (rows) to database motions of
+    class j (columns), NaN where no pair was scored (grey); darker is closer."""
+    _figure(matrix, classes, title=title, colour_label="mean distance (darker = closer)",
+            cmap="magma", xlabel="database class", ylabel="query class", out=out,
+            annotate=False)
+
+
+def confusion_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str,
+                     out: Path) -> None:
+    """``matrix (C, C)``: share of the queries of true class i (rows) whose top match is of
+    class j (columns); each row sums to 1 (less where queries found no candidate)."""
+    _figure(matrix, classes, title=title, colour_label="share of the class's queries (cells: %)",
+            cmap="Blues", xlabel="top-1 class", ylabel="true class", out=out, annotate=True)
