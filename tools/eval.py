@@ -27,7 +27,7 @@ from nodes.index_server.database import Database, DatabaseError, open_database
 from nodes.motion_matcher.featureset import FeatureSpec, parse_feature_spec
 from nodes.motion_matcher.whole import whole_dtw
 from protocol.messages import FEATURE_SETS
-from tools.eval_figures import class_distance_figure, confusion_figure
+from tools.eval_figures import class_distance_figure, confusion_figure, save
 from tools.query import (
     QueryOptions,
     Retrieval,
@@ -189,6 +189,16 @@ def run_spec(db: Database, spec: FeatureSpec, queries: Sequence[Query], options:
     retrieval = Retrieval(db, spec)
     labels = [m.label for m in db.motions]
     ordered = sorted(queries, key=lambda q: q.exclude_subjects)  # one kd-tree per subject
+    pairs: dict[tuple[int, int], float] = {}   # whole-clip DTW is symmetric: each pair once
+
+    def plain(query: Query, X: np.ndarray, motion: int) -> float:
+        if query.motion is None:
+            return whole_dtw(X, retrieval.motion_features(motion))
+        key = (min(query.motion, motion), max(query.motion, motion))
+        if key not in pairs:
+            pairs[key] = whole_dtw(X, retrieval.motion_features(motion))
+        return pairs[key]
+
     for query in ordered:
         X = (retrieval.motion_features(query.motion) if query.raw is None
              else retrieval.scale(query.raw))
@@ -208,8 +218,7 @@ def run_spec(db: Database, spec: FeatureSpec, queries: Sequence[Query], options:
                                      distances=tuple(r.distance for r in ranked),
                                      relevant=relevant)
         if "dtw" in methods:
-            distances = np.array([whole_dtw(X, retrieval.motion_features(int(g)))
-                                  for g in allowed])
+            distances = np.array([plain(query, X, int(g)) for g in allowed])
             best = np.lexsort((allowed, distances))
             yield "dtw", Result(label=query.label, source=query.source,
                                 ranked=tuple(int(g) for g in allowed[best]),
@@ -292,12 +301,12 @@ def main(args: argparse.Namespace) -> int:
                 what = {"cca": "method, CCA", "none": "method, no CCA",
                         "dtw": "plain whole-clip DTW"}[method]
                 title = f"{spec} · {what} · {args.protocol}"
-                class_distance_figure(class_distances(found, labels, classes), classes,
-                                      title=f"class distance: {title}",
-                                      out=args.out / f"distance_{name}.png")
-                confusion_figure(confusion(found, labels, classes), classes,
-                                 title=f"top-1 confusion: {title}",
-                                 out=args.out / f"confusion_{name}.png")
+                save(class_distance_figure(class_distances(found, labels, classes), classes,
+                                           title=f"class distance: {title}"),
+                     args.out / f"distance_{name}.png")
+                save(confusion_figure(confusion(found, labels, classes), classes,
+                                      title=f"top-1 confusion: {title}"),
+                     args.out / f"confusion_{name}.png")
         sets[str(spec)] = entry
         bar.write(f"{spec}: " + ", ".join(
             f"{m} top-1 {entry[m]['top1']:.3f}" for m in results  # type: ignore[index]

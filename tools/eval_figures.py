@@ -6,19 +6,23 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
 def _figure(matrix: np.ndarray, classes: Sequence[str], *, title: str, colour_label: str,
-            cmap: str, xlabel: str, ylabel: str, out: Path, annotate: bool) -> None:
+            cmap: str, xlabel: str, ylabel: str, annotate: bool) -> Any:
     import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if matrix.shape != (len(classes), len(classes)):
+        raise ValueError(f"matrix must be ({len(classes)}, {len(classes)}) for "
+                         f"{len(classes)} classes, got {matrix.shape}")
     size = 3.0 + 0.32 * len(classes)
-    fig, ax = plt.subplots(figsize=(size + 1.2, size), dpi=110)
+    fig = Figure(figsize=(size + 1.2, size), dpi=110)
+    ax = fig.subplots()
     shown = np.ma.masked_invalid(matrix)
     colours = matplotlib.colormaps[cmap].copy()
     colours.set_bad("#d0d0d0")
@@ -36,22 +40,26 @@ def _figure(matrix: np.ndarray, classes: Sequence[str], *, title: str, colour_la
                         color="white" if value > 0.5 else "black")
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label=colour_label)
     fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    return fig
 
 
-def class_distance_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str,
-                          out: Path) -> None:
-    """``matrix (C, C)``: mean distance from queries of class i (rows) to database motions of
-    class j (columns), NaN where no pair was scored (grey); darker is closer."""
-    _figure(matrix, classes, title=title, colour_label="mean distance (darker = closer)",
-            cmap="magma", xlabel="database class", ylabel="query class", out=out,
-            annotate=False)
+def class_distance_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str) -> Any:
+    """A matplotlib Figure of ``matrix (C, C)``: mean distance from queries of class i (rows)
+    to database motions of class j (columns), NaN where no pair was scored (grey); darker
+    is closer."""
+    return _figure(matrix, classes, title=title, colour_label="mean distance (darker = closer)",
+                   cmap="magma", xlabel="database class", ylabel="query class", annotate=False)
 
 
-def confusion_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str,
-                     out: Path) -> None:
-    """``matrix (C, C)``: share of the queries of true class i (rows) whose top match is of
-    class j (columns); each row sums to 1 (less where queries found no candidate)."""
-    _figure(matrix, classes, title=title, colour_label="share of the class's queries (cells: %)",
-            cmap="Blues", xlabel="top-1 class", ylabel="true class", out=out, annotate=True)
+def confusion_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str) -> Any:
+    """A matplotlib Figure of ``matrix (C, C)``: share of the queries of true class i (rows)
+    whose top match is of class j (columns), cells in percent; a row sums to 1 (less where
+    queries found no candidate)."""
+    return _figure(matrix, classes, title=title,
+                   colour_label="share of the class's queries (cells: %)", cmap="Blues",
+                   xlabel="top-1 class", ylabel="true class", annotate=True)
+
+
+def save(fig: Any, out: Path) -> None:
+    """Write ``fig`` to ``out`` as PNG."""
+    fig.savefig(out, format="png")

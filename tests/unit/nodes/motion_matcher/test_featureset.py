@@ -1,0 +1,63 @@
+"""Feature specifications: parsing (defaults, scalings, weights, errors naming the part) and
+combining blocks with weights w/√D."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nodes.motion_matcher.featureset import DEFAULT_SCALING, parse_feature_spec
+
+
+def test_single_set_takes_its_default_scaling() -> None:
+    spec = parse_feature_spec("T10")
+    assert [(p.name, p.scaling, p.weight) for p in spec.parts] == [("T10", "log", 1.0)]
+    assert DEFAULT_SCALING["P30"] == "standard"
+    assert spec.dim == 10
+
+
+def test_combination_with_scalings_and_weights() -> None:
+    spec = parse_feature_spec("T10:standard*0.5 + P15")
+    assert [(p.name, p.scaling, p.weight) for p in spec.parts] == [
+        ("T10", "standard", 0.5), ("P15", "standard", 1.0)]
+    assert spec.dim == 25
+    assert str(spec) == "T10:standard*0.5+P15:standard"
+
+
+def test_scaling_option_replaces_only_unnamed_defaults() -> None:
+    spec = parse_feature_spec("T10+P15:raw", scaling="standard")
+    assert [p.scaling for p in spec.parts] == ["standard", "raw"]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("", "feature set must be"),
+    ("T11", "part 'T11'"),
+    ("T10+", "part ''"),
+    ("T10:cubic", "unknown scaling 'cubic'"),
+    ("T10*0", "weight in 'T10\\*0'"),
+    ("T10*-1", "weight in 'T10\\*-1'"),
+    ("T10*nan", "weight in 'T10\\*nan'"),
+    ("T10+T10:raw", "T10 named twice"),
+])
+def test_bad_specifications_name_the_part(text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_feature_spec(text)
+
+
+def test_combine_weights_each_block_by_w_over_sqrt_d() -> None:
+    spec = parse_feature_spec("C3*2+T5")
+    c3, t5 = np.ones((4, 3)), np.full((4, 5), 3.0)
+    joined = spec.combine({"C3": c3, "T5": t5})
+    assert joined.shape == (4, 8)
+    np.testing.assert_allclose(joined[:, :3], 2 / math.sqrt(3))
+    np.testing.assert_allclose(joined[:, 3:], 3 / math.sqrt(5))
+
+
+def test_combine_checks_shapes() -> None:
+    spec = parse_feature_spec("C3+T5")
+    with pytest.raises(ValueError, match="block T5 must be"):
+        spec.combine({"C3": np.ones((4, 3)), "T5": np.ones((4, 4))})
+    with pytest.raises(ValueError, match="differ in rows"):
+        spec.combine({"C3": np.ones((4, 3)), "T5": np.ones((5, 5))})

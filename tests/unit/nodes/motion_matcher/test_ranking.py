@@ -1,0 +1,58 @@
+"""Ranking by S: the pruned shortlist equals the unpruned one, every candidate is scored
+without a shortlist, segment ranges, and the frames reported are motion frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodes.motion_matcher.candidates import Candidate
+from nodes.motion_matcher.ranking import (
+    Segment,
+    align_segments,
+    rank_segments,
+    segment_range,
+)
+
+
+def segments(rng: np.random.Generator, count: int, dims: int) -> list[Segment]:
+    return [Segment(motion=10 + i, offset=int(rng.integers(0, 5)),
+                    features=rng.normal(size=(int(rng.integers(12, 30)), dims)).cumsum(0))
+            for i in range(count)]
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_pruned_shortlist_equals_unpruned(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    segs = segments(rng, 25, 4)
+    X = segs[3].features[2:12] + 0.1 * rng.normal(size=(10, 4))
+    for shortlist in (1, 5, 25):
+        pruned = align_segments(X, segs, shortlist=shortlist)
+        plain = align_segments(X, segs, shortlist=shortlist, pruning=False)
+        assert [i for i, _ in pruned] == [i for i, _ in plain]
+        assert [a.distance for _, a in pruned] == [a.distance for _, a in plain]
+        ranked = rank_segments(X, segs, shortlist=shortlist)
+        assert len(ranked) == shortlist
+
+
+def test_without_shortlist_every_segment_is_ranked_by_s() -> None:
+    rng = np.random.default_rng(1)
+    segs = segments(rng, 12, 3)
+    X = segs[5].features[:8].copy()
+    for spatial in ("cca", "none"):
+        ranked = rank_segments(X, segs, spatial=spatial)
+        assert sorted(r.motion for r in ranked) == [s.motion for s in segs]
+        assert [r.distance for r in ranked] == sorted(r.distance for r in ranked)
+    best = rank_segments(X, segs, spatial="none")[0]
+    assert best.motion == 15 and best.distance == 0.0
+    # the matched range is reported in motion frames: the segment's offset is added
+    assert (best.start, best.end) == (segs[5].offset, segs[5].offset + 7)
+
+
+def test_segment_range() -> None:
+    candidate = Candidate(motion=0, hits=3, first=10, last=20, frames=3)
+    assert segment_range(candidate, 100, margin=None) == (0, 100)
+    assert segment_range(candidate, 100, margin=5) == (5, 26)
+    assert segment_range(candidate, 22, margin=15) == (0, 22)
+    with pytest.raises(ValueError, match="`margin`"):
+        segment_range(candidate, 100, margin=-1)
