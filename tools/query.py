@@ -57,8 +57,10 @@ class QueryOptions:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {value}")
-        if self.margin is not None and self.margin < 0:
-            raise ValueError(f"`margin` must be >= 0, got {self.margin}")
+        for name in ("margin", "band"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"`{name}` must be >= 0, got {value}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -184,6 +186,9 @@ def add_retrieval_arguments(parser: argparse.ArgumentParser) -> None:
                         help="align the hit range widened by FRAMES (default: whole motion)")
     parser.add_argument("--shortlist", type=positive_int, default=None, metavar="K",
                         help="score only the K candidates of least DTW cost (approximate)")
+    parser.add_argument("--band", type=int, default=None, metavar="FRAMES",
+                        help="DTW band half-width around the path's own diagonal "
+                             "(default: unconstrained)")
     parser.add_argument("--scaling", choices=SCALINGS, default=None,
                         help="scaling of the parts that name none (default: log for "
                              "torques, standard otherwise)")
@@ -204,7 +209,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def options_from(args: argparse.Namespace) -> QueryOptions:
     """`QueryOptions` of parsed ``query``/``eval`` arguments (ValueError on a bad value)."""
-    return QueryOptions(k=args.k, cap=args.cap, margin=args.margin, shortlist=args.shortlist)
+    return QueryOptions(k=args.k, cap=args.cap, margin=args.margin, shortlist=args.shortlist,
+                        band=args.band)
 
 
 def main(args: argparse.Namespace) -> int:
