@@ -45,9 +45,15 @@ def _figure(matrix: np.ndarray, classes: Sequence[str], *, title: str, colour_la
 def class_distance_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str) -> Any:
     """A matplotlib Figure of ``matrix (C, C)``: mean distance from queries of class i (rows)
     to database motions of class j (columns), NaN where no pair was scored (grey); darker
-    is closer."""
-    return _figure(matrix, classes, title=title, colour_label="mean distance (darker = closer)",
-                   cmap="magma", xlabel="database class", ylabel="query class", annotate=False)
+    is closer. Each row is shown divided by its own mean, so that a query class's nearest
+    classes stand out even where its distances are all large."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rows = np.array([np.nanmean(r) if np.isfinite(r).any() else np.nan for r in matrix])
+        relative = matrix / rows[:, None]
+    return _figure(relative, classes, title=title,
+                   colour_label="mean distance / row mean (darker = closer)", cmap="magma",
+                   xlabel="database class", ylabel="query class", annotate=False)
 
 
 def confusion_figure(matrix: np.ndarray, classes: Sequence[str], *, title: str) -> Any:

@@ -25,6 +25,7 @@ from nodes.motion_matcher.candidates import Candidate, candidate_motions
 from nodes.motion_matcher.dtw import Alignment
 from nodes.motion_matcher.featureset import SCALINGS, FeatureSpec, parse_feature_spec
 from nodes.motion_matcher.ranking import (
+    ALIGNMENTS,
     Ranked,
     Segment,
     align_segments,
@@ -51,6 +52,7 @@ class QueryOptions:
     margin: int | None = None          # frames around the hit range; None: whole motion
     shortlist: int | None = None       # score only the K least DTW costs; None: all
     band: int | None = None            # DTW band half-width, frames
+    alignment: str = "subsequence"     # subsequence | whole (`ranking.ALIGNMENTS`)
 
     def __post_init__(self) -> None:
         for name in ("k", "cap", "shortlist"):
@@ -61,6 +63,11 @@ class QueryOptions:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"`{name}` must be >= 0, got {value}")
+        if self.alignment not in ALIGNMENTS:
+            raise ValueError(f"`alignment` must be one of {', '.join(ALIGNMENTS)}, "
+                             f"got {self.alignment!r}")
+        if self.alignment == "whole" and (self.band is not None or self.shortlist is not None):
+            raise ValueError("--band and --shortlist apply to subsequence alignment only")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -130,7 +137,8 @@ class Retrieval:
                                     features=self.motion_features(candidate.motion)[start:stop]))
         if not segments:
             return Aligned(candidates=(), segments=(), alignments=())
-        aligned = align_segments(X, segments, shortlist=options.shortlist, band=options.band)
+        aligned = align_segments(X, segments, shortlist=options.shortlist, band=options.band,
+                                 alignment=options.alignment)  # type: ignore[arg-type]
         return Aligned(candidates=tuple(found),
                        segments=tuple(segments[i] for i, _ in aligned),
                        alignments=tuple(a for _, a in aligned))
@@ -189,6 +197,9 @@ def add_retrieval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--band", type=int, default=None, metavar="FRAMES",
                         help="DTW band half-width around the path's own diagonal "
                              "(default: unconstrained)")
+    parser.add_argument("--alignment", choices=ALIGNMENTS, default="subsequence",
+                        help="DTW of the query against the best stretch of each candidate "
+                             "(subsequence, default) or clip end to end (whole)")
     parser.add_argument("--scaling", choices=SCALINGS, default=None,
                         help="scaling of the parts that name none (default: log for "
                              "torques, standard otherwise)")
@@ -210,7 +221,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def options_from(args: argparse.Namespace) -> QueryOptions:
     """`QueryOptions` of parsed ``query``/``eval`` arguments (ValueError on a bad value)."""
     return QueryOptions(k=args.k, cap=args.cap, margin=args.margin, shortlist=args.shortlist,
-                        band=args.band)
+                        band=args.band, alignment=args.alignment)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -1,5 +1,9 @@
-"""Ranking candidate motions by the paper's distance: subsequence DTW of the query against
-each candidate's features (`dtw`), then ``S`` with CCA or plain Euclidean (`spatial`).
+"""Ranking candidate motions by the paper's distance: DTW of the query against each
+candidate's features, then ``S`` with CCA or plain Euclidean (`spatial`) along the path.
+
+The alignment is ``subsequence`` (`dtw`: the whole query against the best stretch of the
+candidate, the paper's and the live matcher's) or ``whole`` (`whole.whole_alignment`: clip
+end to end with clip, for offline queries of whole clips against whole motions).
 
 A *segment* is the stretch of a candidate motion that is aligned: the whole motion, or
 the frames its kNN hits span widened by a margin (`segment_range`). With ``shortlist=K``
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -20,6 +25,10 @@ from .bounds import k_best, k_best_reference
 from .candidates import Candidate
 from .dtw import Alignment, subsequence_dtw
 from .spatial import Spatial, motion_distance
+from .whole import whole_alignment
+
+Alignment_ = Literal["subsequence", "whole"]
+ALIGNMENTS = ("subsequence", "whole")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -55,16 +64,23 @@ def segment_range(candidate: Candidate, frames: int, *, margin: int | None) -> t
 
 def align_segments(
     X: np.ndarray, segments: Sequence[Segment], *, shortlist: int | None = None,
-    band: int | None = None, pruning: bool = True,
+    band: int | None = None, pruning: bool = True, alignment: Alignment_ = "subsequence",
 ) -> list[tuple[int, Alignment]]:
     """``(segment index, alignment)`` of the segments to score, in segment order.
 
     ``shortlist=None`` aligns every segment; ``shortlist=K`` keeps the K of least DTW cost,
     found with lower-bound pruning (``pruning=True``) or by aligning all (``False``, the
     reference the tests hold the pruned path to). Segments the band admits no path for
-    are left out.
+    are left out. ``alignment="whole"`` aligns end to end (no band, no shortlist: the
+    bounds are those of subsequence DTW).
     """
     X = as_sequence("X", X)
+    if alignment not in ALIGNMENTS:
+        raise ValueError(f"`alignment` must be one of {', '.join(ALIGNMENTS)}, got {alignment!r}")
+    if alignment == "whole":
+        if shortlist is not None or band is not None:
+            raise ValueError("`shortlist` and `band` apply to subsequence alignment only")
+        return [(index, whole_alignment(X, s.features)) for index, s in enumerate(segments)]
     if shortlist is None:
         found = [(index, subsequence_dtw(X, s.features, band=band))
                  for index, s in enumerate(segments)]
@@ -95,7 +111,7 @@ def order(ranked: Sequence[Ranked]) -> list[Ranked]:
 def rank_segments(
     X: np.ndarray, segments: Sequence[Segment], *, spatial: Spatial = "cca",
     shortlist: int | None = None, band: int | None = None, components: int | None = None,
-    ridge: float = 0.1,
+    ridge: float = 0.1, alignment: Alignment_ = "subsequence",
 ) -> list[Ranked]:
     """Align and score the segments and rank them by S, best first (module docstring).
 
@@ -107,10 +123,10 @@ def rank_segments(
         Candidate stretches, features ``(m_c, D)``.
     spatial, components, ridge : keyword-only
         Options of `spatial.motion_distance`.
-    shortlist, band : keyword-only
+    shortlist, band, alignment : keyword-only
         Options of `align_segments`.
     """
-    aligned = align_segments(X, segments, shortlist=shortlist, band=band)
+    aligned = align_segments(X, segments, shortlist=shortlist, band=band, alignment=alignment)
     return order([score(X, segments[index], alignment, spatial=spatial,
                         components=components, ridge=ridge)
                   for index, alignment in aligned])

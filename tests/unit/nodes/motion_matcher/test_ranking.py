@@ -56,3 +56,17 @@ def test_segment_range() -> None:
     assert segment_range(candidate, 22, margin=15) == (0, 22)
     with pytest.raises(ValueError, match="`margin`"):
         segment_range(candidate, 100, margin=-1)
+
+
+def test_whole_alignment_ranks_every_segment_end_to_end() -> None:
+    rng = np.random.default_rng(2)
+    segs = segments(rng, 6, 3)
+    X = segs[2].features.copy()
+    ranked = rank_segments(X, segs, spatial="none", alignment="whole")
+    assert ranked[0].motion == segs[2].motion and ranked[0].distance == 0.0
+    assert (ranked[0].start, ranked[0].end) == (segs[2].offset,
+                                                 segs[2].offset + len(X) - 1)
+    with pytest.raises(ValueError, match="subsequence alignment only"):
+        align_segments(X, segs, alignment="whole", shortlist=2)
+    with pytest.raises(ValueError, match="`alignment`"):
+        align_segments(X, segs, alignment="diagonal")  # type: ignore[arg-type]
