@@ -184,7 +184,8 @@ def csv_queries(db: Database, path: Path, protocol: str) -> list[Query]:
 
 
 def run_spec(db: Database, spec: FeatureSpec, queries: Sequence[Query], options: QueryOptions,
-             methods: Sequence[str]) -> Iterator[tuple[str, Result]]:
+             methods: Sequence[str], *, velocity_weight: float = 1.0
+             ) -> Iterator[tuple[str, Result]]:
     """``(method, result)`` for every query and method, query by query."""
     retrieval = Retrieval(db, spec)
     labels = [m.label for m in db.motions]
@@ -212,7 +213,8 @@ def run_spec(db: Database, spec: FeatureSpec, queries: Sequence[Query], options:
                 X, options, exclude_subjects=query.exclude_subjects,
                 exclude_motions=[] if query.motion is None else [query.motion])
             for method in spatial:
-                ranked = retrieval.rank(X, aligned, spatial=method)  # type: ignore[arg-type]
+                ranked = retrieval.rank(X, aligned, spatial=method,  # type: ignore[arg-type]
+                                        velocity_weight=velocity_weight)
                 yield method, Result(label=query.label, source=query.source,
                                      ranked=tuple(r.motion for r in ranked),
                                      distances=tuple(r.distance for r in ranked),
@@ -280,7 +282,8 @@ def main(args: argparse.Namespace) -> int:
     report: dict[str, object] = {
         "db": str(db.path), "protocol": args.protocol, "queries": len(queries),
         "options": {"k": options.k, "cap": options.cap, "margin": options.margin,
-                    "shortlist": options.shortlist, "band": options.band},
+                    "shortlist": options.shortlist, "band": options.band,
+                    "alignment": options.alignment, "velocity_weight": args.velocity_weight},
         "sets": {}}
     sets: dict[str, object] = {}
     bar = tqdm(total=len(specs) * len(queries), unit="query", disable=args.no_progress,
@@ -289,7 +292,8 @@ def main(args: argparse.Namespace) -> int:
         started = time.perf_counter()
         bar.set_description(str(spec))
         results: dict[str, list[Result]] = {m: [] for m in args.method}
-        for method, result in run_spec(db, spec, queries, options, args.method):
+        for method, result in run_spec(db, spec, queries, options, args.method,
+                                       velocity_weight=args.velocity_weight):
             results[method].append(result)
             if method == args.method[-1]:
                 bar.update(1)

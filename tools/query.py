@@ -34,11 +34,11 @@ from nodes.motion_matcher.ranking import (
     segment_range,
 )
 from nodes.motion_matcher.spatial import Spatial
-from tools.arguments import positive_int
+from tools.arguments import non_negative_float, positive_int
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_FEATURES = "T10+P15"
+DEFAULT_FEATURES = "P30"
 DEFAULT_K = 16
 DEFAULT_CAP = 64
 
@@ -143,9 +143,11 @@ class Retrieval:
                        segments=tuple(segments[i] for i, _ in aligned),
                        alignments=tuple(a for _, a in aligned))
 
-    def rank(self, X: np.ndarray, aligned: Aligned, *, spatial: Spatial) -> list[Ranked]:
-        """The aligned candidates ranked by S, best first."""
-        return order([score(X, segment, alignment, spatial=spatial)
+    def rank(self, X: np.ndarray, aligned: Aligned, *, spatial: Spatial,
+             velocity_weight: float = 1.0) -> list[Ranked]:
+        """The aligned candidates ranked by S (`ranking.score`), best first."""
+        return order([score(X, segment, alignment, spatial=spatial,
+                            velocity_weight=velocity_weight)
                       for segment, alignment in zip(aligned.segments, aligned.alignments,
                                                     strict=True)])
 
@@ -200,6 +202,9 @@ def add_retrieval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--alignment", choices=ALIGNMENTS, default="subsequence",
                         help="DTW of the query against the best stretch of each candidate "
                              "(subsequence, default) or clip end to end (whole)")
+    parser.add_argument("--velocity-weight", type=non_negative_float, default=1.0,
+                        metavar="W", help="S = (S1 + W·S2) / ((1 + W) L); 1 is the paper's "
+                                          "(default), 0 the pose term alone")
     parser.add_argument("--scaling", choices=SCALINGS, default=None,
                         help="scaling of the parts that name none (default: log for "
                              "torques, standard otherwise)")
@@ -253,7 +258,8 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as error:
         logger.error("--exclude-subject: %s", error)
         return 2
-    ranked = retrieval.rank(X, aligned, spatial=args.spatial)
+    ranked = retrieval.rank(X, aligned, spatial=args.spatial,
+                            velocity_weight=args.velocity_weight)
     note = f", own motion {db.motions[own].name} left out" if own is not None else ""
     print(f"# {args.clip}: {len(X)} frames, {spec}, k={options.k}, "
           f"{len(aligned.candidates)} candidates, spatial {args.spatial}{note}",

@@ -45,7 +45,7 @@ class Ranked:
     """One ranked motion."""
 
     motion: int
-    distance: float     # S = (S1 + S2) / (2 L)
+    distance: float     # S = (S1 + S2) / (2 L) (`score`'s velocity weight 1)
     dtw: float          # DTW cost of the path divided by L, feature units
     start: int          # first matched frame within the motion
     end: int            # last matched frame within the motion, inclusive
@@ -92,12 +92,21 @@ def align_segments(
 
 def score(
     X: np.ndarray, segment: Segment, alignment: Alignment, *, spatial: Spatial = "cca",
-    components: int | None = None, ridge: float = 0.1,
+    components: int | None = None, ridge: float = 0.1, velocity_weight: float = 1.0,
 ) -> Ranked:
-    """The `Ranked` entry of one aligned segment: S along the alignment's path."""
+    """The `Ranked` entry of one aligned segment: S along the alignment's path.
+
+    ``velocity_weight`` ``w`` gives ``S_w = (S1 + w·S2) / ((1 + w) L)``; ``w = 1`` is the
+    paper's ``S``, ``w = 0`` the pose term alone.
+    """
+    if not (np.isfinite(velocity_weight) and velocity_weight >= 0):
+        raise ValueError(f"`velocity_weight` must be a finite number >= 0, got "
+                         f"{velocity_weight!r}")
     s = motion_distance(X, segment.features, alignment.path, spatial=spatial,
                         components=components, ridge=ridge)
-    return Ranked(motion=segment.motion, distance=s.distance,
+    distance = (s.pose_term + velocity_weight * s.velocity_term) / (
+        (1.0 + velocity_weight) * s.length)
+    return Ranked(motion=segment.motion, distance=distance,
                   dtw=alignment.distance / alignment.length,
                   start=segment.offset + alignment.start, end=segment.offset + alignment.end,
                   length=alignment.length)

@@ -70,3 +70,20 @@ def test_whole_alignment_ranks_every_segment_end_to_end() -> None:
         align_segments(X, segs, alignment="whole", shortlist=2)
     with pytest.raises(ValueError, match="`alignment`"):
         align_segments(X, segs, alignment="diagonal")  # type: ignore[arg-type]
+
+
+def test_velocity_weight_one_is_the_papers_s_and_zero_the_pose_term() -> None:
+    from nodes.motion_matcher.ranking import score
+    from nodes.motion_matcher.spatial import motion_distance
+
+    rng = np.random.default_rng(4)
+    segs = segments(rng, 3, 3)
+    X = rng.normal(size=(9, 3)).cumsum(0)
+    for segment, alignment in align_segments(X, segs):
+        s = motion_distance(X, segs[segment].features, alignment.path, spatial="none")
+        paper = score(X, segs[segment], alignment, spatial="none")
+        assert paper.distance == pytest.approx(s.distance, rel=1e-12)
+        pose = score(X, segs[segment], alignment, spatial="none", velocity_weight=0.0)
+        assert pose.distance == pytest.approx(s.pose_term / s.length, rel=1e-12)
+    with pytest.raises(ValueError, match="velocity_weight"):
+        score(X, segs[0], align_segments(X, segs)[0][1], velocity_weight=-1.0)
