@@ -40,8 +40,10 @@ from tools.query import (
 logger = logging.getLogger(__name__)
 
 PROTOCOLS = ("loso", "holdout")
-METHODS = ("cca", "none", "dtw")
-"""``cca``/``none``: the method with S with or without CCA; ``dtw``: plain whole-clip DTW."""
+METHODS = ("cca", "none", "dtw", "knn-dtw")
+"""``cca``/``none``: the method with S with or without CCA; ``dtw``: plain whole-clip DTW
+over the whole gallery; ``knn-dtw``: the method's candidates ranked by plain whole-clip DTW
+(which of the method's stages costs what)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -219,13 +221,21 @@ def run_spec(db: Database, spec: FeatureSpec, queries: Sequence[Query], options:
                                      ranked=tuple(r.motion for r in ranked),
                                      distances=tuple(r.distance for r in ranked),
                                      relevant=relevant)
+        pools = {}
         if "dtw" in methods:
-            distances = np.array([plain(query, X, int(g)) for g in allowed])
-            best = np.lexsort((allowed, distances))
-            yield "dtw", Result(label=query.label, source=query.source,
-                                ranked=tuple(int(g) for g in allowed[best]),
-                                distances=tuple(float(d) for d in distances[best]),
-                                relevant=relevant)
+            pools["dtw"] = allowed
+        if "knn-dtw" in methods:
+            found = retrieval.candidates(
+                X, options, exclude_subjects=query.exclude_subjects,
+                exclude_motions=[] if query.motion is None else [query.motion])
+            pools["knn-dtw"] = np.array([c.motion for c in found], dtype=np.int64)
+        for method, pool in pools.items():
+            distances = np.array([plain(query, X, int(g)) for g in pool])
+            best = np.lexsort((pool, distances))
+            yield method, Result(label=query.label, source=query.source,
+                                 ranked=tuple(int(g) for g in pool[best]),
+                                 distances=tuple(float(d) for d in distances[best]),
+                                 relevant=relevant)
 
 
 def _slug(text: str) -> str:
@@ -242,9 +252,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", nargs="+", metavar="SET",
                         default=list(FEATURE_SETS),
                         help="feature sets or combinations (default: the nine sets)")
-    parser.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS),
+    parser.add_argument("--method", nargs="+", choices=METHODS,
+                        default=["cca", "none", "dtw"],
                         help="cca, none (the method with/without CCA), dtw (plain whole-clip "
-                             "DTW); default all three")
+                             "DTW), knn-dtw (the method's candidates ranked by plain DTW); "
+                             "default cca none dtw")
     parser.add_argument("--no-figures", action="store_true", help="metrics.json only")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -303,7 +315,8 @@ def main(args: argparse.Namespace) -> int:
             if not args.no_figures:
                 name = f"{_slug(str(spec))}_{method}"
                 what = {"cca": "method, CCA", "none": "method, no CCA",
-                        "dtw": "plain whole-clip DTW"}[method]
+                        "dtw": "plain whole-clip DTW",
+                        "knn-dtw": "kNN candidates, plain DTW"}[method]
                 title = f"{spec} · {what} · {args.protocol}"
                 save(class_distance_figure(class_distances(found, labels, classes), classes,
                                            title=f"class distance: {title}"),

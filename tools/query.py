@@ -117,18 +117,25 @@ class Retrieval:
             ids.append(self._subject[name])
         return ids
 
-    def align(self, X: np.ndarray, options: QueryOptions, *,
-              exclude_subjects: Sequence[str] = (),
-              exclude_motions: Sequence[int] = ()) -> Aligned:
-        """Candidates of query ``X (n, D)`` and their alignments (see `QueryOptions`)."""
+    def candidates(self, X: np.ndarray, options: QueryOptions, *,
+                   exclude_subjects: Sequence[str] = (),
+                   exclude_motions: Sequence[int] = ()) -> list[Candidate]:
+        """The candidate motions of query ``X (n, D)`` (kNN of every frame, `QueryOptions`)."""
         subjects = self.subject_ids(exclude_subjects)
         # a motion of an excluded subject is already out of the tree: asking the index to
         # drop it too would only make it search for more neighbours
         lone = [m for m in exclude_motions if self.db.motion_subject[m] not in subjects]
         _, rows = self.index.query(X.astype(np.float32), options.k,
                                    exclude_motions=lone, exclude_subjects=subjects)
-        found = candidate_motions(rows, self.db.row_motion, self.db.first_rows,
-                                  exclude_motions=exclude_motions, cap=options.cap)
+        return candidate_motions(rows, self.db.row_motion, self.db.first_rows,
+                                 exclude_motions=exclude_motions, cap=options.cap)
+
+    def align(self, X: np.ndarray, options: QueryOptions, *,
+              exclude_subjects: Sequence[str] = (),
+              exclude_motions: Sequence[int] = ()) -> Aligned:
+        """Candidates of query ``X (n, D)`` and their alignments (see `QueryOptions`)."""
+        found = self.candidates(X, options, exclude_subjects=exclude_subjects,
+                                exclude_motions=exclude_motions)
         segments = []
         for candidate in found:
             start, stop = segment_range(candidate, self.db.motions[candidate.motion].frames,

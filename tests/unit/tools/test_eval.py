@@ -121,3 +121,23 @@ def test_bad_input_exits_2(labelled_db: Database, tmp_path: Path, extra: list[st
     assert cli(["eval", "--db", str(labelled_db.path), "--out", str(tmp_path / "r"),
                 *extra]) == 2
     assert message in caplog.text
+
+
+def test_knn_dtw_ranks_only_the_candidates(labelled_db: Database, tmp_path: Path) -> None:
+    from nodes.motion_matcher.featureset import parse_feature_spec
+    from tools.eval import run_spec
+    from tools.query import QueryOptions
+
+    queries = database_queries(labelled_db, "loso")
+    options = QueryOptions(k=1, cap=2)
+    found = list(run_spec(labelled_db, parse_feature_spec("P15"), queries, options,
+                          ["knn-dtw", "dtw"]))
+    by_method: dict[str, list[Result]] = {}
+    for method, result in found:
+        by_method.setdefault(method, []).append(result)
+    assert len(by_method["knn-dtw"]) == len(by_method["dtw"]) == 6
+    for short, full in zip(by_method["knn-dtw"], by_method["dtw"], strict=True):
+        assert 1 <= len(short.ranked) <= 2 < len(full.ranked)
+        # the same distances: knn-dtw is plain DTW restricted to the candidates
+        lookup = dict(zip(full.ranked, full.distances, strict=True))
+        assert all(lookup[m] == d for m, d in zip(short.ranked, short.distances, strict=True))
