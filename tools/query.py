@@ -30,6 +30,7 @@ from nodes.motion_matcher.ranking import (
     Segment,
     align_segments,
     order,
+    rank_plain,
     score,
     segment_range,
 )
@@ -38,7 +39,8 @@ from tools.arguments import non_negative_float, positive_int
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_FEATURES = "P30"
+DEFAULT_FEATURES = "T10+P15"
+DEFAULT_DISTANCE = "dtw"
 DEFAULT_K = 16
 DEFAULT_CAP = 64
 
@@ -72,7 +74,8 @@ class QueryOptions:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Aligned:
-    """The candidates of one query and the alignments of those that were scored."""
+    """The candidates of one query, their segments, and the alignments of the segments
+    that were scored (`segments[i]` aligned by `alignments[i]`; none when not aligned)."""
 
     candidates: tuple[Candidate, ...]
     segments: tuple[Segment, ...]
@@ -132,8 +135,9 @@ class Retrieval:
 
     def align(self, X: np.ndarray, options: QueryOptions, *,
               exclude_subjects: Sequence[str] = (),
-              exclude_motions: Sequence[int] = ()) -> Aligned:
-        """Candidates of query ``X (n, D)`` and their alignments (see `QueryOptions`)."""
+              exclude_motions: Sequence[int] = (), dtw: bool = True) -> Aligned:
+        """Candidates of query ``X (n, D)`` and their alignments (see `QueryOptions`);
+        with ``dtw=False`` the segments only, every one, and no alignments."""
         found = self.candidates(X, options, exclude_subjects=exclude_subjects,
                                 exclude_motions=exclude_motions)
         segments = []
@@ -144,6 +148,8 @@ class Retrieval:
                                     features=self.motion_features(candidate.motion)[start:stop]))
         if not segments:
             return Aligned(candidates=(), segments=(), alignments=())
+        if not dtw:
+            return Aligned(candidates=tuple(found), segments=tuple(segments), alignments=())
         aligned = align_segments(X, segments, shortlist=options.shortlist, band=options.band,
                                  alignment=options.alignment)  # type: ignore[arg-type]
         return Aligned(candidates=tuple(found),
@@ -228,6 +234,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="leave out a performer (repeatable)")
     parser.add_argument("--spatial", choices=("cca", "none"), default="cca",
                         help="CCA spatial alignment or plain Euclidean (default cca)")
+    parser.add_argument("--distance", choices=("s", "dtw"), default=DEFAULT_DISTANCE,
+                        help="rank the candidates by the paper's S (after DTW, with "
+                             "--spatial) or by plain whole-clip DTW (default "
+                             f"{DEFAULT_DISTANCE}; see the README's measurements)")
 
 
 def options_from(args: argparse.Namespace) -> QueryOptions:
@@ -261,17 +271,22 @@ def main(args: argparse.Namespace) -> int:
     X = retrieval.scale(raw)
     try:
         aligned = retrieval.align(X, options, exclude_subjects=args.exclude_subject,
-                                  exclude_motions=[] if own is None else [own])
+                                  exclude_motions=[] if own is None else [own],
+                                  dtw=args.distance == "s")
     except ValueError as error:
         logger.error("--exclude-subject: %s", error)
         return 2
-    ranked = retrieval.rank(X, aligned, spatial=args.spatial,
-                            velocity_weight=args.velocity_weight)
+    if args.distance == "dtw":
+        ranked = rank_plain(X, aligned.segments)
+    else:
+        ranked = retrieval.rank(X, aligned, spatial=args.spatial,
+                                velocity_weight=args.velocity_weight)
     note = f", own motion {db.motions[own].name} left out" if own is not None else ""
+    how = f"S, spatial {args.spatial}" if args.distance == "s" else "plain whole-clip DTW"
     print(f"# {args.clip}: {len(X)} frames, {spec}, k={options.k}, "
-          f"{len(aligned.candidates)} candidates, spatial {args.spatial}{note}",
-          file=sys.stderr)
-    print(f"{'rank':>4}  {'motion':<32} {'label':<16} {'subject':<22} {'S':>9}  frames")
+          f"{len(aligned.candidates)} candidates ranked by {how}{note}", file=sys.stderr)
+    column = "S" if args.distance == "s" else "DTW"
+    print(f"{'rank':>4}  {'motion':<32} {'label':<16} {'subject':<22} {column:>9}  frames")
     for place, r in enumerate(ranked[:args.top], start=1):
         m = db.motions[r.motion]
         print(f"{place:>4}  {m.name:<32} {m.label:<16} {m.subject:<22} {r.distance:>9.4f}  "

@@ -25,7 +25,7 @@ from .bounds import k_best, k_best_reference
 from .candidates import Candidate
 from .dtw import Alignment, subsequence_dtw
 from .spatial import Spatial, motion_distance
-from .whole import whole_alignment
+from .whole import whole_alignment, whole_dtw
 
 Alignment_ = Literal["subsequence", "whole"]
 ALIGNMENTS = ("subsequence", "whole")
@@ -49,7 +49,7 @@ class Ranked:
     dtw: float          # DTW cost of the path divided by L, feature units
     start: int          # first matched frame within the motion
     end: int            # last matched frame within the motion, inclusive
-    length: int         # L, aligned pairs
+    length: int         # L, aligned pairs (`rank_plain`: n + m, its normaliser's lengths)
 
 
 def segment_range(candidate: Candidate, frames: int, *, margin: int | None) -> tuple[int, int]:
@@ -139,3 +139,13 @@ def rank_segments(
     return order([score(X, segments[index], alignment, spatial=spatial,
                         components=components, ridge=ridge)
                   for index, alignment in aligned])
+
+
+def rank_plain(X: np.ndarray, segments: Sequence[Segment]) -> list[Ranked]:
+    """The segments ranked by plain whole-clip DTW (`whole.whole_dtw`, no CCA), best first;
+    ``distance`` and ``dtw`` are both that distance, the range is the whole segment."""
+    X = as_sequence("X", X)
+    return order([Ranked(motion=s.motion, distance=d, dtw=d, start=s.offset,
+                         end=s.offset + len(s.features) - 1,
+                         length=len(X) + len(s.features))
+                  for s in segments for d in (whole_dtw(X, s.features),)])

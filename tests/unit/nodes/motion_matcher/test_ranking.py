@@ -87,3 +87,18 @@ def test_velocity_weight_one_is_the_papers_s_and_zero_the_pose_term() -> None:
         assert pose.distance == pytest.approx(s.pose_term / s.length, rel=1e-12)
     with pytest.raises(ValueError, match="velocity_weight"):
         score(X, segs[0], align_segments(X, segs)[0][1], velocity_weight=-1.0)
+
+
+def test_rank_plain_is_whole_clip_dtw_over_the_segments() -> None:
+    from nodes.motion_matcher.ranking import rank_plain
+    from nodes.motion_matcher.whole import whole_dtw
+
+    rng = np.random.default_rng(6)
+    segs = segments(rng, 5, 2)
+    X = segs[1].features.copy()
+    ranked = rank_plain(X, segs)
+    assert ranked[0].motion == segs[1].motion and ranked[0].distance == 0.0
+    expected = sorted((whole_dtw(X, s.features), s.motion) for s in segs)
+    assert [(r.distance, r.motion) for r in ranked] == expected
+    assert (ranked[0].start, ranked[0].end) == (segs[1].offset,
+                                                segs[1].offset + len(X) - 1)
