@@ -252,11 +252,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", nargs="+", metavar="SET",
                         default=list(FEATURE_SETS),
                         help="feature sets or combinations (default: the nine sets)")
-    parser.add_argument("--method", nargs="+", choices=METHODS,
-                        default=["cca", "none", "dtw"],
+    parser.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS),
                         help="cca, none (the method with/without CCA), dtw (plain whole-clip "
                              "DTW), knn-dtw (the method's candidates ranked by plain DTW); "
-                             "default cca none dtw")
+                             "default all four")
     parser.add_argument("--no-figures", action="store_true", help="metrics.json only")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

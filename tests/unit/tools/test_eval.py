@@ -103,7 +103,7 @@ def test_eval_end_to_end(labelled_db: Database, tmp_path: Path) -> None:
     assert report["protocol"] == "loso" and report["queries"] == 6
     assert set(report["sets"]) == {"T10:log+P15:standard"}
     for entry in report["sets"].values():
-        for method in ("cca", "none", "dtw"):
+        for method in ("cca", "none", "dtw", "knn-dtw"):
             assert entry[method]["queries"] == 6
             assert entry[method]["top1"] == 1.0   # the two classes differ in shape
             assert set(entry[method]["per_class"]) == {"wave", "kick"}
