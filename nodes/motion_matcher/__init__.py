@@ -4,7 +4,9 @@ live node and the offline tools.
 
 Modules: `dtw` (subsequence DTW, kernel and reference), `bounds` (lower bounds, k best
 with pruning), `spatial` (CCA, the distance S), `spring` (the streaming match of a fixed
-segment, and the live formulation).
+segment, and the live formulation), `candidates` (the paper's set A from kNN rows),
+`featureset` (feature specifications such as ``T10+P15``), `ranking` (align and rank
+candidates by S), `whole` (plain whole-clip DTW, the baseline).
 """
 
 from .bounds import KBest, envelope, k_best, lb_keogh, lb_kim

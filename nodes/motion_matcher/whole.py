@@ -98,7 +98,7 @@ def _whole_path(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
             i -= 1
         else:
             j -= 1
-    return table[n, m], pairs[:count][::-1].copy()
+    return float(table[n, m]), pairs[:count][::-1].copy()
 
 
 def whole_alignment(X: np.ndarray, Y: np.ndarray) -> Alignment:
