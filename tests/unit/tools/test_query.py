@@ -17,7 +17,8 @@ from tools.query import QueryOptions, Retrieval
 
 
 def motion_of(db: Database, name: str) -> int:
-    return db.motion_index(name)
+    """The index of the motion called ``name`` in ``db``."""
+    return next(i for i, motion in enumerate(db.motions) if motion.name == name)
 
 
 def test_candidates_leave_out_subject_and_own_motion(labelled_db: Database) -> None:
