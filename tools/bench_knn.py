@@ -150,8 +150,9 @@ def augmentation_plan(motions: list[Motion], frames: int, seed: int
 
 
 def augmented_parts(db: Database, base: list[int], plan: list[tuple[int, bool, float, int]],
-                    spread: dict[str, np.ndarray]) -> Iterator[dict[str, np.ndarray]]:
-    for m, mirrored, speed, noise_seed in plan:
+                    lengths: list[int], spread: dict[str, np.ndarray]
+                    ) -> Iterator[dict[str, np.ndarray]]:
+    for (m, mirrored, speed, noise_seed), length in zip(plan, lengths, strict=True):
         motion = db.motions[base[m]]
         rng = np.random.default_rng(noise_seed)
         part = {}
@@ -163,7 +164,7 @@ def augmented_parts(db: Database, base: list[int], plan: list[tuple[int, bool, f
                 x = time_warp(x, speed)
             if noise_seed and speed != 1.0:
                 x = x + (0.01 * spread[name] * rng.standard_normal(x.shape)).astype(np.float32)
-            part[name] = x.astype(np.float32)
+            part[name] = x[:length].astype(np.float32)
         yield part
 
 
@@ -173,6 +174,7 @@ def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
     base = [i for i, m in enumerate(db.motions) if m.subject not in holdout and m.frames > 0]
     plan = augmentation_plan([db.motions[i] for i in base], frames, seed)
     lengths = [len(p) for p in _lengths(db, base, plan)]
+    lengths[-1] -= sum(lengths) - frames            # the last variant is cut to size
     motions, first = [], 0
     for (m, _, speed, _), length in zip(plan, lengths, strict=True):
         source = db.motions[base[m]]
@@ -184,7 +186,7 @@ def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
     manifest = {"build": {**db.manifest["build"], "augmented_from": str(db.path),
                           "augmentation": NOTE},
                 "scaling": scaling or db.scaling, "software": db.manifest["software"]}
-    write_database(folder, motions=motions, parts=augmented_parts(db, base, plan, spread),
+    write_database(folder, motions=motions, parts=augmented_parts(db, base, plan, lengths, spread),
                    manifest=manifest)
     return open_database(folder)
 

@@ -39,6 +39,6 @@ def test_augmented_database_has_the_size_and_leaves_out_the_held_out(tmp_path: P
     plan = augmentation_plan(list(synthetic_db.motions), 10_000, seed=0)
     assert len(plan) > len(synthetic_db.motions)
     aug = build_augmented(synthetic_db, {"s1"}, 10_000, tmp_path / "aug", seed=0)
-    assert aug.rows >= 10_000
+    assert aug.rows == 10_000
     assert "s1" not in aug.subjects and set(aug.subjects) == {"s0", "s2", "s3"}
     assert "augment" in aug.manifest["build"]["augmentation"]
