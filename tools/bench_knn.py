@@ -42,7 +42,13 @@ from nodes.index_server.database import (
     open_database,
     write_database,
 )
-from nodes.index_server.index import DEFAULT_EF_SEARCH, FeatureIndex, recall, tune_ef_search
+from nodes.index_server.index import (
+    DEFAULT_EF_SEARCH,
+    HNSW_EF_CONSTRUCTION,
+    FeatureIndex,
+    recall,
+    tune_ef_search,
+)
 from protocol.messages import END_EFFECTORS, FEATURE_SETS, SEMANTIC_JOINTS
 from tools.arguments import positive_int
 
@@ -87,6 +93,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-service", action="store_true", help="skip the service figure")
     parser.add_argument("--scaling", choices=SCALINGS,
                         help="distance space (default: the database's)")
+    parser.add_argument("--ef-construction", type=positive_int, default=HNSW_EF_CONSTRUCTION,
+                        help=f"HNSW build breadth (default {HNSW_EF_CONSTRUCTION})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep", type=Path, metavar="DIR",
                         help="write the augmented database under DIR and keep it")
@@ -296,8 +304,8 @@ def exactness(index: FeatureIndex, points: np.ndarray, queries: np.ndarray, k: i
             "max_rel_distance_error": float(rel.max())}
 
 
-def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_search: int
-                       ) -> dict[str, Any]:
+def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_search: int,
+                       ef_construction: int) -> dict[str, Any]:
     """Single 16NN T30 queries through an index server process, ms per round trip."""
     from protocol.index_client import IndexClient, ServiceTimeout
     from tools.launch_engine.testing import free_bus, free_port
@@ -306,6 +314,7 @@ def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_sear
     process = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "run", "index_server", "--param", f"db={folder}",
          "--param", "sets=T30", "--param", f"mode={mode}", "--param", f"ef_search={ef_search}",
+         "--param", f"ef_construction={ef_construction}",
          "--param", f"endpoint={endpoint}", "--bus", free_bus()],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         start_new_session=True)
@@ -372,7 +381,8 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
             (len(perturbed_rows), points.shape[1]))).astype(np.float32)
         brute = BruteForce(points)
         _threads(os.cpu_count() or 1)
-        fast = IndexCore(aug, mode="fast").index(name) if "fast" in modes else None
+        fast = (IndexCore(aug, mode="fast", ef_construction=args.ef_construction).index(name)
+                if "fast" in modes else None)
         for k in KS:
             _threads(1)
             ef, tuned_recall = (tune_ef_search(fast, exact, tuning, k, target=TUNING_TARGET)
@@ -412,10 +422,11 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
                            "results": results, "summary": summary}
     if not args.no_service and "T30" in sets:
         raw = np.asarray(db.features["T30"])[timing_rows[:min(1000, len(timing_rows))]]
-        out["service"] = [service_round_trip(folder, raw, "exact", DEFAULT_EF_SEARCH)]
+        out["service"] = [service_round_trip(folder, raw, "exact", DEFAULT_EF_SEARCH,
+                                             args.ef_construction)]
         if "fast" in modes:
-            out["service"].append(service_round_trip(folder, raw, "fast",
-                                                     ef_for[("T30", 16)]))
+            out["service"].append(service_round_trip(folder, raw, "fast", ef_for[("T30", 16)],
+                                                     args.ef_construction))
     return out
 
 
@@ -457,7 +468,8 @@ def main(args: argparse.Namespace) -> int:
         holdout = set(db.subjects[::10])
     sizes = sorted(PAPER_SIZES.values(), reverse=True) if args.sizes else [args.frames]
     report: dict[str, Any] = {
-        "note": NOTE, "db": str(args.db), "db_frames": db.rows,
+        "note": NOTE, "ef_construction": args.ef_construction, "db": str(args.db),
+        "db_frames": db.rows,
         "scaling": args.scaling or db.scaling,
         "filter": db.filter, "holdout_subjects": sorted(holdout),
         "queries": {"unseen": "frames of the held-out subjects, not in the database",

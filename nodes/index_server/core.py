@@ -15,7 +15,7 @@ import numpy as np
 from protocol.messages import FEATURE_SETS, KnnReply, KnnRequest, SegmentReply, SegmentRequest
 
 from .database import SCALINGS, Database, transform
-from .index import DEFAULT_EF_SEARCH, MODES, FeatureIndex
+from .index import DEFAULT_EF_SEARCH, HNSW_EF_CONSTRUCTION, MODES, FeatureIndex
 
 _SHARD = re.compile(r"^(\d+)/(\d+)$")
 MAX_SEGMENT_FRAMES = 1 << 20
@@ -54,7 +54,8 @@ class IndexCore:
     """
 
     def __init__(self, db: Database, *, shard: Shard = Shard(), mode: str = "exact",
-                 scaling: str | None = None, ef_search: int = DEFAULT_EF_SEARCH) -> None:
+                 scaling: str | None = None, ef_search: int = DEFAULT_EF_SEARCH,
+                 ef_construction: int = HNSW_EF_CONSTRUCTION) -> None:
         if mode not in MODES:
             raise ValueError(f"`mode` must be one of {', '.join(MODES)}, got {mode!r}")
         scaling = db.scaling if scaling is None else scaling
@@ -62,6 +63,7 @@ class IndexCore:
             raise ValueError(f"`scaling` must be one of {', '.join(SCALINGS)}, got {scaling!r}")
         self.db, self.shard, self.mode, self.scaling = db, shard, mode, scaling
         self.ef_search = ef_search
+        self.ef_construction = ef_construction
         held = np.array([shard.holds(m) for m in range(len(db.motions))], dtype=bool)
         self.held_motions = held
         self.rows = np.flatnonzero(held[db.row_motion]).astype(np.int64) if db.rows else (
@@ -80,7 +82,8 @@ class IndexCore:
                                self.db.scales[feature_set], self.scaling)
             motions = self.db.row_motion[self.rows]
             found = FeatureIndex(points, self.rows, motions, self.db.motion_subject[motions],
-                                 mode=self.mode, ef_search=self.ef_search)
+                                 mode=self.mode, ef_search=self.ef_search,
+                                 ef_construction=self.ef_construction)
             self._indexes[feature_set] = found
         return found
 

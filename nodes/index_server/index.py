@@ -91,11 +91,13 @@ class FeatureIndex:
     subjects : (M,) int32, subject index of each point
     mode : "exact" or "fast"
     ef_search : HNSW search breadth (fast mode)
+    ef_construction : HNSW build breadth (fast mode)
     """
 
     def __init__(self, points: np.ndarray, rows: np.ndarray, motions: np.ndarray,
                  subjects: np.ndarray, *, mode: str = "exact",
-                 ef_search: int = DEFAULT_EF_SEARCH) -> None:
+                 ef_search: int = DEFAULT_EF_SEARCH,
+                 ef_construction: int = HNSW_EF_CONSTRUCTION) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
         points = np.ascontiguousarray(points, dtype=np.float32)
@@ -109,6 +111,7 @@ class FeatureIndex:
         self.subjects = np.asarray(subjects, dtype=np.int32)
         self.mode = mode
         self.ef_search = ef_search
+        self.ef_construction = ef_construction
         self._complements: OrderedDict[frozenset[int], tuple[Any, np.ndarray]] = OrderedDict()
         self._tree: Any = None
         self._hnsw: Any = None
@@ -132,7 +135,7 @@ class FeatureIndex:
         import faiss
 
         index = faiss.IndexHNSWFlat(self.dim, HNSW_M)
-        index.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
+        index.hnsw.efConstruction = self.ef_construction
         if len(self.points):
             index.add(self.points)
         return index

@@ -31,6 +31,7 @@ class IndexConfig:
     scaling: str = ""                             # raw, standard, log; "" = the database's
     sets: str = ""                                # comma-separated sets to build; "" = all
     ef_search: int = 128                          # HNSW search breadth (fast mode)
+    ef_construction: int = 40                     # HNSW build breadth (fast mode)
 
     def __post_init__(self) -> None:
         if not self.db:
@@ -44,8 +45,10 @@ class IndexConfig:
         unknown = [s for s in self.feature_sets if s not in FEATURE_SETS]
         if unknown:
             raise ValueError(f"`sets`: unknown feature set(s) {', '.join(unknown)}")
-        if not 1 <= self.ef_search <= 65536:
-            raise ValueError(f"`ef_search` must be in [1, 65536], got {self.ef_search}")
+        for name in ("ef_search", "ef_construction"):
+            value = getattr(self, name)
+            if not 1 <= value <= 65536:
+                raise ValueError(f"`{name}` must be in [1, 65536], got {value}")
 
     @property
     def feature_sets(self) -> tuple[str, ...]:
@@ -66,7 +69,8 @@ class IndexNode(Node):
         except DatabaseError as exc:
             raise ValueError(str(exc)) from exc
         self.core = IndexCore(db, shard=Shard.parse(config.shard), mode=config.mode,
-                              scaling=config.scaling or None, ef_search=config.ef_search)
+                              scaling=config.scaling or None, ef_search=config.ef_search,
+                              ef_construction=config.ef_construction)
         self.core.build_all(config.feature_sets)
         self.server = ServiceServer(config.endpoint, source=self.name)
         self.detail = (f"shard {self.core.shard}, {len(self.core.rows)} of {db.rows} rows, "
