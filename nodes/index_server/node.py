@@ -16,7 +16,7 @@ from protocol.node import main as node_main
 
 from .core import IndexCore, Shard
 from .database import SCALINGS, DatabaseError, open_database
-from .index import MODES
+from .index import DEFAULT_EF_SEARCH, HNSW_EF_CONSTRUCTION, MODES
 
 POLL_S = 0.02
 """Longest wait on the service socket before timers (heartbeat, stop) get a look."""
@@ -30,8 +30,8 @@ class IndexConfig:
     mode: str = "exact"                           # exact (cKDTree) or fast (HNSW)
     scaling: str = ""                             # raw, standard, log; "" = the database's
     sets: str = ""                                # comma-separated sets to build; "" = all
-    ef_search: int = 128                          # HNSW search breadth (fast mode)
-    ef_construction: int = 40                     # HNSW build breadth (fast mode)
+    ef_search: int = DEFAULT_EF_SEARCH            # HNSW search breadth (fast mode)
+    ef_construction: int = HNSW_EF_CONSTRUCTION   # HNSW build breadth (fast mode)
 
     def __post_init__(self) -> None:
         if not self.db:
