@@ -42,7 +42,13 @@ from nodes.index_server.database import (
     open_database,
     write_database,
 )
-from nodes.index_server.index import DEFAULT_EF_SEARCH, FeatureIndex, recall, tune_ef_search
+from nodes.index_server.index import (
+    DEFAULT_EF_SEARCH,
+    HNSW_EF_CONSTRUCTION,
+    FeatureIndex,
+    recall,
+    tune_ef_search,
+)
 from protocol.messages import END_EFFECTORS, FEATURE_SETS, SEMANTIC_JOINTS
 from tools.arguments import positive_int
 
@@ -87,6 +93,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-service", action="store_true", help="skip the service figure")
     parser.add_argument("--scaling", choices=SCALINGS,
                         help="distance space (default: the database's)")
+    parser.add_argument("--ef-construction", type=positive_int, default=HNSW_EF_CONSTRUCTION,
+                        help=f"HNSW build breadth (default {HNSW_EF_CONSTRUCTION})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep", type=Path, metavar="DIR",
                         help="write the augmented database under DIR and keep it")
@@ -150,8 +158,9 @@ def augmentation_plan(motions: list[Motion], frames: int, seed: int
 
 
 def augmented_parts(db: Database, base: list[int], plan: list[tuple[int, bool, float, int]],
-                    spread: dict[str, np.ndarray]) -> Iterator[dict[str, np.ndarray]]:
-    for m, mirrored, speed, noise_seed in plan:
+                    lengths: list[int], spread: dict[str, np.ndarray]
+                    ) -> Iterator[dict[str, np.ndarray]]:
+    for (m, mirrored, speed, noise_seed), length in zip(plan, lengths, strict=True):
         motion = db.motions[base[m]]
         rng = np.random.default_rng(noise_seed)
         part = {}
@@ -163,7 +172,7 @@ def augmented_parts(db: Database, base: list[int], plan: list[tuple[int, bool, f
                 x = time_warp(x, speed)
             if noise_seed and speed != 1.0:
                 x = x + (0.01 * spread[name] * rng.standard_normal(x.shape)).astype(np.float32)
-            part[name] = x.astype(np.float32)
+            part[name] = x[:length].astype(np.float32)
         yield part
 
 
@@ -173,6 +182,7 @@ def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
     base = [i for i, m in enumerate(db.motions) if m.subject not in holdout and m.frames > 0]
     plan = augmentation_plan([db.motions[i] for i in base], frames, seed)
     lengths = [len(p) for p in _lengths(db, base, plan)]
+    lengths[-1] -= sum(lengths) - frames            # the last variant is cut to size
     motions, first = [], 0
     for (m, _, speed, _), length in zip(plan, lengths, strict=True):
         source = db.motions[base[m]]
@@ -184,7 +194,7 @@ def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
     manifest = {"build": {**db.manifest["build"], "augmented_from": str(db.path),
                           "augmentation": NOTE},
                 "scaling": scaling or db.scaling, "software": db.manifest["software"]}
-    write_database(folder, motions=motions, parts=augmented_parts(db, base, plan, spread),
+    write_database(folder, motions=motions, parts=augmented_parts(db, base, plan, lengths, spread),
                    manifest=manifest)
     return open_database(folder)
 
@@ -294,8 +304,8 @@ def exactness(index: FeatureIndex, points: np.ndarray, queries: np.ndarray, k: i
             "max_rel_distance_error": float(rel.max())}
 
 
-def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_search: int
-                       ) -> dict[str, Any]:
+def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_search: int,
+                       ef_construction: int) -> dict[str, Any]:
     """Single 16NN T30 queries through an index server process, ms per round trip."""
     from protocol.index_client import IndexClient, ServiceTimeout
     from tools.launch_engine.testing import free_bus, free_port
@@ -304,6 +314,7 @@ def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_sear
     process = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "run", "index_server", "--param", f"db={folder}",
          "--param", "sets=T30", "--param", f"mode={mode}", "--param", f"ef_search={ef_search}",
+         "--param", f"ef_construction={ef_construction}",
          "--param", f"endpoint={endpoint}", "--bus", free_bus()],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         start_new_session=True)
@@ -370,7 +381,8 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
             (len(perturbed_rows), points.shape[1]))).astype(np.float32)
         brute = BruteForce(points)
         _threads(os.cpu_count() or 1)
-        fast = IndexCore(aug, mode="fast").index(name) if "fast" in modes else None
+        fast = (IndexCore(aug, mode="fast", ef_construction=args.ef_construction).index(name)
+                if "fast" in modes else None)
         for k in KS:
             _threads(1)
             ef, tuned_recall = (tune_ef_search(fast, exact, tuning, k, target=TUNING_TARGET)
@@ -410,10 +422,11 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
                            "results": results, "summary": summary}
     if not args.no_service and "T30" in sets:
         raw = np.asarray(db.features["T30"])[timing_rows[:min(1000, len(timing_rows))]]
-        out["service"] = [service_round_trip(folder, raw, "exact", DEFAULT_EF_SEARCH)]
+        out["service"] = [service_round_trip(folder, raw, "exact", DEFAULT_EF_SEARCH,
+                                             args.ef_construction)]
         if "fast" in modes:
-            out["service"].append(service_round_trip(folder, raw, "fast",
-                                                     ef_for[("T30", 16)]))
+            out["service"].append(service_round_trip(folder, raw, "fast", ef_for[("T30", 16)],
+                                                     args.ef_construction))
     return out
 
 
@@ -455,7 +468,8 @@ def main(args: argparse.Namespace) -> int:
         holdout = set(db.subjects[::10])
     sizes = sorted(PAPER_SIZES.values(), reverse=True) if args.sizes else [args.frames]
     report: dict[str, Any] = {
-        "note": NOTE, "db": str(args.db), "db_frames": db.rows,
+        "note": NOTE, "ef_construction": args.ef_construction, "db": str(args.db),
+        "db_frames": db.rows,
         "scaling": args.scaling or db.scaling,
         "filter": db.filter, "holdout_subjects": sorted(holdout),
         "queries": {"unseen": "frames of the held-out subjects, not in the database",
