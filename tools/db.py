@@ -293,8 +293,10 @@ def build(args: argparse.Namespace) -> int:
     if todo:
         with concurrent.futures.ProcessPoolExecutor(
                 max_workers=min(args.jobs, len(todo)), mp_context=_pool_context()) as pool:
-            futures = {pool.submit(_worker, str(data_dir / clips[i].file), params, str(entry)): i
-                       for i, entry in todo.items()}
+            # largest files first, so that no long clip starts last while a worker idles
+            order = sorted(todo, key=lambda i: -(data_dir / clips[i].file).stat().st_size)
+            futures = {pool.submit(_worker, str(data_dir / clips[i].file), params,
+                                   str(todo[i])): i for i in order}
             for future in concurrent.futures.as_completed(futures):
                 i = futures[future]
                 try:
