@@ -1,7 +1,8 @@
 # The two commands of the README's quick start: `make demo` and `make test`.
 # Each creates .venv (and installs the project into it) when it is missing or stale.
 # `make test-lowest` runs the suite (less the slow tests) in a throwaway venv with every
-# dependency at the lower bound pyproject.toml declares.
+# dependency at the lower bound pyproject.toml declares, installed as without a C compiler
+# (CC=false) and run on the pure-Python codec path.
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -28,9 +29,11 @@ test-lowest:
 	$(PYTHON) -m venv $(LOWEST)
 	$(PYTHON) .ci/lowest_constraints.py pyproject.toml > $(LOWEST)/constraints.txt
 	$(LOWEST)/bin/python -m pip install --quiet --upgrade pip
-	$(LOWEST)/bin/python -m pip install --quiet -c $(LOWEST)/constraints.txt -e '.[test]'
+	CC=false $(LOWEST)/bin/python -m pip install --quiet -c $(LOWEST)/constraints.txt -e '.[test]'
 	$(LOWEST)/bin/python -m pip freeze --exclude-editable > $(LOWEST)/installed.txt
-	$(LOWEST)/bin/python -m pytest -q -m "not slow"
+	TORQUEMATCH_PURE_PYTHON=1 $(LOWEST)/bin/python -c \
+	  "import protocol.codec as c; assert not c.ACCELERATED; print('lowest versions, pure-Python codec')"
+	TORQUEMATCH_PURE_PYTHON=1 $(LOWEST)/bin/python -m pytest -q -m "not slow"
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check protocol nodes tools tests
