@@ -14,8 +14,8 @@ from dataclasses import dataclass, replace
 from functools import partial
 from typing import TYPE_CHECKING
 
+from tools.launch_engine.actions.include import ArgumentItem, parse_argument_item
 from tools.launch_engine.context import (
-    NAME,
     Action,
     LaunchContext,
     Scope,
@@ -35,26 +35,6 @@ _HINTS = {"launch": "a group's actions go under 'children:' (ROS 2's YAML dialec
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class Keep:
-    """One item of a group's ``keep`` list: an argument set for the children."""
-
-    entity: Entity
-    name: str
-    value: Text
-
-
-def _parse_keep(entity: Entity) -> Keep:
-    problems = Collector()
-    name = problems.attempt(partial(entity.string, "name"))
-    if name is not None and not NAME.match(name):
-        problems.add(entity.error(f"must be an argument name, got {name!r}", attribute="name"))
-    value = problems.attempt(partial(entity.text, "value"))
-    problems.attempt(partial(entity.check_unknown, ("name", "value")))
-    problems.raise_if_any()
-    return Keep(entity=entity, name=name or "", value=value or ())
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
 class GroupAction:
     """A ``group`` entity and its parsed children."""
 
@@ -62,7 +42,7 @@ class GroupAction:
     namespace: Text | None
     scoped: Text | None
     forwarding: Text | None
-    keep: tuple[Keep, ...]
+    keep: tuple[ArgumentItem, ...]
     children: tuple[Action, ...]
 
     @classmethod
@@ -72,7 +52,7 @@ class GroupAction:
         scoped = problems.attempt(partial(entity.optional_text, "scoped"))
         forwarding = problems.attempt(partial(entity.optional_text, "forwarding"))
         keep = [item for entry in problems.attempt(partial(entity.get_entities, "keep")) or ()
-                if (item := problems.attempt(partial(_parse_keep, entry))) is not None]
+                if (item := problems.attempt(partial(parse_argument_item, entry))) is not None]
         children = problems.attempt(
             lambda: parser.parse_actions(entity.get_actions("children")))
         problems.attempt(partial(entity.check_unknown, _ATTRIBUTES, hints=_HINTS))

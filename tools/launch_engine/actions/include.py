@@ -23,15 +23,15 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class IncludeArgument:
-    """One item of an include's ``arg`` list."""
+class ArgumentItem:
+    """One ``name``/``value`` item: of an include's ``arg`` list or a group's ``keep``."""
 
     entity: Entity
     name: str
     value: Text
 
 
-def _parse_argument(entity: Entity) -> IncludeArgument:
+def parse_argument_item(entity: Entity) -> ArgumentItem:
     problems = Collector()
     name = problems.attempt(partial(entity.string, "name"))
     if name is not None and not NAME.match(name):
@@ -39,7 +39,7 @@ def _parse_argument(entity: Entity) -> IncludeArgument:
     value = problems.attempt(partial(entity.text, "value"))
     problems.attempt(partial(entity.check_unknown, ("name", "value")))
     problems.raise_if_any()
-    return IncludeArgument(entity=entity, name=name or "", value=value or ())
+    return ArgumentItem(entity=entity, name=name or "", value=value or ())
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -49,14 +49,14 @@ class IncludeAction:
 
     entity: Entity
     file: Text
-    arguments: tuple[IncludeArgument, ...]
+    arguments: tuple[ArgumentItem, ...]
 
     @classmethod
     def parse(cls, entity: Entity, parser: Parser) -> IncludeAction:
         problems = Collector()
         file = problems.attempt(partial(entity.text, "file"))
         arguments = [argument for item in problems.attempt(partial(entity.get_entities, "arg"))
-                     or () if (argument := problems.attempt(partial(_parse_argument, item)))
+                     or () if (argument := problems.attempt(partial(parse_argument_item, item)))
                      is not None]
         problems.attempt(partial(entity.check_unknown, ("file", "arg")))
         problems.raise_if_any()
