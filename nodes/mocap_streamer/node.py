@@ -26,8 +26,8 @@ Publishes ``/mocap/skeleton`` (at start, whenever it changes, and every
   over the stream's rate (its ``Frame Time``, else ``rate``, else 30 Hz).
 - ``topic``: skeletons and poses from ``input_skeleton_topic`` / ``input_pose_topic`` (an
   external publisher), each pose checked against its skeleton (`validate_pose`: shapes,
-  finite values, unit quaternions, renormalised) before it is republished; rejected ones
-  count as malformed.
+  finite values, unit quaternions, renormalised) before it is republished; refused ones
+  count as rejected.
 
 ``units`` (``m``, ``cm``, ``mm``, ``in``, ``cmu`` or metres per unit; empty: inferred) and
 ``joint_map`` (``lwrist=LeftHand,rwrist=RightHand,...``; for skeletons the built-in rules

@@ -7,7 +7,7 @@
   so a streamer that waits for the estimator (``wait_for``) is not outrun by the compiler.
 - A skeleton builds the body model (`model.build_body`); the periodic re-sends of the same
   skeleton (same fingerprint) change nothing, a different one flushes the stream and
-  rebuilds. A skeleton the model cannot be built for is refused (counted malformed, the
+  rebuilds. A skeleton the model cannot be built for is refused (counted rejected, the
   reason logged at most once per interval) before any MuJoCo work where it can be
   (`Skeleton.check`: at most `MAX_JOINTS` joints and `MAX_DEPTH` levels, finite numbers;
   then the humanoid and bone-length checks of `build_body`), and the node keeps serving the
@@ -18,7 +18,7 @@
   that is not one input period (e.g. a looping clip). Poses of another skeleton are skipped
   (they may arrive before their skeleton) and counted, as are poses with non-finite or huge
   values or zero quaternions (`estimator.valid_frames`); ``/status`` ``detail`` reports the
-  counts. A pose whose rotations do not have the skeleton's shape is refused (malformed).
+  counts. A pose whose rotations do not have the skeleton's shape is refused (rejected).
 - The input rate is `TorqueEstimatorConfig.input_rate_hz`, or, when that is 0, measured from
   the first two poses of each clip (to 1 mHz); a measured rate outside `MIN_RATE_HZ` to
   `MAX_RATE_HZ` refuses the pose and measures again from the next two.
