@@ -16,6 +16,7 @@ clips of different lengths compare.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -55,8 +56,10 @@ def whole_dtw(X: np.ndarray, Y: np.ndarray) -> float:
     return math.sqrt(_whole(Xa, Ya)) / math.sqrt(len(Xa) + len(Ya))
 
 
-def whole_dtw_reference(X: np.ndarray, Y: np.ndarray) -> float:
-    """`whole_dtw` by the textbook full table, in Python; for tests."""
+def _least_cost_reference(X: np.ndarray, Y: np.ndarray,
+                          cost: Callable[[np.ndarray], float]) -> tuple[float, int]:
+    """The least summed ``cost(x_i - y_j)`` over end-to-end warping paths of ``X (n, D)``
+    and ``Y (m, D)``, by the textbook full table in Python, and ``n + m``; for tests."""
     Xa = as_sequence("X", X)
     Ya = as_sequence("Y", Y, width=Xa.shape[1])
     n, m = len(Xa), len(Ya)
@@ -64,9 +67,15 @@ def whole_dtw_reference(X: np.ndarray, Y: np.ndarray) -> float:
     table[0][0] = 0.0
     for i in range(1, n + 1):
         for j in range(1, m + 1):
-            cost = float(((Xa[i - 1] - Ya[j - 1]) ** 2).sum())
-            table[i][j] = cost + min(table[i - 1][j - 1], table[i - 1][j], table[i][j - 1])
-    return math.sqrt(table[n][m]) / math.sqrt(n + m)
+            table[i][j] = cost(Xa[i - 1] - Ya[j - 1]) + min(
+                table[i - 1][j - 1], table[i - 1][j], table[i][j - 1])
+    return table[n][m], n + m
+
+
+def whole_dtw_reference(X: np.ndarray, Y: np.ndarray) -> float:
+    """`whole_dtw` by the textbook full table, in Python; for tests."""
+    total, lengths = _least_cost_reference(X, Y, lambda d: float((d ** 2).sum()))
+    return math.sqrt(total) / math.sqrt(lengths)
 
 
 @numba.njit(cache=True)
@@ -112,13 +121,4 @@ def whole_alignment(X: np.ndarray, Y: np.ndarray) -> Alignment:
 
 def whole_alignment_reference(X: np.ndarray, Y: np.ndarray) -> float:
     """The least summed Euclidean cost of `whole_alignment`, by the Python table; for tests."""
-    Xa = as_sequence("X", X)
-    Ya = as_sequence("Y", Y, width=Xa.shape[1])
-    n, m = len(Xa), len(Ya)
-    table = [[math.inf] * (m + 1) for _ in range(n + 1)]
-    table[0][0] = 0.0
-    for i in range(1, n + 1):
-        for j in range(1, m + 1):
-            cost = float(np.linalg.norm(Xa[i - 1] - Ya[j - 1]))
-            table[i][j] = cost + min(table[i - 1][j - 1], table[i - 1][j], table[i][j - 1])
-    return table[n][m]
+    return _least_cost_reference(X, Y, lambda d: float(np.linalg.norm(d)))[0]
