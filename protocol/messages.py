@@ -310,12 +310,14 @@ class Features:
     """
 
     TYPE: ClassVar[str] = "Features"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     skeleton: str               # Skeleton.fingerprint()
     clip: str
     frame: int                  # output frame index
     time_ns: int                # capture time of this frame, ns
+    pose_stamp_ns: int = 0      # Header.stamp_ns of the pose whose arrival released this
+                                # frame (wall clock, ns; 0 offline): end-to-end latency
     com: Annotated[np.ndarray, Array("<f8", (3,))]  # metres, centre of mass (C3)
     torques: Annotated[np.ndarray, Array("<f8", (_SEMANTIC, 3))]  # N·m/kg, SEMANTIC_JOINTS
     positions: Annotated[np.ndarray, Array("<f8", (_SEMANTIC, 3))]  # metres, SEMANTIC_JOINTS
@@ -420,16 +422,24 @@ class SegmentReply:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Match:
-    """The best database motions for the recent window of a stream."""
+    """The best database motions for the recent stretch of a stream.
+
+    Latency stamps are wall clock (``time.time_ns()``): the pose's publication
+    (`Features.pose_stamp_ns`), the features' publication (their ``Header.stamp_ns``); the
+    match's own publication is its ``Header.stamp_ns``.
+    """
 
     TYPE: ClassVar[str] = "Match"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     clip: str                   # the query stream
-    frame: int                  # last query frame of the window
-    time_ns: int
+    frame: int                  # last query frame matched (a `Features.frame`)
+    time_ns: int                # capture time of that frame, ns
+    pose_stamp_ns: int = 0      # publication of the pose that released that frame, ns
+    features_stamp_ns: int = 0  # publication of that frame's features, ns
     motions: Annotated[tuple[str, ...], Strings("M")]  # database motion names, best first
     labels: Annotated[tuple[str, ...], Strings("M")]  # class labels ("" when unknown)
+    subjects: Annotated[tuple[str, ...], Strings("M")]  # performers ("" when unknown)
     scores: Annotated[np.ndarray, Array("<f4", ("M",))]  # distance S, lower is closer
     spans: Annotated[np.ndarray, Array("<i4", ("M", 2))]  # first, last aligned database frame
 

@@ -89,14 +89,17 @@ class TorqueEstimatorConfig:
         )
 
 
-def to_message(output: StreamOutput, *, skeleton: str, clip: str) -> Features:
-    """The `Features` message of one output frame."""
+def to_message(output: StreamOutput, *, skeleton: str, clip: str, pose_stamp_ns: int = 0
+               ) -> Features:
+    """The `Features` message of one output frame; `pose_stamp_ns` is the publication
+    stamp of the pose whose arrival released it."""
     f = output.features
     return Features(
         skeleton=skeleton,
         clip=clip,
         frame=output.frame,
         time_ns=output.time_ns,
+        pose_stamp_ns=pose_stamp_ns,
         com=f.com[0].copy(),
         torques=f.torques[0].copy(),
         positions=f.positions[0].copy(),
@@ -130,6 +133,7 @@ class TorqueEstimatorNode(Node):
         self.clip = ""
         self.waiting: Pose | None = None
         self.last: tuple[str, int, int] | None = None  # (source, seq, frame) of the last pose
+        self.pose_stamp_ns = 0  # Header.stamp_ns of the last pose, copied into /features
         self.skipped_unknown = 0
         self.skipped_invalid = 0
         self.not_finite = 0
@@ -180,6 +184,7 @@ class TorqueEstimatorNode(Node):
                 f"the skeleton has {joints} joints"
             )
         restart = self._breaks(pose, header)
+        self.pose_stamp_ns = header.stamp_ns
         if pose.clip != self.clip:
             self._flush()
             self.clip = pose.clip
@@ -241,7 +246,8 @@ class TorqueEstimatorNode(Node):
 
     def _publish(self, outputs: list[StreamOutput]) -> None:
         for output in outputs:
-            message = to_message(output, skeleton=self.fingerprint, clip=self.clip)
+            message = to_message(output, skeleton=self.fingerprint, clip=self.clip,
+                                 pose_stamp_ns=self.pose_stamp_ns)
             if not is_finite(message):
                 self.not_finite += 1
                 self._report()

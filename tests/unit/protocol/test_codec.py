@@ -66,6 +66,7 @@ def pose(joints: int = 31, **changes: object) -> Pose:
 def features() -> Features:
     rng = np.random.default_rng(3)
     return Features(skeleton="0123456789abcdef", clip="02_01", frame=3, time_ns=25_000_000,
+                    pose_stamp_ns=1_765_000_000_000_000_000,
                     com=rng.normal(size=3), torques=rng.normal(size=(10, 3)),
                     positions=rng.normal(size=(10, 3)), rotations=rng.normal(size=(10, 3)),
                     contact_force=rng.normal(size=3), residual=rng.normal(size=6))
@@ -95,8 +96,10 @@ def segment_reply(rows: int = 30) -> SegmentReply:
 
 def match(count: int = 3) -> Match:
     return Match(clip="live", frame=480, time_ns=4_000_000_000,
+                 pose_stamp_ns=1_765_000_000_000_000_000, features_stamp_ns=1_765_000_000_001_000_000,
                  motions=tuple(f"motion{i}" for i in range(count)),
                  labels=tuple("walking" for _ in range(count)),
+                 subjects=tuple(f"subject{i % 3}" for i in range(count)),
                  scores=np.linspace(0.1, 0.9, count, dtype=np.float32),
                  spans=np.arange(count * 2, dtype=np.int32).reshape(count, 2))
 
@@ -370,7 +373,7 @@ def test_decode_accepts_memoryviews_and_bytearrays() -> None:
 
 def test_decode_header_alone() -> None:
     frames = encode(match(), seq=77, stamp_ns=-5, source="/m")
-    assert decode_header(frames[0]) == codec.Header("Match", 1, 77, -5, "/m")
+    assert decode_header(frames[0]) == codec.Header("Match", Match.VERSION, 77, -5, "/m")
 
 
 def test_decode_header_reads_the_header_of_a_broken_payload() -> None:
@@ -615,11 +618,11 @@ def test_decode_names_the_field(tamper: object, expected: str) -> None:
 
 def test_decode_sequence_entries_and_symbols() -> None:
     values = payload(match(2))
-    values[3] = ["a", 5]
+    values[5] = ["a", 5]  # motions
     with pytest.raises(ProtocolError, match=r"Match\.motions\[1\]: expected `str`, got `int`"):
         decode(frames_with(match(2), values))
     values = payload(match(2))
-    values[4] = ["only one"]
+    values[6] = ["only one"]  # labels
     with pytest.raises(ProtocolError, match=r"Match\.labels: expected M with M=2 \(from "
                                             r"Match\.motions\), got 1 entries"):
         decode(frames_with(match(2), values))

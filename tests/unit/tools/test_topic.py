@@ -50,10 +50,11 @@ def test_render_small_arrays_in_full_and_large_ones_summarised() -> None:
 def test_render_long_tuples_and_strings_that_need_quotes() -> None:
     match = Match(clip="live: take 1", frame=3, time_ns=0,
                   motions=tuple(f"m{i}" for i in range(10)), labels=("a",) * 10,
+                  subjects=("s",) * 10,
                   scores=np.arange(10, dtype=np.float32), spans=np.zeros((10, 2), np.int32))
     lines = render(match, full=False).splitlines()
     assert lines[0] == "clip: 'live: take 1'"
-    assert lines[3] == "motions: [m0, m1, m2, ... (10 items)]"
+    assert lines[5] == "motions: [m0, m1, m2, ... (10 items)]"
 
 
 def test_csv_line_flattens_fields_in_order() -> None:
