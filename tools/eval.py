@@ -317,11 +317,15 @@ def main(args: argparse.Namespace) -> int:
                         "dtw": "plain whole-clip DTW",
                         "knn-dtw": "kNN candidates, plain DTW"}[method]
                 title = f"{spec} · {what} · {args.protocol}"
+                counts = [sum(r.label == c for r in found) for c in classes]
                 save(class_distance_figure(class_distances(found, labels, classes), classes,
                                            title=f"class distance: {title}"),
                      args.out / f"distance_{name}.png")
                 save(confusion_figure(confusion(found, labels, classes), classes,
-                                      title=f"top-1 confusion: {title}"),
+                                      title=f"top-1 confusion: {title}\n"
+                                            f"top-1 {entry[method]['top1']:.3f}, "  # type: ignore[index]
+                                            f"{len(found)} queries",
+                                      counts=counts),
                      args.out / f"confusion_{name}.png")
         sets[str(spec)] = entry
         bar.write(f"{spec}: " + ", ".join(
