@@ -27,6 +27,7 @@ from nodes.index_server.database import Database, DatabaseError, open_database
 from nodes.motion_matcher.featureset import FeatureSpec, parse_feature_spec
 from nodes.motion_matcher.whole import whole_dtw
 from protocol.messages import FEATURE_SETS
+from tools.arguments import positive_float
 from tools.eval_figures import class_distance_figure, confusion_figure, save
 from tools.query import (
     QueryOptions,
@@ -231,15 +232,39 @@ def run_spec(db: Database, spec: FeatureSpec, queries: Sequence[Query], options:
             pools["knn-dtw"] = np.array([c.motion for c in found], dtype=np.int64)
         for method, pool in pools.items():
             distances = np.array([plain(query, X, int(g)) for g in pool])
-            best = np.lexsort((pool, distances))
-            yield method, Result(label=query.label, source=query.source,
-                                 ranked=tuple(int(g) for g in pool[best]),
-                                 distances=tuple(float(d) for d in distances[best]),
-                                 relevant=relevant)
+            yield method, plain_result(query, pool, distances, relevant)
+
+
+def plain_result(query: Query, pool: np.ndarray, distances: np.ndarray, relevant: int
+                 ) -> Result:
+    """``query``'s `Result` for motions ``pool (G,)`` at plain-DTW ``distances (G,)``:
+    nearest first, ties by motion index."""
+    best = np.lexsort((pool, distances))
+    return Result(label=query.label, source=query.source,
+                  ranked=tuple(int(g) for g in pool[best]),
+                  distances=tuple(float(d) for d in distances[best]), relevant=relevant)
 
 
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "_", text).strip("_")
+
+
+def _figures(out: Path, key: str, method: str, protocol: str, found: Sequence[Result],
+             labels: Sequence[str], classes: Sequence[str]) -> None:
+    """Write the class-distance and confusion PNGs of one set's results for ``method``."""
+    name = f"{_slug(key)}_{method}"
+    what = {"cca": "method, CCA", "none": "method, no CCA", "dtw": "plain whole-clip DTW",
+            "knn-dtw": "kNN candidates, plain DTW"}[method]
+    title = f"{key} · {what} · {protocol}"
+    top1 = _scores(found, labels)["top1"]
+    counts = [sum(r.label == c for r in found) for c in classes]
+    save(class_distance_figure(class_distances(found, labels, classes), classes,
+                               title=f"class distance: {title}"),
+         out / f"distance_{name}.png")
+    save(confusion_figure(confusion(found, labels, classes), classes,
+                          title=f"top-1 confusion: {title}\ntop-1 {top1:.3f}, "
+                                f"{len(found)} queries", counts=counts),
+         out / f"confusion_{name}.png")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -252,23 +277,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", nargs="+", metavar="SET",
                         default=list(FEATURE_SETS),
                         help="feature sets or combinations (default: the nine sets)")
-    parser.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS),
+    parser.add_argument("--method", nargs="+", choices=METHODS, default=None,
                         help="cca, none (the method with/without CCA), dtw (plain whole-clip "
                              "DTW), knn-dtw (the method's candidates ranked by plain DTW); "
-                             "default all four")
+                             "default all four (dtw and knn-dtw with --nested-weights)")
+    parser.add_argument("--nested-weights", type=weight_grid, default=None, metavar="W,W,...",
+                        help="choose the weight of each combination's first part from this "
+                             "grid by leave-one-subject-out over the other subjects, per "
+                             "held-out subject (nested LOSO; methods dtw and knn-dtw)")
     parser.add_argument("--no-figures", action="store_true", help="metrics.json only")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def weight_grid(text: str) -> tuple[float, ...]:
+    """argparse type: comma-separated distinct weights, each a finite number > 0."""
+    weights = tuple(positive_float(part) for part in text.split(","))
+    if len(set(weights)) != len(weights):
+        raise argparse.ArgumentTypeError(f"weights must be distinct, got {text}")
+    return weights
 
 
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from tools.eval_nested import NESTED_METHODS, nested_summary, nested_weights
+
+    grid = args.nested_weights
+    methods = args.method or list(NESTED_METHODS if grid else METHODS)
     try:
         specs = [parse_feature_spec(text, scaling=args.scaling) for text in args.features]
         options = options_from(args)
     except ValueError as error:
         logger.error("--features/options: %s", error)
         return 2
+    if grid:
+        problem = (
+            "needs the database's clips as queries (no --queries)" if args.queries is not None
+            else "needs --protocol loso" if args.protocol != "loso"
+            else f"ranks by plain DTW: --method {' '.join(NESTED_METHODS)}"
+            if set(methods) - set(NESTED_METHODS)
+            else "needs combinations such as T10+P15 (one set's weight changes no ranking)"
+            if any(len(spec.parts) < 2 for spec in specs) else None)
+        if problem:
+            logger.error("--nested-weights %s", problem)
+            return 2
     try:
         db = open_database(args.db)
     except DatabaseError as error:
@@ -294,46 +346,44 @@ def main(args: argparse.Namespace) -> int:
         "db": str(db.path), "protocol": args.protocol, "queries": len(queries),
         "options": {"k": options.k, "cap": options.cap, "margin": options.margin,
                     "shortlist": options.shortlist, "band": options.band,
-                    "alignment": options.alignment, "velocity_weight": args.velocity_weight},
+                    "alignment": options.alignment, "velocity_weight": args.velocity_weight,
+                    "nested_weights": list(grid) if grid else None},
         "sets": {}}
     sets: dict[str, object] = {}
-    bar = tqdm(total=len(specs) * len(queries), unit="query", disable=args.no_progress,
-               file=sys.stderr, dynamic_ncols=True)
+    passes = len(grid) if grid else 1
+    bar = tqdm(total=len(specs) * len(queries) * passes, unit="query",
+               disable=args.no_progress, file=sys.stderr, dynamic_ncols=True)
     for spec in specs:
         started = time.perf_counter()
         bar.set_description(str(spec))
-        results: dict[str, list[Result]] = {m: [] for m in args.method}
-        for method, result in run_spec(db, spec, queries, options, args.method,
-                                       velocity_weight=args.velocity_weight):
-            results[method].append(result)
-            if method == args.method[-1]:
-                bar.update(1)
+        key = str(spec)
+        if grid:
+            run = nested_weights(db, spec, queries, options, methods, grid,
+                                 progress=bar.update)
+            results = run.results
+            key = f"{spec.with_weight(1)} nested {spec.parts[0].name} weight " + "/".join(
+                f"{w:g}" for w in grid)
+        else:
+            results = {m: [] for m in methods}
+            for method, result in run_spec(db, spec, queries, options, methods,
+                                           velocity_weight=args.velocity_weight):
+                results[method].append(result)
+                if method == methods[-1]:
+                    bar.update(1)
         entry: dict[str, object] = {"seconds": round(time.perf_counter() - started, 1)}
         for method, found in results.items():
             entry[method] = summarise(found, labels)
+            if grid:
+                entry[method].update(nested_summary(run, method, labels))  # type: ignore[attr-defined]
             if not args.no_figures:
-                name = f"{_slug(str(spec))}_{method}"
-                what = {"cca": "method, CCA", "none": "method, no CCA",
-                        "dtw": "plain whole-clip DTW",
-                        "knn-dtw": "kNN candidates, plain DTW"}[method]
-                title = f"{spec} · {what} · {args.protocol}"
-                counts = [sum(r.label == c for r in found) for c in classes]
-                save(class_distance_figure(class_distances(found, labels, classes), classes,
-                                           title=f"class distance: {title}"),
-                     args.out / f"distance_{name}.png")
-                save(confusion_figure(confusion(found, labels, classes), classes,
-                                      title=f"top-1 confusion: {title}\n"
-                                            f"top-1 {entry[method]['top1']:.3f}, "  # type: ignore[index]
-                                            f"{len(found)} queries",
-                                      counts=counts),
-                     args.out / f"confusion_{name}.png")
-        sets[str(spec)] = entry
-        bar.write(f"{spec}: " + ", ".join(
+                _figures(args.out, key, method, args.protocol, found, labels, classes)
+        sets[key] = entry
+        bar.write(f"{key}: " + ", ".join(
             f"{m} top-1 {entry[m]['top1']:.3f}" for m in results  # type: ignore[index]
         ), file=sys.stderr)
         report["sets"] = sets
         (args.out / "metrics.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
     bar.close()
-    print(json.dumps({spec: {m: v[m]["top1"] for m in args.method}  # type: ignore[index]
+    print(json.dumps({spec: {m: v[m]["top1"] for m in methods}  # type: ignore[index]
                       for spec, v in sets.items()}, indent=1))
     return 0

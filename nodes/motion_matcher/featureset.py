@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -59,6 +59,16 @@ class FeatureSpec:
     def __str__(self) -> str:
         return "+".join(f"{p.name}:{p.scaling}" + ("" if p.weight == 1 else f"*{p.weight:g}")
                         for p in self.parts)
+
+    def with_weight(self, weight: float, *, part: int = 0) -> FeatureSpec:
+        """This specification with part ``part``'s weight replaced by ``weight`` (> 0)."""
+        if not (math.isfinite(weight) and weight > 0):
+            raise ValueError(f"weight must be a finite number > 0, got {weight!r}")
+        if not 0 <= part < len(self.parts):
+            raise ValueError(f"part must be 0..{len(self.parts) - 1} for {self}, got {part}")
+        parts = list(self.parts)
+        parts[part] = replace(parts[part], weight=float(weight))
+        return FeatureSpec(parts=tuple(parts))
 
     def combine(self, blocks: Mapping[str, np.ndarray]) -> np.ndarray:
         """Join the scaled blocks of every part: ``blocks[name]`` ``(N, D_p)`` -> ``(N, D)``

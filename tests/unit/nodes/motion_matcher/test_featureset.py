@@ -61,3 +61,16 @@ def test_combine_checks_shapes() -> None:
         spec.combine({"C3": np.ones((4, 3)), "T5": np.ones((4, 4))})
     with pytest.raises(ValueError, match="differ in rows"):
         spec.combine({"C3": np.ones((4, 3)), "T5": np.ones((5, 5))})
+
+
+def test_with_weight_replaces_one_part_only() -> None:
+    spec = parse_feature_spec("T10:standard*0.5+P15*3")
+    heavier = spec.with_weight(2)
+    assert [(p.name, p.scaling, p.weight) for p in heavier.parts] == [
+        ("T10", "standard", 2.0), ("P15", "standard", 3.0)]
+    assert str(spec.with_weight(0.25, part=1)) == "T10:standard*0.5+P15:standard*0.25"
+    assert str(spec) == "T10:standard*0.5+P15:standard*3"   # the original is unchanged
+    with pytest.raises(ValueError, match="weight must be"):
+        spec.with_weight(0)
+    with pytest.raises(ValueError, match=r"part must be 0\.\.1"):
+        spec.with_weight(1, part=2)
