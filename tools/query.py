@@ -23,7 +23,13 @@ from nodes.index_server.database import Database, DatabaseError, open_database, 
 from nodes.index_server.index import FeatureIndex
 from nodes.motion_matcher.candidates import Candidate, candidate_motions
 from nodes.motion_matcher.dtw import Alignment
-from nodes.motion_matcher.featureset import SCALINGS, FeatureSpec, parse_feature_spec
+from nodes.motion_matcher.featureset import (
+    SCALINGS,
+    FeatureSpec,
+    parse_feature_spec,
+    robust_statistics,
+    robust_transform,
+)
 from nodes.motion_matcher.ranking import (
     ALIGNMENTS,
     Ranked,
@@ -91,8 +97,10 @@ class Retrieval:
 
     def __init__(self, db: Database, spec: FeatureSpec) -> None:
         self.db, self.spec = db, spec
-        self.features = spec.combine({p.name: transform(db.features[p.name],
-                                                        db.scales[p.name], p.scaling)
+        self._robust = {p.name: robust_statistics(db.features[p.name]) for p in spec.parts
+                        if p.scaling == "robust"}
+        self.features = spec.combine({p.name: self._scaled(p.name, p.scaling,
+                                                           db.features[p.name])
                                       for p in spec.parts})
         motions = db.row_motion
         self.index = FeatureIndex(self.features.astype(np.float32),
@@ -100,10 +108,17 @@ class Retrieval:
                                   db.motion_subject[motions], mode="exact")
         self._subject = {s: i for i, s in enumerate(db.subjects)}
 
+    def _scaled(self, name: str, scaling: str, x: np.ndarray) -> np.ndarray:
+        """Raw set ``name`` ``(n, D_p)`` scaled; ``robust`` by the database's statistics
+        computed at load, the others by the manifest's (`database.transform`)."""
+        if scaling == "robust":
+            return robust_transform(x, *self._robust[name])
+        return transform(x, self.db.scales[name], scaling)
+
     def scale(self, raw: Mapping[str, np.ndarray]) -> np.ndarray:
         """A clip's raw feature sets (``name -> (n, D_p)``) in this space, ``(n, D)``."""
-        return self.spec.combine({p.name: transform(raw[p.name], self.db.scales[p.name],
-                                                    p.scaling) for p in self.spec.parts})
+        return self.spec.combine({p.name: self._scaled(p.name, p.scaling, raw[p.name])
+                                  for p in self.spec.parts})
 
     def motion_features(self, motion: int) -> np.ndarray:
         """Features of database motion ``motion`` in this space, ``(frames, D)``."""

@@ -2,8 +2,10 @@
 ``T10:log*0.5+P15``), wherever a feature set is named.
 
 Grammar: ``PART ('+' PART)*`` with ``PART = SET [':' SCALING] ['*' WEIGHT]``; ``SET`` is
-one of `protocol.messages.FEATURE_SETS`, ``SCALING`` one of ``raw``, ``standard``, ``log``
-(default: `DEFAULT_SCALING` of the set), ``WEIGHT`` a finite number > 0 (default 1).
+one of `protocol.messages.FEATURE_SETS`, ``SCALING`` one of ``raw``, ``standard``, ``log``,
+``robust`` (default: `DEFAULT_SCALING` of the set), ``WEIGHT`` a finite number > 0
+(default 1). ``robust`` is ``(x − median) / (1.4826 · MAD)`` per dimension: a z-score that
+the heavy tails of torques do not stretch.
 
 Combining: each part's scaled block ``(N, D_p)`` is multiplied by ``w_p / √D_p`` and the
 blocks are joined side by side, so at equal weights every part carries the same total
@@ -22,7 +24,11 @@ import numpy as np
 
 from protocol.messages import FEATURE_SETS
 
-SCALINGS = ("raw", "standard", "log")
+SCALINGS = ("raw", "standard", "log", "robust")
+OFFLINE_SCALINGS = ("robust",)
+"""Scalings whose statistics the database's manifest does not hold: `robust_statistics`
+of the database's features, computed when ``query``/``eval`` load it. The index server
+does not offer them."""
 DEFAULT_SCALING: dict[str, str] = {
     "C3": "standard", "T5": "log", "T10": "log", "T15": "log", "T30": "log",
     "P15": "standard", "P30": "standard", "J15": "standard", "J30": "standard",
@@ -83,6 +89,24 @@ class FeatureSpec:
         if len(rows) != 1:
             raise ValueError(f"blocks of {self} differ in rows: {sorted(rows)}")
         return np.ascontiguousarray(np.concatenate(arrays, axis=1))
+
+
+def robust_statistics(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension median and ``1.4826 · median |x − median|`` (the standard deviation
+    for normal data) of ``x (N, D)``, each ``(D,)`` float64; a spread of 0 becomes 1."""
+    x = np.asarray(x)
+    if x.ndim != 2 or len(x) == 0:
+        raise ValueError(f"x must be (N, D) with N >= 1, got {x.shape}")
+    center = np.median(x, axis=0).astype(np.float64)
+    spread = 1.4826 * np.median(np.abs(x - center), axis=0).astype(np.float64)
+    spread[~(spread > 0)] = 1.0
+    return center, spread
+
+
+def robust_transform(x: np.ndarray, center: np.ndarray, spread: np.ndarray) -> np.ndarray:
+    """``(x − center) / spread`` of ``x (N, D)`` with `robust_statistics`, ``(N, D)`` float64."""
+    out: np.ndarray = (np.asarray(x, dtype=np.float64) - center) / spread
+    return out
 
 
 def parse_feature_spec(text: str, *, scaling: str | None = None) -> FeatureSpec:

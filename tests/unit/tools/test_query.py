@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from nodes.index_server.database import Database
@@ -115,3 +116,15 @@ def test_real_clip_end_to_end(data_dir: Path, labelled_clips: list[dict[str, str
                               capture_output=True, text=True, check=True)
     subjects = {line.split()[3] for line in excluded.stdout.splitlines()[1:]}
     assert subjects == {rows[-1]["subject"]}
+
+
+def test_robust_scaling_uses_the_database_median_and_mad(labelled_db: Database) -> None:
+    retrieval = Retrieval(labelled_db, parse_feature_spec("T10:robust"))
+    raw = np.asarray(labelled_db.features["T10"], dtype=np.float64)
+    median = np.median(raw, axis=0)
+    mad = 1.4826 * np.median(np.abs(raw - median), axis=0)
+    expected = (raw - median) / mad / np.sqrt(10)      # one part, weight 1/√D
+    np.testing.assert_allclose(retrieval.features, expected, rtol=1e-6)
+    motion = labelled_db.motions[2]
+    clip = {"T10": raw[motion.first_row:motion.first_row + motion.frames]}
+    np.testing.assert_allclose(retrieval.scale(clip), retrieval.motion_features(2))

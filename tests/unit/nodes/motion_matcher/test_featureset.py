@@ -8,7 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from nodes.motion_matcher.featureset import DEFAULT_SCALING, parse_feature_spec
+from nodes.motion_matcher.featureset import (
+    DEFAULT_SCALING,
+    parse_feature_spec,
+    robust_statistics,
+    robust_transform,
+)
 
 
 def test_single_set_takes_its_default_scaling() -> None:
@@ -74,3 +79,16 @@ def test_with_weight_replaces_one_part_only() -> None:
         spec.with_weight(0)
     with pytest.raises(ValueError, match=r"part must be 0\.\.1"):
         spec.with_weight(1, part=2)
+
+
+def test_robust_statistics_by_hand() -> None:
+    x = np.array([[1.0, 5.0], [2.0, 5.0], [3.0, 5.0], [100.0, 5.0]])
+    center, spread = robust_statistics(x)
+    # column 0: median 2.5, |x - 2.5| = 1.5 0.5 0.5 97.5, median 1.0; column 1 constant
+    np.testing.assert_allclose(center, [2.5, 5.0])
+    np.testing.assert_allclose(spread, [1.4826, 1.0])
+    np.testing.assert_allclose(robust_transform(x, center, spread)[:, 0],
+                               (x[:, 0] - 2.5) / 1.4826)
+    with pytest.raises(ValueError, match="x must be"):
+        robust_statistics(np.ones(3))
+    assert parse_feature_spec("T10:robust").parts[0].scaling == "robust"
