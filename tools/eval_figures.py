@@ -88,8 +88,10 @@ def class_distance_figure(matrix: np.ndarray, classes: Sequence[str], *, title: 
     if finite.size and np.ptp(finite) > 0:
         low, high = np.percentile(finite, [2, 98])
         limits = (float(low), float(high)) if high > low else None
-    return _figure(relative, classes, title=title,
-                   colour_label="mean distance / row mean (darker = closer)", cmap="magma",
+    label = "mean distance / row mean (darker = closer)"
+    if np.isnan(relative).any():
+        label += "; grey: no pair scored"
+    return _figure(relative, classes, title=title, colour_label=label, cmap="magma",
                    xlabel="database class", ylabel="query class", annotate=False,
                    limits=limits, outline_row_min=True)
 

@@ -141,3 +141,28 @@ def test_knn_dtw_ranks_only_the_candidates(labelled_db: Database, tmp_path: Path
         # the same distances: knn-dtw is plain DTW restricted to the candidates
         lookup = dict(zip(full.ranked, full.distances, strict=True))
         assert all(lookup[m] == d for m, d in zip(short.ranked, short.distances, strict=True))
+
+
+def test_class_distance_figure_clips_outliers_and_outlines_nearest() -> None:
+    classes = [f"c{i}" for i in range(6)]
+    matrix = np.full((6, 6), 1.0) + 0.01 * np.arange(36).reshape(6, 6)
+    np.fill_diagonal(matrix, 0.5)
+    matrix[:, 5] = 50.0            # one far class
+    matrix[0, 1] = np.nan
+    fig = class_distance_figure(matrix, classes, title="t")
+    image = fig.axes[0].images[0]
+    high = image.get_clim()[1]
+    assert high < 50.0 / np.nanmean(matrix[1])       # the far class does not set the range
+    outlined = [(p.get_x() + 0.5, p.get_y() + 0.5) for p in fig.axes[0].patches]
+    # (column, row): each row's nearest is its own class, but the far class's row, whose
+    # own column is far too, is nearest to c0
+    assert outlined == [(i, i) for i in range(5)] + [(0, 5)]
+    assert "grey: no pair scored" in fig.axes[1].get_ylabel()
+
+
+def test_confusion_figure_names_query_counts() -> None:
+    fig = confusion_figure(np.eye(2), ["walk", "run"], title="t", counts=[3, 12])
+    assert [t.get_text() for t in fig.axes[0].get_yticklabels()] == ["walk (3)", "run (12)"]
+    assert fig.axes[0].images[0].get_clim() == (0.0, 1.0)
+    with pytest.raises(ValueError, match="one entry per class"):
+        confusion_figure(np.eye(2), ["walk", "run"], title="t", counts=[3])
