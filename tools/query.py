@@ -1,10 +1,12 @@
-"""``torquematch query CLIP --db DB``: the database motions ranked by the paper's distance.
+"""``torquematch query CLIP --db DB``: the database motions most similar to a clip.
 
 The clip's features are computed like the database's (rate, filter, body and cut-off from
 its manifest); for every query frame the k nearest database poses (exact index) give the
-candidate motions, each candidate is aligned by subsequence DTW and scored by ``S`` with
-CCA (or ``--spatial none``), and the motions are printed best first. The query's own file
-is left out when it is in the database. `Retrieval` is the engine `tools.eval` shares.
+candidate motions, which are ranked by plain whole-clip DTW (``--distance dtw``, the
+default, the best measured) or aligned by subsequence DTW and scored by the paper's ``S``
+with CCA or without (``--distance s``, ``--spatial``), and printed best first. The query's
+own file is left out when it is in the database. `Retrieval` is the engine `tools.eval`
+shares.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from tools.arguments import non_negative_float, positive_int
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_FEATURES = "T10+P15"
+DEFAULT_FEATURES = "P30"
 DEFAULT_DISTANCE = "dtw"
 DEFAULT_K = 16
 DEFAULT_CAP = 64
