@@ -7,6 +7,8 @@ Queries are the database's own clips (or the clips of ``--queries CSV``, in the 
 classes with at least two performers are queried; ``holdout``: only the query's own motion
 is left out. A query's *gallery* is every database motion it may match; average precision
 counts the gallery motions of its class that the ranking never reaches as misses.
+``--nested-weights`` chooses a combination's weight by nested leave-one-subject-out
+(`tools.eval_nested`).
 """
 
 from __future__ import annotations

@@ -66,12 +66,13 @@ class PairDistances:
 
     def __call__(self, motion: int, pool: np.ndarray) -> np.ndarray:
         """Distances from ``motion`` to the motions of ``pool (G,)``, ``(G,)``."""
-        row = self.table[motion]
+        row: np.ndarray = self.table[motion]
         X = self.retrieval.motion_features(motion)
         for other in pool[np.isnan(row[pool])]:
             distance = whole_dtw(X, self.retrieval.motion_features(int(other)))
             self.table[motion, other] = self.table[other, motion] = distance
-        return row[pool]
+        found: np.ndarray = row[pool]
+        return found
 
 
 def fold_rows(rows: np.ndarray, row_subject: np.ndarray, held_out: int, k: int
