@@ -317,3 +317,20 @@ def test_an_input_rate_outside_the_limits_is_refused_and_measured_again(
         bus.inject("/mocap/pose", pose(humanoid, root, rotations, k))
     node.spin_once(0.0)
     assert node.stream is not None and node.stream.rate_hz == 120.0
+
+
+def test_each_frame_carries_the_stamp_of_the_pose_that_released_it(humanoid,
+                                                                    humanoid_motion) -> None:
+    root, rotations = humanoid_motion
+    bus, node = start()
+    bus.inject("/mocap/skeleton", humanoid)
+    released: dict[int, int] = {}  # features frame -> stamp of the pose just injected
+    for k in range(120):
+        stamp = 1_765_000_000_000_000_000 + 7_919 * k
+        bus.inject("/mocap/pose", pose(humanoid, root, rotations, k), stamp_ns=stamp)
+        before = len(features(bus))
+        node.spin_once(0.0)
+        released.update((m.frame, stamp) for m in features(bus)[before:])
+    messages = features(bus)
+    assert len(messages) >= 25
+    assert {m.frame: m.pose_stamp_ns for m in messages} == released
