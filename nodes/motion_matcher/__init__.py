@@ -6,7 +6,9 @@ Modules: `dtw` (subsequence DTW, kernel and reference), `bounds` (lower bounds, 
 with pruning), `spatial` (CCA, the distance S), `spring` (the streaming match of a fixed
 segment, and the live formulation), `candidates` (the paper's set A from kNN rows),
 `featureset` (feature specifications such as ``T10+P15``), `ranking` (align and rank
-candidates by S), `whole` (plain whole-clip DTW, the baseline).
+candidates by S), `whole` (plain whole-clip DTW, the baseline), `live` (the streaming
+candidates of the live node), `space` (live and database features in one scaled space);
+`node` is the live node's loop.
 """
 
 from .bounds import KBest, envelope, k_best, lb_keogh, lb_kim

@@ -1,0 +1,157 @@
+"""The live matcher against its from-scratch reference (`live.live_reference`), on
+synthetic streams with tricky bookkeeping and on real causal features with real kNN."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nodes.index_server.core import IndexCore
+from nodes.index_server.database import Database
+from nodes.motion_matcher.featureset import parse_feature_spec
+from nodes.motion_matcher.live import LiveMatch, LiveMatcher, LiveOptions, live_reference
+from nodes.motion_matcher.space import FeatureSpace
+from nodes.motion_matcher.spring import SpringMatcher
+from protocol.messages import KnnRequest
+
+Hits = tuple[np.ndarray, np.ndarray] | None
+
+
+def assert_same(got: list[LiveMatch], expected: list[LiveMatch]) -> None:
+    assert [(m.motion, m.first, m.last, m.stream_start, m.stream_end) for m in got] == [
+        (m.motion, m.first, m.last, m.stream_start, m.stream_end) for m in expected]
+    for g, e in zip(got, expected, strict=True):
+        assert g.score == pytest.approx(e.score, rel=1e-12)
+        assert g.distance == pytest.approx(e.distance, rel=1e-12)
+
+
+def random_hits(rng: np.random.Generator, lengths: np.ndarray, frames: int, k: int,
+                unanswered_every: int) -> list[Hits]:
+    hits: list[Hits] = []
+    for t in range(frames):
+        if unanswered_every and t % unanswered_every == unanswered_every - 1:
+            hits.append(None)
+            continue
+        motions = rng.integers(0, len(lengths), k)
+        at = np.array([rng.integers(0, lengths[m]) for m in motions])
+        missing = rng.random(k) < 0.1
+        motions[missing], at[missing] = -1, -1
+        hits.append((motions, at))
+    return hits
+
+
+@pytest.mark.parametrize(("options", "unanswered_every"), [
+    (LiveOptions(window=10, ahead=8, history=20, ttl=6, capacity=5, admissions=2), 17),
+    (LiveOptions(window=1, ahead=0, history=1, ttl=1, capacity=1, admissions=1), 0),
+    (LiveOptions(window=30, ahead=30, history=60, ttl=40, capacity=64, admissions=8), 5),
+    (LiveOptions(window=5, ahead=3, history=7, ttl=3, capacity=3, admissions=3), 2),
+])
+def test_synthetic_stream_equals_the_reference(options: LiveOptions,
+                                               unanswered_every: int) -> None:
+    rng = np.random.default_rng(options.window)
+    lengths = rng.integers(4, 70, 12)
+    motions = [rng.normal(size=(n, 3)).cumsum(axis=0) for n in lengths]
+    stream = rng.normal(size=(120, 3)).cumsum(axis=0)
+    hits = random_hits(rng, lengths, len(stream), 6, unanswered_every)
+
+    def segments(motion: int, start: int, stop: int) -> np.ndarray:
+        return motions[motion][start:stop]
+
+    live = LiveMatcher(segments, lengths, options)
+    checked = 0
+    for t in range(len(stream)):
+        live.push(stream[t], hits[t])
+        if t % 7 == 6 or t == len(stream) - 1:
+            expected = live_reference(stream[:t + 1], hits[:t + 1], segments, lengths, options)
+            assert_same(live.matches(), expected)
+            checked += len(expected)
+    assert checked > 0 and live.admitted > 0
+    assert live.candidates <= options.capacity
+
+
+def test_real_stream_equals_the_reference(causal_db: Database) -> None:
+    """A performer left out, its clip's causal features streamed, kNN from the index core
+    over the other performers: the live top equals the recomputation at every check."""
+    spec = parse_feature_spec("T10+P15")
+    space = FeatureSpace(causal_db, spec)
+    core = IndexCore(causal_db, mode="exact")
+    held_out = "hdm05_dg"
+    query = next(i for i, m in enumerate(causal_db.motions) if m.subject == held_out)
+    motion = causal_db.motions[query]
+    rows = slice(motion.first_row, motion.first_row + motion.frames)
+    raw = {p.name: np.asarray(causal_db.features[p.name][rows]) for p in spec.parts}
+    stream = space.scale(raw)
+    options = LiveOptions(window=20, ahead=15, history=40, ttl=10, capacity=12, admissions=4)
+    live = LiveMatcher(space.segment, causal_db.frames, options)
+    hits: list[Hits] = []
+    for t in range(motion.frames):
+        answers = [core.knn(KnnRequest(request_id=t, feature_set=p.name, k=8,
+                                       queries=raw[p.name][t:t + 1], deadline_ns=0,
+                                       exclude_subjects=(held_out,), filter="causal")).rows[0]
+                   for p in spec.parts]
+        hits.append(causal_db.locate(np.stack(answers, axis=1).reshape(-1)))
+        live.push(stream[t], hits[-1])
+        if t % 10 == 9 or t == motion.frames - 1:
+            expected = live_reference(stream[:t + 1], hits, space.segment, causal_db.frames,
+                                      options)
+            assert expected
+            assert_same(live.matches(), expected)
+    found = live.matches()
+    assert all(causal_db.motions[m.motion].subject != held_out for m in found)
+    for m in found:
+        assert 0 <= m.first <= m.last < causal_db.motions[m.motion].frames
+        assert m.last - m.first + 1 >= min(options.window, causal_db.motions[m.motion].frames)
+
+
+def test_extend_equals_pushes_and_the_column_is_every_prefix() -> None:
+    rng = np.random.default_rng(3)
+    segment = rng.normal(size=(6, 2)).cumsum(axis=0)
+    stream = rng.normal(size=(15, 2)).cumsum(axis=0)
+    one, batch = SpringMatcher(segment), SpringMatcher(segment)
+    position = 0
+    for size in (1, 4, 0, 3, 7):
+        last = batch.extend(stream[position:position + size])
+        for t in range(position, position + size):
+            pushed = one.push(stream[t])
+        position += size
+        if size:
+            assert last == pushed
+        assert batch.best == one.best and batch.frames == one.frames == position
+        for got, expected in zip(batch.column, one.column, strict=True):
+            np.testing.assert_array_equal(got, expected)
+    distances, starts = batch.column
+    for i in range(len(segment)):
+        prefix = SpringMatcher(segment[:i + 1])
+        prefix.extend(stream)
+        assert distances[i] == pytest.approx(prefix.column[0][-1], rel=1e-12)
+        assert starts[i] == prefix.column[1][-1]
+    assert not distances.flags.writeable
+    with pytest.raises(ValueError, match=r"frames must have shape \(n, 2\), got \(3,\)"):
+        batch.extend(np.zeros(3))
+    with pytest.raises(ValueError, match="frames must be finite"):
+        batch.extend(np.full((1, 2), math.nan))
+
+
+def test_frame_errors_and_reset() -> None:
+    live = LiveMatcher(lambda m, a, b: np.zeros((b - a, 2)), np.array([10]), LiveOptions())
+    live.push(np.zeros(2), (np.array([0]), np.array([4])))
+    assert live.candidates == 1 and live.frames == 1
+    with pytest.raises(ValueError, match=r"frame must have shape \(2,\), got \(3,\)"):
+        live.push(np.zeros(3), None)
+    with pytest.raises(ValueError, match="frame must be finite"):
+        live.push(np.array([0.0, math.inf]), None)
+    live.reset()
+    assert live.candidates == 0 and live.frames == 0 and live.matches() == []
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"window": 0}, "`window` must be an int >= 1, got 0"),
+    ({"ahead": -1}, "`ahead` must be an int >= 0, got -1"),
+    ({"ttl": 1.5}, "`ttl` must be an int >= 1, got 1.5"),
+    ({"capacity": 2, "admissions": 3}, r"`admissions` \(3\) must be <= `capacity` \(2\)"),
+])
+def test_option_errors(change: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        LiveOptions(**change)  # type: ignore[arg-type]
