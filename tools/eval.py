@@ -307,7 +307,8 @@ def main(args: argparse.Namespace) -> int:
     grid = args.nested_weights
     methods = args.method or list(NESTED_METHODS if grid else METHODS)
     try:
-        specs = [parse_feature_spec(text, scaling=args.scaling) for text in args.features]
+        specs = [parse_feature_spec(text, scaling=args.scaling, offline=True)
+                 for text in args.features]
         options = options_from(args)
     except ValueError as error:
         logger.error("--features/options: %s", error)

@@ -210,7 +210,7 @@ def own_motion(clip: Path, db: Database) -> int | None:
 def feature_spec_type(text: str) -> FeatureSpec:
     """argparse type: a feature specification (`featureset` grammar)."""
     try:
-        return parse_feature_spec(text)
+        return parse_feature_spec(text, offline=True)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
 
@@ -265,7 +265,7 @@ def options_from(args: argparse.Namespace) -> QueryOptions:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        spec = parse_feature_spec(args.features, scaling=args.scaling)
+        spec = parse_feature_spec(args.features, scaling=args.scaling, offline=True)
         options = options_from(args)
     except ValueError as error:
         logger.error("--features/options: %s", error)

@@ -109,9 +109,12 @@ def robust_transform(x: np.ndarray, center: np.ndarray, spread: np.ndarray) -> n
     return out
 
 
-def parse_feature_spec(text: str, *, scaling: str | None = None) -> FeatureSpec:
+def parse_feature_spec(text: str, *, scaling: str | None = None,
+                       offline: bool = False) -> FeatureSpec:
     """Parse ``text`` (module grammar); `scaling`, when given, replaces the default scaling
-    of the parts that name none.
+    of the parts that name none. `OFFLINE_SCALINGS` are accepted only with ``offline=True``
+    (``query``/``eval``, which compute their statistics), so that a live node refuses them
+    when it starts.
 
     Raises
     ------
@@ -120,8 +123,10 @@ def parse_feature_spec(text: str, *, scaling: str | None = None) -> FeatureSpec:
     """
     if not isinstance(text, str) or not text.strip():
         raise ValueError(f"feature set must be a name such as T30 or T10+P15, got {text!r}")
-    if scaling is not None and scaling not in SCALINGS:
-        raise ValueError(f"unknown scaling {scaling!r}; known: {', '.join(SCALINGS)}")
+    known = SCALINGS if offline else tuple(s for s in SCALINGS if s not in OFFLINE_SCALINGS)
+    if scaling is not None and scaling not in known:
+        raise ValueError(f"unknown scaling {scaling!r}; known: {', '.join(known)}"
+                         + _offline_note(scaling, offline))
     parts: list[FeaturePart] = []
     for raw in text.replace(" ", "").split("+"):
         match = _PART.match(raw)
@@ -130,9 +135,9 @@ def parse_feature_spec(text: str, *, scaling: str | None = None) -> FeatureSpec:
                              f"with SET one of {', '.join(FEATURE_SETS)}")
         name = match["set"]
         chosen = match["scaling"] or scaling or DEFAULT_SCALING[name]
-        if chosen not in SCALINGS:
+        if chosen not in known:
             raise ValueError(f"feature set {text!r}: unknown scaling {chosen!r} in {raw!r}; "
-                             f"known: {', '.join(SCALINGS)}")
+                             f"known: {', '.join(known)}" + _offline_note(chosen, offline))
         weight = 1.0
         if match["weight"] is not None:
             try:
@@ -146,3 +151,9 @@ def parse_feature_spec(text: str, *, scaling: str | None = None) -> FeatureSpec:
             raise ValueError(f"feature set {text!r}: {name} named twice")
         parts.append(FeaturePart(name=name, scaling=chosen, weight=weight))
     return FeatureSpec(parts=tuple(parts))
+
+
+def _offline_note(scaling: str, offline: bool) -> str:
+    if scaling in OFFLINE_SCALINGS and not offline:
+        return f" ({scaling} is offline only: query and eval)"
+    return ""

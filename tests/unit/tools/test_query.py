@@ -119,7 +119,7 @@ def test_real_clip_end_to_end(data_dir: Path, labelled_clips: list[dict[str, str
 
 
 def test_robust_scaling_uses_the_database_median_and_mad(labelled_db: Database) -> None:
-    retrieval = Retrieval(labelled_db, parse_feature_spec("T10:robust"))
+    retrieval = Retrieval(labelled_db, parse_feature_spec("T10:robust", offline=True))
     raw = np.asarray(labelled_db.features["T10"], dtype=np.float64)
     median = np.median(raw, axis=0)
     mad = 1.4826 * np.median(np.abs(raw - median), axis=0)

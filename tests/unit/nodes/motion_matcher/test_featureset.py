@@ -91,4 +91,12 @@ def test_robust_statistics_by_hand() -> None:
                                (x[:, 0] - 2.5) / 1.4826)
     with pytest.raises(ValueError, match="x must be"):
         robust_statistics(np.ones(3))
-    assert parse_feature_spec("T10:robust").parts[0].scaling == "robust"
+    assert parse_feature_spec("T10:robust", offline=True).parts[0].scaling == "robust"
+
+
+@pytest.mark.parametrize(("text", "scaling"), [("T10:robust+P15", None), ("T10", "robust")])
+def test_offline_scalings_are_refused_unless_offline(text: str, scaling: str | None) -> None:
+    with pytest.raises(ValueError, match=r"robust is offline only: query and eval"):
+        parse_feature_spec(text, scaling=scaling)
+    spec = parse_feature_spec(text, scaling=scaling, offline=True)
+    assert spec.parts[0].scaling == "robust"
