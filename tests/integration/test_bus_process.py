@@ -125,44 +125,90 @@ def memory_mb(pid: int) -> tuple[float, float]:
     return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
 
 
+class StalledSubscriber:
+    """A `torquematch bus` with a small budget, one subscriber of every topic that never
+    reads, and a raw publisher to flood it; `peak_growth_mib` is what the flood cost it."""
+
+    def __init__(self, children: list[Child], *options: str) -> None:
+        self.bus = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
+                               *options)
+        self.endpoints = ready(self.bus)
+        _, self.before_mib = memory_mb(self.bus.process.pid)
+        self.context = zmq.Context()
+        self.stalled = self.context.socket(zmq.SUB)   # subscribes to everything, never reads
+        self.stalled.rcvhwm = 1
+        self.stalled.setsockopt(zmq.RCVBUF, 65536)
+        self.stalled.subscribe(b"")
+        self.stalled.connect(self.endpoints.subscribe)
+        self.flood = self.context.socket(zmq.PUB)
+        self.flood.sndhwm = 0
+        assert len(relay(self.endpoints, 1)) == 1      # the proxy forwards
+        time.sleep(0.5)                                # the stalled subscription too
+        self.flood.connect(self.endpoints.publish)
+        time.sleep(0.2)
+
+    def send(self, frames: list[bytes], count: int) -> None:
+        for _ in range(count):
+            self.flood.send_multipart(frames, copy=False)
+
+    def peak_growth_mib(self, settle_s: float = 2.0) -> float:
+        """Peak resident memory of the bus since start, over what it had before the flood,
+        once the flood had ``settle_s`` to arrive; checks the bus still forwards."""
+        time.sleep(settle_s)
+        _, peak = memory_mb(self.bus.process.pid)
+        assert len(relay(self.endpoints, 3)) == 3      # the proxy still serves
+        return peak - self.before_mib
+
+    def close(self) -> None:
+        self.stalled.close(0)
+        self.flood.close(0)
+        self.context.term()
+
+    def stop(self) -> None:
+        self.bus.process.send_signal(signal.SIGTERM)
+        assert self.bus.wait(10) == 0
+
+
+QUEUE_MIB = 16
+SLACK_MIB = 24          # kernel socket buffers and ZeroMQ's batching; measured ~10
+FLOOD = topic_prefix("/flood")
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_subscriber_that_never_reads_costs_the_proxy_at_most_its_queue_bytes(
         children: list[Child]) -> None:
     """The flood that took the proxy to 3.1 GB (2 MB frames to a subscriber that never
     reads) is refused, and one of frames under the limit stays within ``--queue-bytes``."""
-    queue_mib, frame_bytes = 16, 128 * 1024
-    bus = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
-                      "--queue-bytes", str(queue_mib * 2**20),
-                      "--max-frame-bytes", str(frame_bytes))
-    endpoints = ready(bus)
-    _, before = memory_mb(bus.process.pid)
-    context = zmq.Context()
-    stalled = context.socket(zmq.SUB)                # subscribes to everything, never reads
-    stalled.rcvhwm = 1
-    stalled.setsockopt(zmq.RCVBUF, 65536)
-    stalled.subscribe(b"")
-    stalled.connect(endpoints.subscribe)
-    flood = context.socket(zmq.PUB)
-    flood.sndhwm = 0
+    frame_bytes = 128 * 1024
+    flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20),
+                              "--max-frame-bytes", str(frame_bytes))
     try:
-        relay(endpoints, 1)                              # the proxy forwards
-        time.sleep(0.5)                                  # the stalled subscription too
-        flood.connect(endpoints.publish)
-        time.sleep(0.2)
-        for _ in range(100):                             # 200 MB, never taken
-            flood.send(topic_prefix("/flood") + b"\0" * 2_000_000, copy=False)
-        time.sleep(0.5)                                  # reconnected after the refusals
-        under = topic_prefix("/flood") + b"\0" * (frame_bytes - 64)
-        for _ in range(1000):                            # 125 MiB, 8 x the budget
-            flood.send(under, copy=False)
-        time.sleep(2.0)
-        _, peak = memory_mb(bus.process.pid)
-        assert len(relay(endpoints, 3)) == 3             # the proxy still serves
+        flood.send([FLOOD + b"\0" * 2_000_000], 100)           # 200 MB, never taken
+        time.sleep(0.5)                                        # reconnected after refusals
+        flood.send([FLOOD + b"\0" * (frame_bytes - 64)], 1000)  # 125 MiB, 8 x the budget
+        growth = flood.peak_growth_mib()
     finally:
-        stalled.close(0)
-        flood.close(0)
-        context.term()
-    slack_mib = 24            # kernel socket buffers and ZeroMQ's batching; measured ~10
-    assert peak - before < queue_mib + slack_mib, (before, peak)
-    bus.process.send_signal(signal.SIGTERM)
-    assert bus.wait(10) == 0
+        flood.close()
+    assert growth < QUEUE_MIB + SLACK_MIB, growth
+    flood.stop()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize(("frames", "frame_bytes"), [(16, 120_000), (64, 32_000)],
+                         ids=["16-frames-of-120k", "64-frames-of-32k"])
+@pytest.mark.xfail(strict=True, reason="issue 9 defect 7: zmq.proxy_steerable queues "
+                   "whole messages per high-water mark; grows ~125 MiB here")
+def test_many_frame_messages_cost_the_proxy_at_most_its_queue_bytes(
+        children: list[Child], frames: int, frame_bytes: int) -> None:
+    """ZeroMQ's high-water mark counts a message of n frames once: 128 MiB of such messages
+    (8 x the budget), every frame under the frame limit, to a subscriber that never reads."""
+    flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20),
+                              "--max-frame-bytes", str(128 * 1024))
+    message = [FLOOD + b"\0" * (frame_bytes - 64), *[b"\0" * frame_bytes] * (frames - 1)]
+    try:
+        flood.send(message, 128 * 2**20 // (frames * frame_bytes))
+        growth = flood.peak_growth_mib()
+    finally:
+        flood.close()
+    assert growth < QUEUE_MIB + SLACK_MIB, growth
+    flood.stop()
