@@ -31,6 +31,16 @@ from protocol.codec import (
     topic_prefix,
 )
 from protocol.endpoints import BusEndpoints, BusError
+from protocol.forwarding import (
+    ACCELERATED,
+    FRAME_FLOOR_BYTES,
+    TERMINATE,
+    MessageBound,
+    Statistics,
+    forward,
+    request_statistics,
+)
+from protocol.forwarding import LOOP_DETAIL as FORWARDING_LOOP
 from protocol.messages import Message
 from protocol.sockets import (
     NOBLOCK,
@@ -43,7 +53,7 @@ from protocol.sockets import (
 )
 
 __all__ = [
-    "BUS_FRAME_BYTES",
+    "BUS_MESSAGE_BYTES",
     "DEFAULT_HWM",
     "QUEUE_BYTES",
     "BusProxy",
@@ -57,19 +67,20 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-BUS_FRAME_BYTES = 128 * 2**10
-"""Largest frame the proxy takes: ZeroMQ refuses a larger one (and drops the connection of
-the publisher that sent it, which reconnects). Arrays over `protocol.codec.ZERO_COPY_BYTES`
-travel as frames of their own, so this bounds the largest array, not the message."""
+BUS_MESSAGE_BYTES = 128 * 2**10
+"""Largest message the proxy forwards, all its frames together, each counted at least
+`protocol.forwarding.FRAME_FLOOR_BYTES` (and at most `Limits.max_frames` frames). A larger
+one is read, released and counted; a single frame over it ZeroMQ refuses on arrival (and
+drops the connection of the publisher that sent it, which reconnects)."""
 
 QUEUE_BYTES = 512 * 2**20
 """What the proxy may hold for one subscriber that stops reading (and each socket for one
-peer), for messages of one frame: see `DEFAULT_HWM`."""
+peer): see `DEFAULT_HWM`."""
 
-DEFAULT_HWM = QUEUE_BYTES // BUS_FRAME_BYTES
+DEFAULT_HWM = QUEUE_BYTES // BUS_MESSAGE_BYTES
 """Messages queued per peer before ZeroMQ drops (PUB, XPUB) or stops reading (SUB, XSUB):
-the byte budget `QUEUE_BYTES` over the largest frame `BUS_FRAME_BYTES`. ZeroMQ counts
-whole messages, so a message of n frames can hold up to n times its share."""
+the byte budget `QUEUE_BYTES` over the largest message `BUS_MESSAGE_BYTES`. ZeroMQ counts
+whole messages, which is why the proxy bounds whole messages."""
 
 PUBLISHER_LINGER_MS = 500
 """How long a closing publisher keeps trying to deliver queued messages."""
@@ -332,28 +343,30 @@ class Subscriber:
 
 
 class BusProxy:
-    """The XSUB/XPUB proxy (``zmq.proxy_steerable``, in C) on a background thread.
+    """The XSUB/XPUB proxy on a background thread (`protocol.forwarding.forward`: in C with
+    the GIL released where built, else in Python).
 
-    Memory: each of its sockets queues at most ``queue_bytes // max_frame_bytes``
-    messages per peer and takes no frame over ``max_frame_bytes``, so a subscriber that
-    stops reading costs it at most ``queue_bytes`` of one-frame messages (a message of n
-    frames counts once, so at most n times that; codec messages have at most
-    `protocol.codec.Limits.max_frames`).
+    Memory: it forwards no message of more than ``limits.max_frames`` frames or costing
+    more than ``max_message_bytes``, and each of its sockets queues at most
+    ``queue_bytes // max_message_bytes`` messages per peer, so a subscriber that stops
+    reading costs it at most ``queue_bytes``. What it refuses it counts (`statistics`).
 
     `start` binds in the calling thread, so a taken port raises `BusError` right there;
     `endpoints` then holds the bound addresses (useful with ``tcp://127.0.0.1:*``).
     """
 
-    def __init__(self, endpoints: BusEndpoints, *, max_frame_bytes: int = BUS_FRAME_BYTES,
-                 queue_bytes: int = QUEUE_BYTES, limits: Limits = DEFAULT_LIMITS) -> None:
-        if not 0 < max_frame_bytes <= queue_bytes:
-            raise ValueError(f"bus: need 0 < max_frame_bytes <= queue_bytes, got "
-                             f"{max_frame_bytes} and {queue_bytes}")
+    def __init__(self, endpoints: BusEndpoints, *,
+                 max_message_bytes: int = BUS_MESSAGE_BYTES, queue_bytes: int = QUEUE_BYTES,
+                 limits: Limits = DEFAULT_LIMITS) -> None:
+        if not FRAME_FLOOR_BYTES <= max_message_bytes <= queue_bytes:
+            raise ValueError(f"bus: need {FRAME_FLOOR_BYTES} <= max_message_bytes <= "
+                             f"queue_bytes, got {max_message_bytes} and {queue_bytes}")
         self.requested = endpoints
         self.endpoints = endpoints
-        self.max_frame_bytes = max_frame_bytes
+        self.bound = MessageBound(max_frames=limits.max_frames,
+                                  max_message_bytes=max_message_bytes)
         self.queue_bytes = queue_bytes
-        self.hwm = queue_bytes // max_frame_bytes
+        self.hwm = queue_bytes // max_message_bytes
         self._limits = limits
         self._context: zmq.Context[Any] | None = None
         self._thread: threading.Thread | None = None
@@ -372,7 +385,7 @@ class BusProxy:
             xsub = make_socket(context, zmq.XSUB, limits=self._limits, hwm=self.hwm,
                                receiving=True)
             sockets.append(xsub)
-            xsub.setsockopt(zmq.MAXMSGSIZE, self.max_frame_bytes)
+            xsub.setsockopt(zmq.MAXMSGSIZE, self.bound.max_message_bytes)
             xpub = make_socket(context, zmq.XPUB, limits=self._limits, hwm=self.hwm,
                                receiving=True)
             sockets.append(xpub)
@@ -397,15 +410,17 @@ class BusProxy:
         self._thread = threading.Thread(target=self._run, args=(xsub, xpub, steer),
                                         name="bus-proxy", daemon=True)
         self._thread.start()
-        log.info("bus: publishers -> %s, subscribers <- %s%s; frames up to %d bytes, "
-                 "%d messages queued per peer", publish, subscribe,
-                 " (CURVE)" if keys is not None else "", self.max_frame_bytes, self.hwm)
+        log.info("bus: publishers -> %s, subscribers <- %s%s; messages up to %d frames "
+                 "and %d bytes, %d queued per peer; %s loop (%s)", publish, subscribe,
+                 " (CURVE)" if keys is not None else "", self.bound.max_frames,
+                 self.bound.max_message_bytes, self.hwm, "C" if ACCELERATED else "Python",
+                 FORWARDING_LOOP)
         return self
 
     def _run(self, xsub: zmq.Socket[Any], xpub: zmq.Socket[Any],
              steer: zmq.Socket[Any]) -> None:
         try:
-            zmq.proxy_steerable(xsub, xpub, None, steer)
+            forward(xsub, xpub, steer, self.bound)
         except zmq.ContextTerminated:
             pass
         except BaseException as exc:
@@ -420,10 +435,20 @@ class BusProxy:
         """Whether the proxy thread is forwarding."""
         return self._thread is not None and self._thread.is_alive()
 
+    def statistics(self, timeout_s: float = 1.0) -> Statistics:
+        """What the proxy forwarded and refused since `start` (from the thread that calls
+        `stop`). Raises `BusError` when it is not running or does not answer."""
+        if self._control is None or not self.running:
+            raise BusError("bus proxy: not running")
+        try:
+            return request_statistics(self._control, timeout_s)
+        except (TimeoutError, ValueError) as exc:
+            raise BusError(str(exc)) from exc
+
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop forwarding and close everything (idempotent)."""
         if self._control is not None and self._thread is not None:
-            self._control.send(b"TERMINATE")
+            self._control.send(TERMINATE)
             self._thread.join(timeout_s)
         self._shutdown()
         if self._error is not None:
@@ -447,20 +472,50 @@ class BusProxy:
         self.stop()
 
 
+REFUSALS_EVERY_S = 1.0
+"""How often `run_bus` logs what the proxy refused since it last looked, when anything."""
+
+
 def run_bus(endpoints: BusEndpoints, *, stop: threading.Event,
             ready: Callable[[BusEndpoints], None] | None = None,
-            max_frame_bytes: int = BUS_FRAME_BYTES, queue_bytes: int = QUEUE_BYTES,
+            max_message_bytes: int = BUS_MESSAGE_BYTES, queue_bytes: int = QUEUE_BYTES,
             limits: Limits = DEFAULT_LIMITS) -> None:
     """Run the bus proxy (`BusProxy`) until ``stop`` is set (``torquematch bus`` sets it
-    on SIGINT/SIGTERM); ``ready`` is called with the bound endpoints once listening."""
-    proxy = BusProxy(endpoints, max_frame_bytes=max_frame_bytes, queue_bytes=queue_bytes,
+    on SIGINT/SIGTERM); ``ready`` is called with the bound endpoints once listening.
+    Refused messages are logged as counts, at most one warning per `REFUSALS_EVERY_S` and
+    one at the end."""
+    proxy = BusProxy(endpoints, max_message_bytes=max_message_bytes, queue_bytes=queue_bytes,
                      limits=limits).start()
+    reported = Statistics(0, 0, 0, 0)
+    next_report = time.monotonic() + REFUSALS_EVERY_S
     try:
         if ready is not None:
             ready(proxy.endpoints)
         while not stop.wait(0.1):
             if not proxy.running:
                 raise BusError("bus proxy thread ended unexpectedly")
+            if time.monotonic() >= next_report:
+                reported = _log_refusals(proxy, reported)
+                next_report = time.monotonic() + REFUSALS_EVERY_S
+        _log_refusals(proxy, reported)                  # the last of them
     finally:
         proxy.stop()
 
+
+def _log_refusals(proxy: BusProxy, before: Statistics) -> Statistics:
+    """Log what ``proxy`` refused since ``before``; returns its statistics now (``before``
+    if it is too busy to answer: the next look counts what this one missed)."""
+    try:
+        now = proxy.statistics()
+    except BusError as exc:
+        log.debug("bus: %s", exc)
+        return before
+    frames, size, upstream = (now.refused_frames - before.refused_frames,
+                              now.refused_bytes - before.refused_bytes,
+                              now.refused_upstream - before.refused_upstream)
+    if frames or size or upstream:
+        log.warning("bus: refused %d message(s) of more than %d frames, %d of more than %d "
+                    "bytes, and %d from subscribers that were not subscriptions",
+                    frames, proxy.bound.max_frames, size, proxy.bound.max_message_bytes,
+                    upstream)
+    return now

@@ -27,7 +27,7 @@ import threading
 import types
 from pathlib import Path
 
-from protocol.bus import BUS_FRAME_BYTES, QUEUE_BYTES, run_bus
+from protocol.bus import BUS_MESSAGE_BYTES, QUEUE_BYTES, run_bus
 from protocol.endpoints import BusEndpoints, BusError, KeyDirectory
 from protocol.node import PARENT_CHECK_S
 from tools.arguments import positive_int
@@ -42,12 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write a CURVE key directory (server and client keys) and exit")
     parser.add_argument("--exit-with-parent", nargs="?", type=positive_int, const=0,
                         metavar="PID", help="stop when the parent process (PID) goes away")
-    parser.add_argument("--max-frame-bytes", type=positive_int, default=BUS_FRAME_BYTES,
-                        metavar="BYTES", help="largest frame taken from publishers "
-                        f"(default {BUS_FRAME_BYTES})")
+    parser.add_argument("--max-message-bytes", type=positive_int, default=BUS_MESSAGE_BYTES,
+                        metavar="BYTES", help="largest message forwarded, all its frames "
+                        f"together, each counted at least 8 KiB (default {BUS_MESSAGE_BYTES})")
     parser.add_argument("--queue-bytes", type=positive_int, default=QUEUE_BYTES,
                         metavar="BYTES", help="most queued for one subscriber that stops "
-                        f"reading, in one-frame messages (default {QUEUE_BYTES})")
+                        f"reading (default {QUEUE_BYTES})")
 
 
 def _watch_parent(parent: int, stop: threading.Event) -> None:
@@ -91,7 +91,7 @@ def main(args: argparse.Namespace) -> int:
                           "pid": os.getpid()}), flush=True)
 
     try:
-        run_bus(endpoints, stop=stop, ready=ready, max_frame_bytes=args.max_frame_bytes,
+        run_bus(endpoints, stop=stop, ready=ready, max_message_bytes=args.max_message_bytes,
                 queue_bytes=args.queue_bytes)
     except ValueError as exc:
         print(f"torquematch bus: error: {exc}", file=sys.stderr)

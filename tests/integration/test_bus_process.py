@@ -4,6 +4,7 @@ clean stop, clear failures, CURVE from a generated key directory."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import sys
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 import zmq
 
+from protocol import forwarding
 from protocol.bus import Publisher, Subscriber
 from protocol.codec import topic_prefix
 from protocol.endpoints import BusEndpoints, KeyDirectory
@@ -181,7 +183,7 @@ def test_a_subscriber_that_never_reads_costs_the_proxy_at_most_its_queue_bytes(
     reads) is refused, and one of frames under the limit stays within ``--queue-bytes``."""
     frame_bytes = 128 * 1024
     flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20),
-                              "--max-frame-bytes", str(frame_bytes))
+                              "--max-message-bytes", str(frame_bytes))
     try:
         flood.send([FLOOD + b"\0" * 2_000_000], 100)           # 200 MB, never taken
         time.sleep(0.5)                                        # reconnected after refusals
@@ -194,21 +196,66 @@ def test_a_subscriber_that_never_reads_costs_the_proxy_at_most_its_queue_bytes(
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize(("frames", "frame_bytes"), [(16, 120_000), (64, 32_000)],
-                         ids=["16-frames-of-120k", "64-frames-of-32k"])
-@pytest.mark.xfail(strict=True, reason="issue 9 defect 7: zmq.proxy_steerable queues "
-                   "whole messages per high-water mark; grows ~125 MiB here")
+@pytest.mark.parametrize(("frames", "frame_bytes", "by"), [
+    (16, 120_000, "bytes"), (64, 32_000, "bytes"),
+    pytest.param(1024, 500, "frames", marks=pytest.mark.xfail(
+        not forwarding.ACCELERATED, strict=False,
+        reason="the Python loop reads a frame slower than libzmq receives one, so under "
+        "load whole messages wait in the publisher's inbound queue, which ZeroMQ bounds "
+        "in messages, not bytes; the C loop keeps up")),
+], ids=["16-frames-of-120k", "64-frames-of-32k", "1024-frames-of-500"])
 def test_many_frame_messages_cost_the_proxy_at_most_its_queue_bytes(
-        children: list[Child], frames: int, frame_bytes: int) -> None:
+        children: list[Child], frames: int, frame_bytes: int, by: str) -> None:
     """ZeroMQ's high-water mark counts a message of n frames once: 128 MiB of such messages
-    (8 x the budget), every frame under the frame limit, to a subscriber that never reads."""
+    (8 x the budget), every frame under the limit, to a subscriber that never reads. The
+    proxy refuses them, and says so."""
     flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20),
-                              "--max-frame-bytes", str(128 * 1024))
+                              "--max-message-bytes", str(128 * 1024))
     message = [FLOOD + b"\0" * (frame_bytes - 64), *[b"\0" * frame_bytes] * (frames - 1)]
+    sent = 128 * 2**20 // (frames * frame_bytes)
     try:
-        flood.send(message, 128 * 2**20 // (frames * frame_bytes))
+        flood.send(message, sent)
         growth = flood.peak_growth_mib()
     finally:
         flood.close()
     assert growth < QUEUE_MIB + SLACK_MIB, growth
     flood.stop()
+    counts = [re.search(r"refused (\d+) message\(s\) of more than 16 frames, (\d+) of more "
+                        r"than 131072 bytes", line) for line in flood.bus.stderr]
+    by_frames, by_bytes = (sum(int(found[kind]) for found in counts if found) for kind in (1, 2))
+    assert (by_frames, by_bytes) == ((sent, 0) if by == "frames" else (0, sent))
+
+
+def zmtp_publisher(endpoint: str) -> socket.socket:
+    """A raw TCP peer that has done ZMTP 3.0's NULL handshake as a PUB socket."""
+    host, port = endpoint.removeprefix("tcp://").rsplit(":", 1)
+    peer = socket.create_connection((host, int(port)), timeout=5)
+    peer.sendall(b"\xff" + bytes(8) + b"\x7f" + bytes([3, 0]) + b"NULL".ljust(20, b"\0")
+                 + bytes(32))
+    greeting = b""
+    while len(greeting) < 64:
+        greeting += peer.recv(64 - len(greeting))
+    ready_body = b"\x05READY" + bytes([11]) + b"Socket-Type" + (3).to_bytes(4, "big") + b"PUB"
+    peer.sendall(bytes([0x04, len(ready_body)]) + ready_body)
+    return peer
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.xfail(strict=True, reason="libzmq holds every frame of a message until its "
+                   "last one arrives (its pipes pass on only whole messages), before any "
+                   "loop of ours sees it; no socket option bounds the frames of a message")
+def test_a_message_that_never_ends_costs_the_proxy_at_most_its_queue_bytes(
+        children: list[Child]) -> None:
+    """Known limit: a peer speaking ZMTP itself sends 100 MB of frames, all with MORE."""
+    flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20))
+    peer = zmtp_publisher(flood.endpoints.publish)
+    frame = bytes([0x03]) + (100_000).to_bytes(8, "big") + bytes(100_000)   # MORE | LONG
+    try:
+        for _ in range(1000):
+            peer.sendall(frame)
+        growth = flood.peak_growth_mib()
+    finally:
+        peer.close()
+        flood.close()
+    flood.stop()
+    assert growth < QUEUE_MIB + SLACK_MIB, growth

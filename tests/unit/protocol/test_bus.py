@@ -150,13 +150,15 @@ def test_receive_times_out(proxy: BusProxy) -> None:
         assert sub.receive(0) is None
 
 
-def test_malformed_messages_raise_and_do_not_desynchronise(proxy: BusProxy) -> None:
+def test_malformed_messages_raise_and_do_not_desynchronise() -> None:
+    """Straight from a publisher: the proxy would refuse the message of 31 frames."""
     raw = zmq.Context.instance().socket(zmq.PUB)
     raw.linger = 0
-    raw.connect(proxy.endpoints.publish)
+    raw.bind("tcp://127.0.0.1:*")
+    straight = raw.last_endpoint.decode()
     good = [bytes(f) for f in encode(pose(9), seq=12, stamp_ns=0, source="/raw", topic="/t")]
     try:
-        with Subscriber(proxy.endpoints, ["/t"]) as sub:
+        with Subscriber(BusEndpoints("tcp://127.0.0.1:*", straight), ["/t"]) as sub:
             first_message(sub, lambda: raw.send_multipart(good))
             raw.send_multipart([topic_prefix("/t")])
             raw.send_multipart([good[0][:-1]])
@@ -203,14 +205,14 @@ def test_raw_mode_and_all_topics(proxy: BusProxy) -> None:
 
 
 def test_the_proxy_takes_no_frame_over_its_limit_and_goes_on() -> None:
-    with BusProxy(EPHEMERAL, max_frame_bytes=4096, queue_bytes=4096 * 100) as small:
+    with BusProxy(EPHEMERAL, max_message_bytes=8192, queue_bytes=8192 * 100) as small:
         assert small.hwm == 100
         raw = zmq.Context.instance().socket(zmq.PUB)
         raw.linger = 0
         raw.connect(small.endpoints.publish)
         good = [bytes(f) for f in encode(pose(3), seq=1, stamp_ns=0, source="/raw",
                                          topic="/t")]
-        too_big = [good[0] + b"x" * 5000]
+        too_big = [good[0] + b"x" * 9000]
         try:
             with Subscriber(small.endpoints, ["/t"]) as sub:
                 first_message(sub, lambda: raw.send_multipart(good))
@@ -221,8 +223,10 @@ def test_the_proxy_takes_no_frame_over_its_limit_and_goes_on() -> None:
                     assert late.message.frame == 3  # type: ignore[union-attr]
         finally:
             raw.close()
-    with pytest.raises(ValueError, match="need 0 < max_frame_bytes <= queue_bytes"):
-        BusProxy(EPHEMERAL, max_frame_bytes=10, queue_bytes=5)
+    with pytest.raises(ValueError, match="need 8192 <= max_message_bytes <= queue_bytes"):
+        BusProxy(EPHEMERAL, max_message_bytes=10_000, queue_bytes=9000)
+    with pytest.raises(ValueError, match="need 8192 <= max_message_bytes"):
+        BusProxy(EPHEMERAL, max_message_bytes=8191)
 
 
 def test_proxy_bind_conflict_is_a_bus_error(proxy: BusProxy) -> None:

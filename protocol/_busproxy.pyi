@@ -1,0 +1,6 @@
+"""The bus proxy's bounded forwarding loop in C (protocol/_busproxy.c); protocol.forwarding
+calls it."""
+
+def load(path: str, /) -> tuple[int, int, int]: ...
+def forward(frontend: int, backend: int, control: int, max_frames: int,
+            max_message_bytes: int, frame_floor: int, /) -> tuple[int, int, int, int, int]: ...
