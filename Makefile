@@ -12,7 +12,7 @@ export TORQUEMATCH_DATA ?= $(abspath ../shared/data)
 
 .PHONY: demo test test-lowest lint
 
-$(VENV)/.installed: pyproject.toml setup.py protocol/_posecodec.c
+$(VENV)/.installed: pyproject.toml setup.py protocol/_posecodec.c protocol/_busproxy.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
