@@ -497,16 +497,18 @@ def run_bus(endpoints: BusEndpoints, *, stop: threading.Event,
             if time.monotonic() >= next_report:
                 reported = _log_refusals(proxy, reported)
                 next_report = time.monotonic() + REFUSALS_EVERY_S
-        _log_refusals(proxy, reported)                  # the last of them
+        _log_refusals(proxy, reported, timeout_s=0.2)   # the last, without delaying a stop
     finally:
         proxy.stop()
 
 
-def _log_refusals(proxy: BusProxy, before: Statistics) -> Statistics:
+def _log_refusals(proxy: BusProxy, before: Statistics, *,
+                  timeout_s: float = 1.0) -> Statistics:
     """Log what ``proxy`` refused since ``before``; returns its statistics now (``before``
-    if it is too busy to answer: the next look counts what this one missed)."""
+    if it is too busy to answer within ``timeout_s``: the next look counts what this one
+    missed)."""
     try:
-        now = proxy.statistics()
+        now = proxy.statistics(timeout_s)
     except BusError as exc:
         log.debug("bus: %s", exc)
         return before

@@ -168,7 +168,7 @@ def test_garbage_on_its_topic_is_counted_and_the_node_keeps_working(
             topic = topic_prefix("/mocap/pose")
             garbage = [[topic + b"\xc1\xc1"], [topic],
                        [topic + b"\xa4Pose\x01\x00\x00\xa1x", b"\x96"],
-                       [topic, *([b"z"] * 40)]]
+                       [topic, *([b"z"] * 10)]]      # (the bus refuses over 16 frames)
             for frames in garbage * 5:
                 raw.send_multipart(frames)
             echoed = None
