@@ -39,7 +39,7 @@ typedef struct { void *socket; int fd; short events; short revents; } zmq_pollit
 
 enum { FORWARDED, REFUSED_FRAMES, REFUSED_BYTES, REFUSED_UPSTREAM, COUNTERS };
 
-static struct {
+typedef struct {
     int (*msg_init)(zmq_msg_t *);
     int (*msg_close)(zmq_msg_t *);
     int (*msg_recv)(zmq_msg_t *, void *, int);
@@ -51,8 +51,9 @@ static struct {
     int (*poll)(zmq_pollitem_t *, int, long);
     int (*errno_)(void);
     void (*version)(int *, int *, int *);
-} zmq;
+} libzmq_t;
 
+static libzmq_t zmq;       /* set once by a successful `load`, read-only after */
 static int loaded;
 
 static PyObject *load(PyObject *self, PyObject *args) {
@@ -65,15 +66,18 @@ static PyObject *load(PyObject *self, PyObject *args) {
         const char *why = dlerror();
         return PyErr_Format(PyExc_OSError, "%s is not loaded: %s", path, why ? why : "?");
     }
+    libzmq_t found;
     struct { const char *name; void **slot; } symbols[] = {
-        {"zmq_msg_init", (void **)&zmq.msg_init}, {"zmq_msg_close", (void **)&zmq.msg_close},
-        {"zmq_msg_recv", (void **)&zmq.msg_recv}, {"zmq_msg_send", (void **)&zmq.msg_send},
-        {"zmq_msg_more", (void **)&zmq.msg_more}, {"zmq_msg_size", (void **)&zmq.msg_size},
-        {"zmq_msg_data", (void **)&zmq.msg_data}, {"zmq_send", (void **)&zmq.send},
-        {"zmq_poll", (void **)&zmq.poll}, {"zmq_errno", (void **)&zmq.errno_},
-        {"zmq_version", (void **)&zmq.version},
+        {"zmq_msg_init", (void **)&found.msg_init},
+        {"zmq_msg_close", (void **)&found.msg_close},
+        {"zmq_msg_recv", (void **)&found.msg_recv},
+        {"zmq_msg_send", (void **)&found.msg_send},
+        {"zmq_msg_more", (void **)&found.msg_more},
+        {"zmq_msg_size", (void **)&found.msg_size},
+        {"zmq_msg_data", (void **)&found.msg_data}, {"zmq_send", (void **)&found.send},
+        {"zmq_poll", (void **)&found.poll}, {"zmq_errno", (void **)&found.errno_},
+        {"zmq_version", (void **)&found.version},
     };
-    loaded = 0;
     for (size_t i = 0; i < sizeof symbols / sizeof symbols[0]; i++) {
         *symbols[i].slot = dlsym(library, symbols[i].name);
         if (*symbols[i].slot == NULL) {
@@ -82,13 +86,19 @@ static PyObject *load(PyObject *self, PyObject *args) {
         }
     }
     int major, minor, patch;
-    zmq.version(&major, &minor, &patch);
+    found.version(&major, &minor, &patch);
     if (major != 4) {
         dlclose(library);
         return PyErr_Format(PyExc_OSError, "%s is libzmq %d.%d.%d; this loop is written for "
                             "libzmq 4", path, major, minor, patch);
     }
-    loaded = 1;            /* the handle stays open: pyzmq holds the library anyway */
+    if (loaded && memcmp(&found, &zmq, sizeof found) != 0) {
+        dlclose(library);
+        return PyErr_Format(PyExc_OSError, "%s is another libzmq than the one loaded before",
+                            path);
+    }
+    zmq = found;           /* the handle stays open: pyzmq holds the library anyway */
+    loaded = 1;
     return Py_BuildValue("(iii)", major, minor, patch);
 }
 

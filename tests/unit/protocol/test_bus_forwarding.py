@@ -5,6 +5,7 @@ the two loops against each other on the same random messages."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -208,6 +209,14 @@ def test_the_c_loop_refuses_bad_arguments_with_an_error() -> None:
     from protocol import _busproxy
     with pytest.raises(OSError, match="is not loaded"):
         _busproxy.load("/nonexistent/libzmq.so.5")
+    with pytest.raises(OSError, match="has no zmq_msg_init"):
+        _busproxy.load(_busproxy.__file__)            # loaded, but not libzmq
+    running = Loop("c")                               # the loop still has its libzmq
+    try:
+        running.publisher.send(b"/t after the failed loads")
+        assert running.received() == [[b"/t after the failed loads"]]
+    finally:
+        running.close()
     context = zmq.Context()
     closed = context.socket(zmq.PAIR)
     closed.close(0)
@@ -303,3 +312,28 @@ def test_the_c_and_python_loops_agree_on_random_messages(
     assert isinstance(counts, Statistics)
     assert counts.forwarded == len(forwarded) and counts.refused_frames and counts.refused_bytes
     assert counts.forwarded + counts.refused_frames + counts.refused_bytes == len(messages)
+
+
+def test_the_loop_stops_promptly_under_a_flood(loop: Loop) -> None:
+    """Refused many-frame messages keep coming; TERMINATE is still heard within 2 s."""
+    flooding = threading.Event()
+    done = threading.Event()
+
+    def flood() -> None:
+        message = small(1024, 10)
+        while not done.is_set():
+            loop.publisher.send_multipart(message)
+            flooding.set()
+
+    thread = threading.Thread(target=flood, daemon=True)
+    thread.start()
+    try:
+        assert flooding.wait(5)
+        time.sleep(0.3)
+        start = time.monotonic()
+        counts = loop.stop()
+        assert time.monotonic() - start < 2.0
+        assert counts.refused_frames > 0 and counts.forwarded == 0
+    finally:
+        done.set()
+        thread.join(5)
