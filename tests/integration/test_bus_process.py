@@ -106,6 +106,16 @@ def test_off_host_without_keys_exits_2(children: list[Child]) -> None:
     assert len(lines) == 1 and "requires CURVE keys" in lines[0]
 
 
+def test_a_message_bound_under_the_frame_floor_exits_2(children: list[Child]) -> None:
+    child = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
+                        "--max-message-bytes", "100")
+    assert child.wait(20) == 2
+    time.sleep(0.1)
+    lines = "".join(child.stderr).strip().splitlines()
+    assert lines == ["torquematch bus: error: bus: need 8192 <= max_message_bytes <= "
+                     "queue_bytes, got 100 and 536870912"]
+
+
 def test_curve_bus_from_generated_keys(children: list[Child], tmp_path: Path) -> None:
     keys_dir = tmp_path / "keys"
     generate = bus_command(children, "--generate-keys", str(keys_dir))
