@@ -106,7 +106,7 @@ typedef struct {
     void *frontend, *backend, *control;
     Py_ssize_t max_frames;
     uint64_t max_message_bytes, frame_floor;
-    zmq_msg_t *frames;     /* max_frames + 1: the frames of the message being read */
+    zmq_msg_t *frames;     /* max_frames of them: the frames of the message being read */
     uint64_t counts[COUNTERS];
 } loop_t;
 
@@ -276,7 +276,7 @@ static int steer(loop_t *loop) {
 }
 
 static int run(loop_t *loop) {
-    for (Py_ssize_t i = 0; i <= loop->max_frames; i++)
+    for (Py_ssize_t i = 0; i < loop->max_frames; i++)
         zmq.msg_init(&loop->frames[i]);
     zmq_pollitem_t items[3] = {
         {loop->control, 0, ZMQ_POLLIN, 0},
@@ -322,13 +322,13 @@ static PyObject *forward(PyObject *self, PyObject *args) {
     loop_t loop = {(void *)(uintptr_t)frontend, (void *)(uintptr_t)backend,
                    (void *)(uintptr_t)control, max_frames, max_message_bytes, frame_floor,
                    NULL, {0}};
-    loop.frames = PyMem_RawCalloc((size_t)max_frames + 1, sizeof(zmq_msg_t));
+    loop.frames = PyMem_RawCalloc((size_t)max_frames, sizeof(zmq_msg_t));
     if (loop.frames == NULL)
         return PyErr_NoMemory();
     int error;
     Py_BEGIN_ALLOW_THREADS
     error = run(&loop);
-    for (Py_ssize_t i = 0; i <= loop.max_frames; i++)
+    for (Py_ssize_t i = 0; i < loop.max_frames; i++)
         zmq.msg_close(&loop.frames[i]);
     Py_END_ALLOW_THREADS
     PyMem_RawFree(loop.frames);
