@@ -4,6 +4,7 @@ clean stop, clear failures, CURVE from a generated key directory."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import sys
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 import zmq
 
+from protocol import forwarding
 from protocol.bus import Publisher, Subscriber
 from protocol.codec import topic_prefix
 from protocol.endpoints import BusEndpoints, KeyDirectory
@@ -104,6 +106,16 @@ def test_off_host_without_keys_exits_2(children: list[Child]) -> None:
     assert len(lines) == 1 and "requires CURVE keys" in lines[0]
 
 
+def test_a_message_bound_under_the_frame_floor_exits_2(children: list[Child]) -> None:
+    child = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
+                        "--max-message-bytes", "100")
+    assert child.wait(20) == 2
+    time.sleep(0.1)
+    lines = "".join(child.stderr).strip().splitlines()
+    assert lines == ["torquematch bus: error: bus: need 8192 <= max_message_bytes <= "
+                     "queue_bytes, got 100 and 536870912"]
+
+
 def test_curve_bus_from_generated_keys(children: list[Child], tmp_path: Path) -> None:
     keys_dir = tmp_path / "keys"
     generate = bus_command(children, "--generate-keys", str(keys_dir))
@@ -125,44 +137,135 @@ def memory_mb(pid: int) -> tuple[float, float]:
     return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
 
 
+class StalledSubscriber:
+    """A `torquematch bus` with a small budget, one subscriber of every topic that never
+    reads, and a raw publisher to flood it; `peak_growth_mib` is what the flood cost it."""
+
+    def __init__(self, children: list[Child], *options: str) -> None:
+        self.bus = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
+                               *options)
+        self.endpoints = ready(self.bus)
+        _, self.before_mib = memory_mb(self.bus.process.pid)
+        self.context = zmq.Context()
+        self.stalled = self.context.socket(zmq.SUB)   # subscribes to everything, never reads
+        self.stalled.rcvhwm = 1
+        self.stalled.setsockopt(zmq.RCVBUF, 65536)
+        self.stalled.subscribe(b"")
+        self.stalled.connect(self.endpoints.subscribe)
+        self.flood = self.context.socket(zmq.PUB)
+        self.flood.sndhwm = 0
+        assert len(relay(self.endpoints, 1)) == 1      # the proxy forwards
+        time.sleep(0.5)                                # the stalled subscription too
+        self.flood.connect(self.endpoints.publish)
+        time.sleep(0.2)
+
+    def send(self, frames: list[bytes], count: int) -> None:
+        for _ in range(count):
+            self.flood.send_multipart(frames, copy=False)
+
+    def peak_growth_mib(self, settle_s: float = 2.0) -> float:
+        """Peak resident memory of the bus since start, over what it had before the flood,
+        once the flood had ``settle_s`` to arrive; checks the bus still forwards."""
+        time.sleep(settle_s)
+        _, peak = memory_mb(self.bus.process.pid)
+        assert len(relay(self.endpoints, 3)) == 3      # the proxy still serves
+        return peak - self.before_mib
+
+    def close(self) -> None:
+        self.stalled.close(0)
+        self.flood.close(0)
+        self.context.term()
+
+    def stop(self) -> None:
+        self.bus.process.send_signal(signal.SIGTERM)
+        assert self.bus.wait(10) == 0
+
+
+QUEUE_MIB = 16
+SLACK_MIB = 24          # kernel socket buffers and ZeroMQ's batching; measured ~10
+FLOOD = topic_prefix("/flood")
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_subscriber_that_never_reads_costs_the_proxy_at_most_its_queue_bytes(
         children: list[Child]) -> None:
     """The flood that took the proxy to 3.1 GB (2 MB frames to a subscriber that never
     reads) is refused, and one of frames under the limit stays within ``--queue-bytes``."""
-    queue_mib, frame_bytes = 16, 128 * 1024
-    bus = bus_command(children, "--bus", "tcp://127.0.0.1:*,tcp://127.0.0.1:*",
-                      "--queue-bytes", str(queue_mib * 2**20),
-                      "--max-frame-bytes", str(frame_bytes))
-    endpoints = ready(bus)
-    _, before = memory_mb(bus.process.pid)
-    context = zmq.Context()
-    stalled = context.socket(zmq.SUB)                # subscribes to everything, never reads
-    stalled.rcvhwm = 1
-    stalled.setsockopt(zmq.RCVBUF, 65536)
-    stalled.subscribe(b"")
-    stalled.connect(endpoints.subscribe)
-    flood = context.socket(zmq.PUB)
-    flood.sndhwm = 0
+    frame_bytes = 128 * 1024
+    flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20),
+                              "--max-message-bytes", str(frame_bytes))
     try:
-        relay(endpoints, 1)                              # the proxy forwards
-        time.sleep(0.5)                                  # the stalled subscription too
-        flood.connect(endpoints.publish)
-        time.sleep(0.2)
-        for _ in range(100):                             # 200 MB, never taken
-            flood.send(topic_prefix("/flood") + b"\0" * 2_000_000, copy=False)
-        time.sleep(0.5)                                  # reconnected after the refusals
-        under = topic_prefix("/flood") + b"\0" * (frame_bytes - 64)
-        for _ in range(1000):                            # 125 MiB, 8 x the budget
-            flood.send(under, copy=False)
-        time.sleep(2.0)
-        _, peak = memory_mb(bus.process.pid)
-        assert len(relay(endpoints, 3)) == 3             # the proxy still serves
+        flood.send([FLOOD + b"\0" * 2_000_000], 100)           # 200 MB, never taken
+        time.sleep(0.5)                                        # reconnected after refusals
+        flood.send([FLOOD + b"\0" * (frame_bytes - 64)], 1000)  # 125 MiB, 8 x the budget
+        growth = flood.peak_growth_mib()
     finally:
-        stalled.close(0)
-        flood.close(0)
-        context.term()
-    slack_mib = 24            # kernel socket buffers and ZeroMQ's batching; measured ~10
-    assert peak - before < queue_mib + slack_mib, (before, peak)
-    bus.process.send_signal(signal.SIGTERM)
-    assert bus.wait(10) == 0
+        flood.close()
+    assert growth < QUEUE_MIB + SLACK_MIB, growth
+    flood.stop()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize(("frames", "frame_bytes", "by"), [
+    (16, 120_000, "bytes"), (64, 32_000, "bytes"),
+    pytest.param(1024, 500, "frames", marks=pytest.mark.xfail(
+        not forwarding.ACCELERATED, strict=False,
+        reason="the Python loop reads a frame slower than libzmq receives one, so under "
+        "load whole messages wait in the publisher's inbound queue, which ZeroMQ bounds "
+        "in messages, not bytes; the C loop keeps up")),
+], ids=["16-frames-of-120k", "64-frames-of-32k", "1024-frames-of-500"])
+def test_many_frame_messages_cost_the_proxy_at_most_its_queue_bytes(
+        children: list[Child], frames: int, frame_bytes: int, by: str) -> None:
+    """ZeroMQ's high-water mark counts a message of n frames once: 128 MiB of such messages
+    (8 x the budget), every frame under the limit, to a subscriber that never reads. The
+    proxy refuses them, and says so."""
+    flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20),
+                              "--max-message-bytes", str(128 * 1024))
+    message = [FLOOD + b"\0" * (frame_bytes - 64), *[b"\0" * frame_bytes] * (frames - 1)]
+    sent = 128 * 2**20 // (frames * frame_bytes)
+    try:
+        flood.send(message, sent)
+        growth = flood.peak_growth_mib()
+    finally:
+        flood.close()
+    assert growth < QUEUE_MIB + SLACK_MIB, growth
+    flood.stop()
+    counts = [re.search(r"refused (\d+) message\(s\) of more than 16 frames, (\d+) of more "
+                        r"than 131072 bytes", line) for line in flood.bus.stderr]
+    by_frames, by_bytes = (sum(int(found[kind]) for found in counts if found) for kind in (1, 2))
+    assert (by_frames, by_bytes) == ((sent, 0) if by == "frames" else (0, sent))
+
+
+def zmtp_publisher(endpoint: str) -> socket.socket:
+    """A raw TCP peer that has done ZMTP 3.0's NULL handshake as a PUB socket."""
+    host, port = endpoint.removeprefix("tcp://").rsplit(":", 1)
+    peer = socket.create_connection((host, int(port)), timeout=5)
+    peer.sendall(b"\xff" + bytes(8) + b"\x7f" + bytes([3, 0]) + b"NULL".ljust(20, b"\0")
+                 + bytes(32))
+    greeting = b""
+    while len(greeting) < 64:
+        greeting += peer.recv(64 - len(greeting))
+    ready_body = b"\x05READY" + bytes([11]) + b"Socket-Type" + (3).to_bytes(4, "big") + b"PUB"
+    peer.sendall(bytes([0x04, len(ready_body)]) + ready_body)
+    return peer
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.xfail(strict=True, reason="libzmq holds every frame of a message until its "
+                   "last one arrives (its pipes pass on only whole messages), before any "
+                   "loop of ours sees it; no socket option bounds the frames of a message")
+def test_a_message_that_never_ends_costs_the_proxy_at_most_its_queue_bytes(
+        children: list[Child]) -> None:
+    """Known limit: a peer speaking ZMTP itself sends 100 MB of frames, all with MORE."""
+    flood = StalledSubscriber(children, "--queue-bytes", str(QUEUE_MIB * 2**20))
+    peer = zmtp_publisher(flood.endpoints.publish)
+    frame = bytes([0x03]) + (100_000).to_bytes(8, "big") + bytes(100_000)   # MORE | LONG
+    try:
+        for _ in range(1000):
+            peer.sendall(frame)
+        growth = flood.peak_growth_mib()
+    finally:
+        peer.close()
+        flood.close()
+    flood.stop()
+    assert growth < QUEUE_MIB + SLACK_MIB, growth
