@@ -69,12 +69,14 @@ class MotionMatcherConfig:
     timeout_ms: float = 20.0              # kNN budget per frame (all parts)
     retry_ms: float = 500.0               # wait before asking a failed index again
     exclude_subjects: str = ""            # comma-separated performers never matched
-    window_s: float = 2.0                 # segment length up to the anchor hit
+    window_s: float = 5.0                 # segment length up to the anchor hit
     ahead_s: float = 2.0                  # segment length past the anchor hit
-    history_s: float = 4.0                # stream replayed into a new candidate
+    history_s: float = 5.0                # stream replayed into a new candidate
     ttl_s: float = 1.0                    # a candidate's life without a kNN hit
     capacity: int = 64                    # most live candidates
     admissions: int = 8                   # most candidates admitted per frame
+    start: str = "anchored"               # a candidate's stream stretch: anchored or free
+    cost: str = "squared"                 # pair cost: squared or euclidean
     allow_filter_mismatch: bool = False   # accept a database of another filter (warned)
 
     def __post_init__(self) -> None:
@@ -108,7 +110,8 @@ class MotionMatcherConfig:
             ahead=_seconds_to_frames("ahead_s", self.ahead_s, rate_hz, least=0),
             history=_seconds_to_frames("history_s", self.history_s, rate_hz, least=1),
             ttl=_seconds_to_frames("ttl_s", self.ttl_s, rate_hz, least=1),
-            capacity=self.capacity, admissions=self.admissions)
+            capacity=self.capacity, admissions=self.admissions, start=self.start,
+            cost=self.cost)
 
 
 class FrameProcessor:

@@ -35,7 +35,7 @@ from .dtw import row_costs
 class SpringMatch:
     """A stretch of the stream aligned to the whole segment."""
 
-    distance: float  # sum of Euclidean costs along the path, feature units
+    distance: float  # sum of the pair costs along the path (Euclidean or squared)
     start: int       # first stream frame (counted from the first push, 0-based)
     end: int         # last stream frame (inclusive)
 
@@ -43,13 +43,26 @@ class SpringMatch:
 @numba.njit(cache=True)
 def _spring_step(
     segment_t: np.ndarray, frame: np.ndarray, previous: np.ndarray, previous_start: np.ndarray,
-    current: np.ndarray, current_start: np.ndarray, t: int,
+    current: np.ndarray, current_start: np.ndarray, t: int, anchored: bool, squared: bool,
 ) -> None:
     """One stream frame: the column ``current`` from ``previous`` (``inf`` before the first
-    frame); ties prefer the diagonal, then the step in the segment, as in `dtw`."""
+    frame); ties prefer the diagonal, then the step in the segment, as in `dtw`. Anchored,
+    the first segment frame cannot restart at ``t`` but extends the path from the stream's
+    first frame; squared, the cost of a pair is the squared distance."""
     m = segment_t.shape[1]
-    row_costs(frame, 0, segment_t, current)
+    if squared:
+        current[:] = 0.0
+        for d in range(segment_t.shape[0]):
+            value = frame[0, d]
+            for j in range(m):
+                diff = value - segment_t[d, j]
+                current[j] += diff * diff
+    else:
+        row_costs(frame, 0, segment_t, current)
     current_start[0] = t
+    if anchored and t > 0:
+        current[0] += previous[0]
+        current_start[0] = previous_start[0]
     for i in range(1, m):
         best = previous[i - 1]
         start = previous_start[i - 1]
@@ -67,14 +80,15 @@ def _spring_step(
 def _spring_run(
     segment_t: np.ndarray, frames: np.ndarray, previous: np.ndarray,
     previous_start: np.ndarray, current: np.ndarray, current_start: np.ndarray, t0: int,
-    ends: np.ndarray, starts: np.ndarray,
+    ends: np.ndarray, starts: np.ndarray, anchored: bool, squared: bool,
 ) -> None:
     """`_spring_step` for every row of `frames` (stream frames ``t0, t0 + 1, ...``),
     alternating the two columns; the last cell of each column goes to `ends`/`starts`. The
     newest column is in `current` when the row count is odd, else in `previous`."""
     a, a_start, b, b_start = previous, previous_start, current, current_start
     for n in range(frames.shape[0]):
-        _spring_step(segment_t, frames[n:n + 1], a, a_start, b, b_start, t0 + n)
+        _spring_step(segment_t, frames[n:n + 1], a, a_start, b, b_start, t0 + n, anchored,
+                     squared)
         ends[n] = b[-1]
         starts[n] = b_start[-1]
         a, a_start, b, b_start = b, b_start, a, a_start
@@ -87,9 +101,17 @@ class SpringMatcher:
     ----------
     segment : (m, D) array_like
         The candidate's database features, aligned whole.
+    anchored : bool, keyword-only
+        Every stretch starts at the first frame pushed (plain DTW of the segment against
+        the stream so far, open at the segment's end through `column`) instead of
+        anywhere (SPRING, the default).
+    squared : bool, keyword-only
+        Pair costs are squared Euclidean distances (as `whole`) instead of Euclidean.
     """
 
-    def __init__(self, segment: np.ndarray) -> None:
+    def __init__(self, segment: np.ndarray, *, anchored: bool = False,
+                 squared: bool = False) -> None:
+        self._anchored, self._squared = bool(anchored), bool(squared)
         self._segment = as_sequence("segment", segment)
         self._segment_t = np.ascontiguousarray(self._segment.T)
         m = self._segment.shape[0]
@@ -136,7 +158,8 @@ class SpringMatcher:
         ends = np.empty(len(rows))
         starts = np.empty(len(rows), np.int64)
         _spring_run(self._segment_t, rows, self._previous, self._previous_start,
-                    self._current, self._current_start, self._frames, ends, starts)
+                    self._current, self._current_start, self._frames, ends, starts,
+                    self._anchored, self._squared)
         if len(rows) % 2:
             self._previous, self._current = self._current, self._previous
             self._previous_start, self._current_start = self._current_start, self._previous_start
@@ -156,7 +179,8 @@ class SpringMatcher:
         if not np.isfinite(row).all():
             raise ValueError("frame must be finite, got NaN or infinity")
         _spring_step(self._segment_t, row.reshape(1, width), self._previous,
-                     self._previous_start, self._current, self._current_start, self._frames)
+                     self._previous_start, self._current, self._current_start, self._frames,
+                     self._anchored, self._squared)
         now = SpringMatch(distance=float(self._current[-1]),
                           start=int(self._current_start[-1]), end=self._frames)
         if self._best is None or now.distance < self._best.distance:

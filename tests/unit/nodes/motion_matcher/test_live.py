@@ -14,6 +14,7 @@ from nodes.motion_matcher.featureset import parse_feature_spec
 from nodes.motion_matcher.live import LiveMatch, LiveMatcher, LiveOptions, live_reference
 from nodes.motion_matcher.space import FeatureSpace
 from nodes.motion_matcher.spring import SpringMatcher
+from nodes.motion_matcher.whole import whole_dtw
 from protocol.messages import KnnRequest
 
 Hits = tuple[np.ndarray, np.ndarray] | None
@@ -44,9 +45,14 @@ def random_hits(rng: np.random.Generator, lengths: np.ndarray, frames: int, k: i
 
 @pytest.mark.parametrize(("options", "unanswered_every"), [
     (LiveOptions(window=10, ahead=8, history=20, ttl=6, capacity=5, admissions=2), 17),
+    (LiveOptions(window=10, ahead=8, history=20, ttl=6, capacity=5, admissions=2,
+                 start="free", cost="euclidean"), 17),
     (LiveOptions(window=1, ahead=0, history=1, ttl=1, capacity=1, admissions=1), 0),
-    (LiveOptions(window=30, ahead=30, history=60, ttl=40, capacity=64, admissions=8), 5),
-    (LiveOptions(window=5, ahead=3, history=7, ttl=3, capacity=3, admissions=3), 2),
+    (LiveOptions(window=30, ahead=30, history=60, ttl=40, capacity=64, admissions=8,
+                 start="free"), 5),
+    (LiveOptions(window=5, ahead=3, history=7, ttl=3, capacity=3, admissions=3,
+                 cost="euclidean"), 2),
+    (LiveOptions(window=4, ahead=2, history=3, ttl=50, capacity=8, admissions=8), 0),
 ])
 def test_synthetic_stream_equals_the_reference(options: LiveOptions,
                                                unanswered_every: int) -> None:
@@ -69,6 +75,24 @@ def test_synthetic_stream_equals_the_reference(options: LiveOptions,
             checked += len(expected)
     assert checked > 0 and live.admitted > 0
     assert live.candidates <= options.capacity
+
+
+def test_short_clip_scores_are_whole_clip_dtw() -> None:
+    """Defaults, a clip shorter than the window and the history: at its last frame every
+    candidate covering a whole motion scores the offline plain whole-clip DTW."""
+    rng = np.random.default_rng(5)
+    lengths = np.array([25, 40, 33])
+    motions = [rng.normal(size=(n, 4)).cumsum(axis=0) for n in lengths]
+    clip = rng.normal(size=(45, 4)).cumsum(axis=0)
+    live = LiveMatcher(lambda m, a, b: motions[m][a:b], lengths,
+                       LiveOptions(window=60, ahead=10, history=60))
+    for t in range(len(clip)):
+        live.push(clip[t], (np.array([t % 3]), np.array([min(t, lengths[t % 3] - 1)])))
+    found = live.matches()
+    assert {m.motion for m in found} == {0, 1, 2}
+    for m in found:
+        assert (m.first, m.last, m.stream_start) == (0, lengths[m.motion] - 1, 0)
+        assert m.score == pytest.approx(whole_dtw(clip, motions[m.motion]), rel=1e-12)
 
 
 def test_real_stream_equals_the_reference(causal_db: Database) -> None:
@@ -151,6 +175,8 @@ def test_frame_errors_and_reset() -> None:
     ({"ahead": -1}, "`ahead` must be an int >= 0, got -1"),
     ({"ttl": 1.5}, "`ttl` must be an int >= 1, got 1.5"),
     ({"capacity": 2, "admissions": 3}, r"`admissions` \(3\) must be <= `capacity` \(2\)"),
+    ({"start": "sliding"}, "`start` must be one of anchored, free, got 'sliding'"),
+    ({"cost": "l1"}, "`cost` must be one of squared, euclidean, got 'l1'"),
 ])
 def test_option_errors(change: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):
