@@ -26,14 +26,16 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from nodes.index_server.database import DatabaseError, open_database
 from protocol.codec import Header
 from protocol.index_client import IndexClient, ServiceError, ServiceTimeout
-from protocol.messages import Features, Match
+from protocol.messages import Features, KnnReply, Match
 from protocol.node import Node, Rejected
 from protocol.process import main as node_main
 
@@ -114,14 +116,24 @@ class MotionMatcherConfig:
             cost=self.cost)
 
 
+class KnnService(Protocol):
+    """What `FrameProcessor` asks for neighbours: `protocol.index_client.IndexClient`."""
+
+    def knn(self, feature_set: str, queries: np.ndarray, k: int, *,
+            exclude_subjects: Sequence[str] = (), filter: str = "",
+            timeout_s: float | None = None) -> KnnReply:
+        """The ``k`` nearest database poses of raw queries ``(N, D)`` (global rows)."""
+
+
 class FrameProcessor:
-    """One frame's work, the node's and `tools.bench_match`'s: scale, kNN, live update.
+    """One frame's work, the node's and `tools.bench_match`'s: scale, kNN, live update,
+    the `Match` every hop.
 
     ``knn_filter`` is sent with every request (the index refuses features of another
     filter; "" skips the check).
     """
 
-    def __init__(self, space: FeatureSpace, client: IndexClient, config: MotionMatcherConfig,
+    def __init__(self, space: FeatureSpace, client: KnnService, config: MotionMatcherConfig,
                  *, knn_filter: str) -> None:
         self.space, self.client, self.config = space, client, config
         self.knn_filter = knn_filter
@@ -132,6 +144,8 @@ class FrameProcessor:
         self.failure = ""             # the last kNN failure while degraded, "" when healthy
         self.knn_s = 0.0              # wall time of the last frame's kNN, s
         self.failures = 0
+        self.stream: tuple[str, int] | None = None   # clip and frame of the last frame
+        self.since_publication = 0
 
     @property
     def degraded(self) -> bool:
@@ -177,6 +191,38 @@ class FrameProcessor:
             raise ValueError("features are not finite")
         self.matcher.push(x, self.knn(raw))
 
+    def step(self, message: Features, header: Header) -> Match | None:
+        """The node's work for one frame: restart the stream on a change of clip or a frame
+        that does not follow, `process`, and every ``hop`` frames the `Match` to publish.
+
+        Raises `ValueError` for features that are not finite (the stream restarts)."""
+        if self.stream != (message.clip, message.frame - 1):
+            self.matcher.reset()
+            self.since_publication = 0
+        self.stream = (message.clip, message.frame)
+        try:
+            self.process(message)
+        except ValueError:
+            self.stream = None
+            raise
+        self.since_publication += 1
+        if self.since_publication < self.config.hop:
+            return None
+        self.since_publication = 0
+        return self.to_match(message, header, self.matcher.top(self.config.top))
+
+    def to_match(self, message: Features, header: Header, top: list[LiveMatch]) -> Match:
+        """The `Match` of the candidates ``top`` after frame ``message``."""
+        motions = [self.space.db.motions[m.motion] for m in top]
+        return Match(clip=message.clip, frame=message.frame, time_ns=message.time_ns,
+                     pose_stamp_ns=message.pose_stamp_ns, features_stamp_ns=header.stamp_ns,
+                     motions=tuple(m.name for m in motions),
+                     labels=tuple(m.label for m in motions),
+                     subjects=tuple(m.subject for m in motions),
+                     scores=np.array([m.score for m in top], dtype=np.float32),
+                     spans=np.array([[m.first, m.last] for m in top],
+                                    dtype=np.int32).reshape(len(top), 2))
+
 
 def warm_up(width: int) -> None:
     """Load (or compile) the streaming kernels, so that the first frames are not late."""
@@ -218,8 +264,6 @@ class MotionMatcherNode(Node):
                                   timeout_s=config.timeout_ms / 1e3)
         self.processor = FrameProcessor(space, self.client, config,
                                         knn_filter="" if self.filter_note else db.filter)
-        self.stream: tuple[str, int] | None = None   # clip and frame of the last frame
-        self.since_publication = 0
         self.times_ms: deque[float] = deque(maxlen=TIMING_FRAMES)
         self.subscribe(Features, FEATURES_TOPIC, self.on_features)
         self.create_timer(1.0, self._update_detail)
@@ -233,37 +277,15 @@ class MotionMatcherNode(Node):
 
     def on_features(self, message: Features, header: Header) -> None:
         started = time.perf_counter()
-        if self.stream != (message.clip, message.frame - 1):
-            self.processor.matcher.reset()
-            self.since_publication = 0
-        self.stream = (message.clip, message.frame)
         try:
-            self.processor.process(message)
+            match = self.processor.step(message, header)
         except ValueError as exc:
-            self.stream = None
             raise Rejected(str(exc)) from exc
-        own = time.perf_counter() - started - self.processor.knn_s
-        self.times_ms.append(1e3 * own)
-        self.since_publication += 1
-        if self.since_publication >= self.config.hop:
-            self.since_publication = 0
-            self.publish(MATCHES_TOPIC, self.to_match(message, header,
-                                                      self.processor.matcher.top(
-                                                          self.config.top)))
+        self.times_ms.append(1e3 * (time.perf_counter() - started - self.processor.knn_s))
+        if match is not None:
+            self.publish(MATCHES_TOPIC, match)
         if self.processor.degraded != self.detail.startswith("degraded"):
             self._update_detail()
-
-    def to_match(self, message: Features, header: Header, top: list[LiveMatch]) -> Match:
-        """The `Match` of the candidates ``top`` after frame ``message``."""
-        motions = [self.db.motions[m.motion] for m in top]
-        return Match(clip=message.clip, frame=message.frame, time_ns=message.time_ns,
-                     pose_stamp_ns=message.pose_stamp_ns, features_stamp_ns=header.stamp_ns,
-                     motions=tuple(m.name for m in motions),
-                     labels=tuple(m.label for m in motions),
-                     subjects=tuple(m.subject for m in motions),
-                     scores=np.array([m.score for m in top], dtype=np.float32),
-                     spans=np.array([[m.first, m.last] for m in top],
-                                    dtype=np.int32).reshape(len(top), 2))
 
     def _update_detail(self) -> None:
         processor = self.processor
