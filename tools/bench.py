@@ -11,6 +11,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     "features": ("tools.bench_features", "input frames per second of the feature pipeline"),
     "knn": ("tools.bench_knn", "kNN query times per feature set, beside brute force and the "
             "paper"),
+    "match": ("tools.bench_match", "the motion matcher's processing time per frame, "
+              "streaming a held-out performer against the grown database"),
 }
 
 

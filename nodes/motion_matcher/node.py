@@ -46,6 +46,8 @@ from .spring import SpringMatcher
 
 FEATURES_TOPIC = "/features"
 MATCHES_TOPIC = "/matches"
+DEFAULT_FEATURES = "T10+P15"
+"""The best-measured specification (the offline query's default)."""
 LIVE_FILTER = "causal"
 """The filter of the live torque estimator's features."""
 TIMING_FRAMES = 1000
@@ -64,7 +66,7 @@ class MotionMatcherConfig:
 
     db: str = ""                          # feature database folder (torquematch db build)
     index: str = "tcp://127.0.0.1:5570"   # index service endpoints, one per shard, comma-separated
-    features: str = "T10+P15"             # feature specification (featureset grammar)
+    features: str = DEFAULT_FEATURES      # feature specification (featureset grammar)
     k: int = 16                           # nearest database poses per part and frame
     top: int = 5                          # motions published per Match
     hop: int = 3                          # frames between publications
@@ -76,7 +78,7 @@ class MotionMatcherConfig:
     history_s: float = 5.0                # stream replayed into a new candidate
     ttl_s: float = 1.0                    # a candidate's life without a kNN hit
     capacity: int = 64                    # most live candidates
-    admissions: int = 8                   # most candidates admitted per frame
+    admissions: int = 2                   # most candidates admitted per frame
     start: str = "anchored"               # a candidate's stream stretch: anchored or free
     cost: str = "squared"                 # pair cost: squared or euclidean
     allow_filter_mismatch: bool = False   # accept a database of another filter (warned)
@@ -155,6 +157,7 @@ class FrameProcessor:
         """Located hits ``(motions, frames)`` of one frame, parts interleaved by rank, or
         None when the index is skipped (retry pending) or fails (then degraded)."""
         now = time.monotonic()
+        self.knn_s = 0.0
         if now < self.retry_at:
             return None
         budget = self.config.timeout_ms / 1e3
