@@ -27,6 +27,7 @@ from nodes.index_server.database import Database, DatabaseError, open_database
 from nodes.motion_matcher.featureset import FeatureSpec, parse_feature_spec
 from nodes.motion_matcher.whole import whole_dtw
 from protocol.messages import FEATURE_SETS
+from tools.arguments import non_negative_float, positive_int
 from tools.eval_figures import class_distance_figure, confusion_figure, save
 from tools.query import (
     QueryOptions,
@@ -258,6 +259,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "default all four")
     parser.add_argument("--no-figures", action="store_true", help="metrics.json only")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--stream", action="store_true",
+                        help="replay every query clip through the live graph (streamer, "
+                             "estimator, index server, matcher) and compare the matcher's "
+                             "top label at the clip's end with the offline query's")
+    parser.add_argument("--stream-features", default="T10+P15", metavar="SET",
+                        help="--stream: the matcher's feature specification (default T10+P15)")
+    parser.add_argument("--stream-speed", type=non_negative_float, default=4.0, metavar="X",
+                        help="--stream: replay speed, times real time (default 4)")
+    parser.add_argument("--stream-limit", type=positive_int, default=None, metavar="N",
+                        help="--stream: at most N clips, spread evenly (default all)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -287,6 +298,15 @@ def main(args: argparse.Namespace) -> int:
         logger.error("no query has a class that the database can match under %s",
                      args.protocol)
         return 2
+    if args.stream:
+        from tools import eval_stream
+
+        try:
+            stream_spec = parse_feature_spec(args.stream_features, scaling=args.scaling)
+        except ValueError as error:
+            logger.error("--stream-features: %s", error)
+            return 2
+        return eval_stream.main(args, db, [stream_spec], queries, options)
     args.out.mkdir(parents=True, exist_ok=True)
     labels = [m.label for m in db.motions]
     classes = sorted({q.label for q in queries})
