@@ -11,11 +11,12 @@ of a motion among the k nearest of ``x_t``.
   ``e = f + A`` (clipped to the motion; at least ``W`` frames long where the motion has
   them), ``W = window`` frames up to the hit and ``A = ahead`` frames past it, so that the
   stream can run on past the hit.
-- *Its stream stretch.* When a candidate is admitted, its `spring.SpringMatcher` is fed
-  the last ``H = history`` stream frames at once (from ``r = max(0, t − H + 1)``), then
-  every new frame. With ``start="anchored"`` (the default) the stretch is ``x_r .. x_t``
-  whole: plain DTW of the segment's prefix against everything since ``r``; with
-  ``start="free"`` it is ``x_s .. x_t`` for the best ``s >= r`` (SPRING).
+- *Its stream stretch.* When a candidate is admitted, its matcher (the recurrence of
+  `spring`, one column per candidate) is fed the last ``H = history`` stream frames at
+  once (from ``r = max(0, t − H + 1)``), then every new frame. With ``start="anchored"``
+  (the default) the stretch is ``x_r .. x_t`` whole: plain DTW of the segment's prefix
+  against everything since ``r``; with ``start="free"`` it is ``x_s .. x_t`` for the best
+  ``s >= r`` (SPRING).
 - *Match ending now.* After each frame the matcher holds, for every prefix
   ``Q[0 .. i]``, the least cost ``D(i)`` of aligning it whole to the stretch ending at
   ``x_t``. The candidate's match ending now is the prefix ``i >= max(f − a, min(W, m) −
@@ -51,9 +52,10 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from .spring import SpringMatcher
+from .spring import _spring_step
 
 SegmentSource = Callable[[int, int, int], np.ndarray]
 """``(motion, start, stop) -> (stop − start, D)`` float64: scaled features of frames
@@ -114,7 +116,7 @@ class _Candidate:
     motion: int
     offset: int           # a: first frame of the segment within the motion
     anchor: int           # f: the hit the segment was cut around
-    matcher: SpringMatcher
+    slot: int             # where its segment and columns are kept
     replayed_from: int    # r: the stream frame the matcher's first frame is
     last_hit: int         # stream frame of the last hit
     misses: int           # answered frames since the last hit
@@ -161,19 +163,50 @@ def proposals(grouped: dict[int, list[int]], anchors: dict[int, int], stale: set
     return [(motion, frame) for _, _, motion, frame in wanted[:options.admissions]]
 
 
-def best_prefix(distances: np.ndarray, starts: np.ndarray, shortest: int, frames: int,
-                options: LiveOptions) -> tuple[int, float]:
-    """``(i, score)`` of the prefix ``i >= shortest`` of least score after ``frames``
-    stream frames pushed (module docstring), the shortest on ties."""
-    lengths = np.arange(1, len(distances) + 1) + (frames - starts)
-    scores = distances[shortest:] / lengths[shortest:]
-    i = int(np.argmin(scores))
-    score = float(scores[i])
-    return shortest + i, math.sqrt(score) if options.cost == "squared" else score
+@numba.njit(cache=True)
+def _push_all(slots: np.ndarray, lengths: np.ndarray, segments_t: np.ndarray,
+              columns: np.ndarray, starts: np.ndarray, parity: np.ndarray,
+              counts: np.ndarray, frames: np.ndarray, anchored: bool, squared: bool) -> None:
+    """Every row of ``frames (n, D)`` into each slot of ``slots``: `spring._spring_step` on
+    the slot's segment ``segments_t[s, :, :L]`` and its two columns, ``parity[s]`` naming
+    the newest one, ``counts[s]`` the frames it has taken."""
+    for s in slots:
+        length = lengths[s]
+        for n in range(frames.shape[0]):
+            p = parity[s]
+            q = 1 - p
+            _spring_step(segments_t[s, :, :length], frames[n:n + 1], columns[s, p, :length],
+                         starts[s, p, :length], columns[s, q, :length], starts[s, q, :length],
+                         counts[s], anchored, squared)
+            parity[s] = q
+            counts[s] += 1
+
+
+@numba.njit(cache=True)
+def _best_all(slots: np.ndarray, lengths: np.ndarray, shortest: np.ndarray,
+              columns: np.ndarray, starts: np.ndarray, parity: np.ndarray,
+              counts: np.ndarray, squared: bool, out_score: np.ndarray,
+              out_prefix: np.ndarray) -> None:
+    """For each slot of ``slots`` (with its shortest prefix in ``shortest``) the prefix of
+    least score (module docstring), the shortest on ties."""
+    for k in range(slots.shape[0]):
+        s = slots[k]
+        p = parity[s]
+        best, where = math.inf, -1
+        for i in range(shortest[k], lengths[s]):
+            normalised = columns[s, p, i] / (i + 1 + counts[s] - starts[s, p, i])
+            if where < 0 or normalised < best:
+                best, where = normalised, i
+        out_score[k] = math.sqrt(best) if squared else best
+        out_prefix[k] = where
 
 
 class LiveMatcher:
     """The streaming candidates and their matches (module docstring).
+
+    The candidates live in preallocated slots (segments, the two columns of each, frames
+    taken; ``capacity + admissions`` of them, as admissions come before the cut), so that
+    a frame updates every candidate, and ranks them, in one compiled call each.
 
     Parameters
     ----------
@@ -190,12 +223,27 @@ class LiveMatcher:
         self._motion_frames = np.asarray(motion_frames, dtype=np.int64)
         self.options = options
         self._width: int | None = None
+        self._longest = options.window + options.ahead
+        self._slot_count = options.capacity + options.admissions  # over capacity till the cut
+        self._anchored = options.start == "anchored"
+        self._squared = options.cost == "squared"
         self.reset()
+
+    def _allocate(self, width: int) -> None:
+        capacity, longest = self._slot_count, self._longest
+        self._width = width
+        self._segments_t = np.zeros((capacity, width, longest))
+        self._columns = np.zeros((capacity, 2, longest))
+        self._starts = np.zeros((capacity, 2, longest), np.int64)
+        self._parity = np.zeros(capacity, np.int64)
+        self._counts = np.zeros(capacity, np.int64)
+        self._lengths = np.zeros(capacity, np.int64)
+        self._history = np.zeros((self.options.history, width))
 
     def reset(self) -> None:
         """Forget the stream and every candidate (a new clip or a break in the stream)."""
-        self._history: list[np.ndarray] = []
         self._candidates: dict[int, _Candidate] = {}
+        self._free = list(range(self._slot_count))[::-1]
         self.frames = 0
         self.admitted = 0
         """Candidates admitted or re-anchored since the reset."""
@@ -203,6 +251,18 @@ class LiveMatcher:
     @property
     def candidates(self) -> int:
         return len(self._candidates)
+
+    def _recent(self) -> np.ndarray:
+        """The last ``min(H, frames)`` stream frames, oldest first, ``(n, D)``."""
+        size = self.options.history
+        if self.frames <= size:
+            return self._history[:self.frames]
+        cut = self.frames % size
+        return np.concatenate((self._history[cut:], self._history[:cut]))
+
+    def _slots(self) -> np.ndarray:
+        return np.fromiter((c.slot for c in self._candidates.values()), np.int64,
+                           len(self._candidates))
 
     def push(self, frame: np.ndarray, hits: Hits | None) -> None:
         """Stream frame ``x_t`` ``(D,)`` and its located kNN hits, or None when the index
@@ -212,13 +272,14 @@ class LiveMatcher:
             raise ValueError(f"frame must have shape ({self._width or 'D'},), got {row.shape}")
         if not np.isfinite(row).all():
             raise ValueError("frame must be finite, got NaN or infinity")
-        self._width = row.shape[0]
+        if self._width is None:
+            self._allocate(row.shape[0])
         t = self.frames
-        self._history.append(row)
-        if len(self._history) > self.options.history:
-            del self._history[0]
-        for candidate in self._candidates.values():
-            candidate.matcher.push(row)
+        self._history[t % self.options.history] = row
+        if self._candidates:
+            _push_all(self._slots(), self._lengths, self._segments_t, self._columns,
+                      self._starts, self._parity, self._counts, row[None], self._anchored,
+                      self._squared)
         self.frames += 1
         if hits is None:
             return
@@ -237,39 +298,59 @@ class LiveMatcher:
             candidate = self._candidates[motion]
             candidate.misses += 1
             if candidate.misses >= self.options.ttl:
-                del self._candidates[motion]
+                self._drop(motion)
         if len(self._candidates) > self.options.capacity:
             keep = sorted(self._candidates.values(),
                           key=lambda c: (-c.last_hit, -c.hits, c.motion))
-            self._candidates = {c.motion: c for c in keep[:self.options.capacity]}
+            for c in keep[self.options.capacity:]:
+                self._drop(c.motion)
+
+    def _drop(self, motion: int) -> None:
+        self._free.append(self._candidates.pop(motion).slot)
 
     def _admit(self, motion: int, anchor: int, hits: int, t: int) -> None:
         start, stop = segment_range(anchor, int(self._motion_frames[motion]), self.options)
-        matcher = SpringMatcher(self._segments(motion, start, stop),
-                                anchored=self.options.start == "anchored",
-                                squared=self.options.cost == "squared")
-        replay = np.stack(self._history)
-        matcher.extend(replay)
+        segment = np.asarray(self._segments(motion, start, stop), dtype=np.float64)
         previous = self._candidates.get(motion)
+        slot = previous.slot if previous is not None else self._free.pop()
+        length = len(segment)
+        self._segments_t[slot, :, :length] = segment.T
+        self._lengths[slot] = length
+        self._columns[slot, 0, :length] = math.inf
+        self._parity[slot] = 0
+        self._counts[slot] = 0
+        replay = self._recent()
+        _push_all(np.array([slot]), self._lengths, self._segments_t, self._columns,
+                  self._starts, self._parity, self._counts, replay, self._anchored,
+                  self._squared)
         self._candidates[motion] = _Candidate(
-            motion=motion, offset=start, anchor=anchor, matcher=matcher,
+            motion=motion, slot=slot, offset=start, anchor=anchor,
             replayed_from=t + 1 - len(replay), last_hit=t, misses=0,
             hits=previous.hits if previous is not None else hits)
         self.admitted += 1
 
     def matches(self) -> list[LiveMatch]:
         """Every candidate's match ending now, best first (score, then motion index)."""
-        found = []
-        for c in self._candidates.values():
-            distances, starts = c.matcher.column
-            shortest = first_prefix(c.anchor - c.offset, len(distances), self.options)
-            i, score = best_prefix(distances, starts, shortest, c.matcher.frames, self.options)
-            found.append(LiveMatch(motion=c.motion, score=score, distance=float(distances[i]),
-                                   first=c.offset, last=c.offset + i,
-                                   stream_start=c.replayed_from + int(starts[i]),
-                                   stream_end=self.frames - 1))
-        found.sort(key=lambda m: (m.score, m.motion))
-        return found
+        if not self._candidates:
+            return []
+        found = list(self._candidates.values())
+        slots = self._slots()
+        shortest = np.array([first_prefix(c.anchor - c.offset, int(self._lengths[c.slot]),
+                                          self.options) for c in found], np.int64)
+        scores = np.empty(len(found))
+        prefixes = np.empty(len(found), np.int64)
+        _best_all(slots, self._lengths, shortest, self._columns, self._starts, self._parity,
+                  self._counts, self._squared, scores, prefixes)
+        matches = []
+        for c, score, i in zip(found, scores.tolist(), prefixes.tolist(), strict=True):
+            newest = self._parity[c.slot]
+            matches.append(LiveMatch(
+                motion=c.motion, score=score, distance=float(self._columns[c.slot, newest, i]),
+                first=c.offset, last=c.offset + i,
+                stream_start=c.replayed_from + int(self._starts[c.slot, newest, i]),
+                stream_end=self.frames - 1))
+        matches.sort(key=lambda m: (m.score, m.motion))
+        return matches
 
     def top(self, count: int) -> list[LiveMatch]:
         """The ``count`` best candidates: one per motion, so ``count`` distinct motions."""

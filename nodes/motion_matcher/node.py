@@ -42,7 +42,6 @@ from protocol.process import main as node_main
 from .featureset import parse_feature_spec
 from .live import LiveMatch, LiveMatcher, LiveOptions
 from .space import FeatureSpace
-from .spring import SpringMatcher
 
 FEATURES_TOPIC = "/features"
 MATCHES_TOPIC = "/matches"
@@ -229,9 +228,11 @@ class FrameProcessor:
 
 def warm_up(width: int) -> None:
     """Load (or compile) the streaming kernels, so that the first frames are not late."""
-    matcher = SpringMatcher(np.zeros((2, width)))
-    matcher.extend(np.zeros((2, width)))
-    matcher.push(np.zeros(width))
+    live = LiveMatcher(lambda motion, start, stop: np.zeros((stop - start, width)),
+                       np.array([4]), LiveOptions(window=2, ahead=1, history=2))
+    for _ in range(2):
+        live.push(np.zeros(width), (np.array([0]), np.array([1])))
+    live.matches()
 
 
 class MotionMatcherNode(Node):

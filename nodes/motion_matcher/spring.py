@@ -14,9 +14,10 @@ as the offline kernel. The start is free, not a sliding window: a window whose s
 needs recomputation (a path's start can leave the window while a worse, younger one was
 discarded); long matches are penalised anyway, each extra stream frame adding its cost. The
 node keeps one `SpringMatcher` per live candidate and ranks candidates by the match ending
-now, normalised by its length; `column` gives that match for every prefix of the segment
-at once, which `live` uses to let the stream run on past a candidate's hit, and `extend`
-replays a stretch of stream into a new candidate in one compiled call.
+now, normalised by its length. `live` runs the same recurrence (`_spring_step`) for all its
+candidates at once, reading every prefix of a segment from the column; ``anchored`` and
+``squared`` are the two variants it offers (a stretch that starts where the candidate's
+stream starts, and squared pair costs).
 """
 
 from __future__ import annotations
@@ -76,24 +77,6 @@ def _spring_step(
         current_start[i] = start
 
 
-@numba.njit(cache=True)
-def _spring_run(
-    segment_t: np.ndarray, frames: np.ndarray, previous: np.ndarray,
-    previous_start: np.ndarray, current: np.ndarray, current_start: np.ndarray, t0: int,
-    ends: np.ndarray, starts: np.ndarray, anchored: bool, squared: bool,
-) -> None:
-    """`_spring_step` for every row of `frames` (stream frames ``t0, t0 + 1, ...``),
-    alternating the two columns; the last cell of each column goes to `ends`/`starts`. The
-    newest column is in `current` when the row count is odd, else in `previous`."""
-    a, a_start, b, b_start = previous, previous_start, current, current_start
-    for n in range(frames.shape[0]):
-        _spring_step(segment_t, frames[n:n + 1], a, a_start, b, b_start, t0 + n, anchored,
-                     squared)
-        ends[n] = b[-1]
-        starts[n] = b_start[-1]
-        a, a_start, b, b_start = b, b_start, a, a_start
-
-
 class SpringMatcher:
     """Exact streaming match of one fixed segment against the stream (module docstring).
 
@@ -132,43 +115,6 @@ class SpringMatcher:
         """The least-distance match over every end so far (earliest end on ties); None
         before the first frame."""
         return self._best
-
-    @property
-    def column(self) -> tuple[np.ndarray, np.ndarray]:
-        """After the last frame: for every segment frame ``i`` the least cost of aligning the
-        segment's prefix ``0 .. i`` whole to a stream stretch ending at that frame ``(m,)``
-        (``inf`` before the first frame), and the stream frame where that stretch starts
-        ``(m,)`` int64; read-only views, valid until the next push."""
-        distances, starts = self._previous.view(), self._previous_start.view()
-        distances.flags.writeable = False
-        starts.flags.writeable = False
-        return distances, starts
-
-    def extend(self, frames: np.ndarray) -> SpringMatch | None:
-        """Push every row of `frames` ``(n, D)`` in order, in one compiled call; the match
-        ending at the last of them (None for ``n = 0``). Same results as `push` row by row."""
-        width = self._segment.shape[1]
-        rows = np.ascontiguousarray(frames, dtype=np.float64)
-        if rows.ndim != 2 or rows.shape[1] != width:
-            raise ValueError(f"frames must have shape (n, {width}), got {rows.shape}")
-        if not np.isfinite(rows).all():
-            raise ValueError("frames must be finite, got NaN or infinity")
-        if len(rows) == 0:
-            return None
-        ends = np.empty(len(rows))
-        starts = np.empty(len(rows), np.int64)
-        _spring_run(self._segment_t, rows, self._previous, self._previous_start,
-                    self._current, self._current_start, self._frames, ends, starts,
-                    self._anchored, self._squared)
-        if len(rows) % 2:
-            self._previous, self._current = self._current, self._previous
-            self._previous_start, self._current_start = self._current_start, self._previous_start
-        best = int(np.argmin(ends))   # earliest end on ties, as `push` keeps
-        if self._best is None or ends[best] < self._best.distance:
-            self._best = SpringMatch(distance=float(ends[best]), start=int(starts[best]),
-                                     end=self._frames + best)
-        self._frames += len(rows)
-        return SpringMatch(distance=float(ends[-1]), start=int(starts[-1]), end=self._frames - 1)
 
     def push(self, frame: np.ndarray) -> SpringMatch:
         """Add stream frame `frame` ``(D,)``; the best match ending at this frame."""

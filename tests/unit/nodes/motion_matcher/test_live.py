@@ -11,7 +11,13 @@ import pytest
 from nodes.index_server.core import IndexCore
 from nodes.index_server.database import Database
 from nodes.motion_matcher.featureset import parse_feature_spec
-from nodes.motion_matcher.live import LiveMatch, LiveMatcher, LiveOptions, live_reference
+from nodes.motion_matcher.live import (
+    LiveMatch,
+    LiveMatcher,
+    LiveOptions,
+    _prefix_column,
+    live_reference,
+)
 from nodes.motion_matcher.space import FeatureSpace
 from nodes.motion_matcher.spring import SpringMatcher
 from nodes.motion_matcher.whole import whole_dtw
@@ -129,33 +135,26 @@ def test_real_stream_equals_the_reference(causal_db: Database) -> None:
         assert m.last - m.first + 1 >= min(options.window, causal_db.motions[m.motion].frames)
 
 
-def test_extend_equals_pushes_and_the_column_is_every_prefix() -> None:
+@pytest.mark.parametrize(("start", "cost"), [("anchored", "squared"), ("free", "euclidean"),
+                                            ("anchored", "euclidean"), ("free", "squared")])
+def test_spring_variants_equal_the_plain_table(start: str, cost: str) -> None:
+    """`SpringMatcher`'s anchored and squared variants, frame by frame, against the
+    reference's table rebuilt from scratch (the full segment's cell)."""
     rng = np.random.default_rng(3)
     segment = rng.normal(size=(6, 2)).cumsum(axis=0)
     stream = rng.normal(size=(15, 2)).cumsum(axis=0)
-    one, batch = SpringMatcher(segment), SpringMatcher(segment)
-    position = 0
-    for size in (1, 4, 0, 3, 7):
-        last = batch.extend(stream[position:position + size])
-        for t in range(position, position + size):
-            pushed = one.push(stream[t])
-        position += size
-        if size:
-            assert last == pushed
-        assert batch.best == one.best and batch.frames == one.frames == position
-        for got, expected in zip(batch.column, one.column, strict=True):
-            np.testing.assert_array_equal(got, expected)
-    distances, starts = batch.column
-    for i in range(len(segment)):
-        prefix = SpringMatcher(segment[:i + 1])
-        prefix.extend(stream)
-        assert distances[i] == pytest.approx(prefix.column[0][-1], rel=1e-12)
-        assert starts[i] == prefix.column[1][-1]
-    assert not distances.flags.writeable
-    with pytest.raises(ValueError, match=r"frames must have shape \(n, 2\), got \(3,\)"):
-        batch.extend(np.zeros(3))
-    with pytest.raises(ValueError, match="frames must be finite"):
-        batch.extend(np.full((1, 2), math.nan))
+    options = LiveOptions(start=start, cost=cost)
+    matcher = SpringMatcher(segment, anchored=start == "anchored", squared=cost == "squared")
+    for t in range(len(stream)):
+        now = matcher.push(stream[t])
+        costs, starts = _prefix_column(segment.tolist(), stream[:t + 1].tolist(), options)
+        assert now.distance == pytest.approx(costs[-1], rel=1e-12)
+        assert now.start == starts[-1] and now.end == t
+        if start == "anchored":
+            assert now.start == 0
+    if (start, cost) == ("anchored", "squared"):
+        assert math.sqrt(now.distance / (len(segment) + len(stream))) == pytest.approx(
+            whole_dtw(stream, segment), rel=1e-12)
 
 
 def test_frame_errors_and_reset() -> None:
