@@ -64,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"feature specification (default {DEFAULT_FEATURES})")
     parser.add_argument("--mode", choices=("exact", "fast"), default="fast",
                         help="index mode of the index server (default fast)")
+    parser.add_argument("--index", metavar="ENDPOINTS",
+                        help="use index servers already serving the augmented database "
+                             "(its folder under --keep) at these endpoints instead of "
+                             "starting one")
     parser.add_argument("--ef-search", type=positive_int, default=64,
                         help="HNSW search breadth in fast mode (default 64)")
     parser.add_argument("--limit", type=positive_int, default=3000,
@@ -126,14 +130,14 @@ def _figures(values_ms: np.ndarray) -> dict[str, float]:
 
 
 def run(aug: Database, messages: list[Features], config: MotionMatcherConfig,
-        endpoint: str) -> dict[str, Any]:
+        endpoints: list[str]) -> dict[str, Any]:
     """Stream ``messages`` through a `FrameProcessor` on ``aug``; the timings."""
     space = FeatureSpace(aug, parse_feature_spec(config.features))
     warm_up(space.spec.dim)
     header = Header(type=Features.TYPE, version=Features.VERSION, seq=0, stamp_ns=0,
                     source="/bench")
     own, knn, total, candidates, admitted = [], [], [], [], []
-    with IndexClient([endpoint], source="/bench_match",
+    with IndexClient(endpoints, source="/bench_match",
                      timeout_s=config.timeout_ms / 1e3) as client:
         for message in messages[:WARM_UP_QUERIES]:   # the index's first answers are slow
             raw = space.raw(message)
@@ -235,18 +239,25 @@ def main(args: argparse.Namespace) -> int:
         messages = stream_messages(db, holdout, args.limit)
         sets = [p.name for p in parse_feature_spec(config.features).parts]
         started = time.perf_counter()
-        process, endpoint = serve(aug, sets, args)
+        if args.index:
+            process, endpoints = None, [e.strip() for e in args.index.split(",") if e.strip()]
+        else:
+            process, endpoint = serve(aug, sets, args)
+            endpoints = [endpoint]
         index_s = time.perf_counter() - started
         try:
-            result = run(aug, messages, config, endpoint)
+            result = run(aug, messages, config, endpoints)
         finally:
-            stop(process)
+            if process is not None:
+                stop(process)
     finally:
         if args.keep is None:
             shutil.rmtree(parent, ignore_errors=True)
     report = {"note": NOTE, "db": str(args.db), "filter": db.filter, "db_frames": aug.rows,
-              "augment_s": build_s, "augment_reused": reused, "index_mode": args.mode,
-              "ef_search": args.ef_search if args.mode == "fast" else None,
+              "augment_s": build_s, "augment_reused": reused,
+              "index": args.index or {"mode": args.mode,
+                                      "ef_search": args.ef_search if args.mode == "fast"
+                                      else None},
               "index_start_s": index_s, "features": config.features,
               "holdout_subjects": sorted(holdout), "params": dict(params),
               "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),

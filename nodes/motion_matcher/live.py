@@ -168,16 +168,17 @@ def _push_all(slots: np.ndarray, lengths: np.ndarray, segments_t: np.ndarray,
               columns: np.ndarray, starts: np.ndarray, parity: np.ndarray,
               counts: np.ndarray, frames: np.ndarray, anchored: bool, squared: bool) -> None:
     """Every row of ``frames (n, D)`` into each slot of ``slots``: `spring._spring_step` on
-    the slot's segment ``segments_t[s, :, :L]`` and its two columns, ``parity[s]`` naming
-    the newest one, ``counts[s]`` the frames it has taken."""
+    the first ``lengths[s]`` columns of the slot's segment ``segments_t[s]`` ``(D, longest)``
+    and of its two columns, ``parity[s]`` naming the newest one, ``counts[s]`` the frames
+    it has taken (whole C-contiguous rows: slices would not vectorise)."""
     for s in slots:
         length = lengths[s]
         for n in range(frames.shape[0]):
             p = parity[s]
             q = 1 - p
-            _spring_step(segments_t[s, :, :length], frames[n:n + 1], columns[s, p, :length],
-                         starts[s, p, :length], columns[s, q, :length], starts[s, q, :length],
-                         counts[s], anchored, squared)
+            _spring_step(segments_t[s], length, frames[n:n + 1], columns[s, p],
+                         starts[s, p], columns[s, q], starts[s, q], counts[s], anchored,
+                         squared)
             parity[s] = q
             counts[s] += 1
 

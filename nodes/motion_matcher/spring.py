@@ -29,7 +29,6 @@ import numba
 import numpy as np
 
 from .arrays import as_sequence
-from .dtw import row_costs
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -43,23 +42,26 @@ class SpringMatch:
 
 @numba.njit(cache=True)
 def _spring_step(
-    segment_t: np.ndarray, frame: np.ndarray, previous: np.ndarray, previous_start: np.ndarray,
-    current: np.ndarray, current_start: np.ndarray, t: int, anchored: bool, squared: bool,
+    segment_t: np.ndarray, m: int, frame: np.ndarray, previous: np.ndarray,
+    previous_start: np.ndarray, current: np.ndarray, current_start: np.ndarray, t: int,
+    anchored: bool, squared: bool,
 ) -> None:
-    """One stream frame: the column ``current`` from ``previous`` (``inf`` before the first
-    frame); ties prefer the diagonal, then the step in the segment, as in `dtw`. Anchored,
-    the first segment frame cannot restart at ``t`` but extends the path from the stream's
-    first frame; squared, the cost of a pair is the squared distance."""
-    m = segment_t.shape[1]
-    if squared:
-        current[:] = 0.0
-        for d in range(segment_t.shape[0]):
-            value = frame[0, d]
-            for j in range(m):
-                diff = value - segment_t[d, j]
-                current[j] += diff * diff
-    else:
-        row_costs(frame, 0, segment_t, current)
+    """One stream frame against the first ``m`` columns of `segment_t` ``(D, >= m)``: the
+    column ``current`` from ``previous`` (``inf`` before the first frame); ties prefer the
+    diagonal, then the step in the segment, as in `dtw`. Anchored, the first segment frame
+    cannot restart at ``t`` but extends the path from the stream's first frame; squared,
+    the cost of a pair is the squared distance. Costs are summed over dimensions in order,
+    as `dtw.row_costs` does."""
+    for j in range(m):
+        current[j] = 0.0
+    for d in range(segment_t.shape[0]):
+        value = frame[0, d]
+        for j in range(m):
+            diff = value - segment_t[d, j]
+            current[j] += diff * diff
+    if not squared:
+        for j in range(m):
+            current[j] = math.sqrt(current[j])
     current_start[0] = t
     if anchored and t > 0:
         current[0] += previous[0]
@@ -124,7 +126,8 @@ class SpringMatcher:
             raise ValueError(f"frame must have shape ({width},), got {row.shape}")
         if not np.isfinite(row).all():
             raise ValueError("frame must be finite, got NaN or infinity")
-        _spring_step(self._segment_t, row.reshape(1, width), self._previous,
+        _spring_step(self._segment_t, self._segment.shape[0], row.reshape(1, width),
+                     self._previous,
                      self._previous_start, self._current, self._current_start, self._frames,
                      self._anchored, self._squared)
         now = SpringMatch(distance=float(self._current[-1]),
