@@ -33,7 +33,7 @@ from typing import Protocol
 import numpy as np
 
 from nodes.index_server.database import DatabaseError, open_database
-from protocol.codec import Header
+from protocol.codec import Header, ProtocolError
 from protocol.index_client import IndexClient, ServiceError, ServiceTimeout
 from protocol.messages import Features, KnnReply, Match
 from protocol.node import Node, Rejected
@@ -173,7 +173,7 @@ class FrameProcessor:
                                         exclude_subjects=self.config.subjects,
                                         filter=self.knn_filter, timeout_s=remaining)
                 rows.append(np.asarray(reply.rows)[0])
-        except (ServiceTimeout, ServiceError) as exc:
+        except (ServiceTimeout, ServiceError, ProtocolError) as exc:   # a bad reply too
             self.failure = str(exc)
             self.failures += 1
             self.retry_at = time.monotonic() + self.config.retry_ms / 1e3

@@ -213,3 +213,42 @@ def test_unknown_excluded_subject(causal_db: Database) -> None:
                                                  exclude_subjects="nobody"), port=FakeBus())
     with pytest.raises(ValueError, match=r"`exclude_subjects`: unknown subject\(s\) nobody"):
         node.setup()
+
+
+def test_an_index_answering_errors_makes_it_degraded(causal_db: Database) -> None:
+    """Error replies (here every request refused) degrade the node like a dead index."""
+    import threading
+
+    from protocol.services import ServiceServer
+    from tools.launch_engine.testing import free_port
+
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    ready = threading.Event()
+
+    def refuse(request: object) -> KnnRequest:
+        raise ValueError("KnnRequest.k: refused for the test")
+
+    def serve() -> None:
+        with ServiceServer(endpoint, source="/refusing_index") as server:
+            ready.set()
+            while not stop.is_set():
+                server.serve(refuse, timeout_s=0.02)  # type: ignore[arg-type]
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(10)
+        node, bus = make_node(causal_db, endpoint, hop=1, timeout_ms=2000.0)
+        query = held_out_motion(causal_db)
+        for frame in range(5):
+            bus.inject("/features", features_message(causal_db, query, frame))
+            node.spin_once(0.0)
+        assert node.processor.degraded and node.processor.failures == 1  # then retry_ms
+        assert node.detail.startswith("degraded: index ")
+        assert "refused for the test" in node.detail
+        assert len(bus.messages("/matches")) == 5 and node.counters.errors == 0
+        node.shutdown()
+    finally:
+        stop.set()
+        thread.join(10)
