@@ -180,3 +180,21 @@ def test_frame_errors_and_reset() -> None:
 def test_option_errors(change: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         LiveOptions(**change)  # type: ignore[arg-type]
+
+
+def test_space_scales_like_the_offline_query(causal_db: Database) -> None:
+    """Live frames and segments land in the offline query's space (`tools.query`)."""
+    from tests.unit.nodes.motion_matcher.conftest import features_message
+    from tools.query import Retrieval
+
+    spec = parse_feature_spec("T10:log*0.5+P15")
+    space, offline = FeatureSpace(causal_db, spec), Retrieval(causal_db, spec)
+    motion = causal_db.motions[3]
+    np.testing.assert_array_equal(space.segment(3, 0, motion.frames),
+                                  offline.motion_features(3))
+    np.testing.assert_array_equal(space.segment(3, 5, 9), offline.motion_features(3)[5:9])
+    frame = space.scale(space.raw(features_message(causal_db, 3, 7)))
+    assert frame.shape == (spec.dim,)
+    np.testing.assert_allclose(frame, offline.motion_features(3)[7], rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match=r"frames 5\.\.200 outside motion"):
+        space.segment(3, 5, 200)
