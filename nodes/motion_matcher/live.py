@@ -55,7 +55,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .spring import _spring_step
+from .spring import spring_step
 
 SegmentSource = Callable[[int, int, int], np.ndarray]
 """``(motion, start, stop) -> (stop − start, D)`` float64: scaled features of frames
@@ -71,14 +71,15 @@ COSTS = ("squared", "euclidean")
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LiveOptions:
-    """How candidates are cut, matched, admitted and dropped (module docstring); frames."""
+    """How candidates are cut, matched, admitted and dropped (module docstring); frames.
+    The defaults are the node's at 30 Hz, the best measured against the offline query."""
 
-    window: int = 60          # W: segment frames up to and including the anchor hit
+    window: int = 150         # W: segment frames up to and including the anchor hit
     ahead: int = 60           # A: segment frames past the anchor
-    history: int = 120        # H: stream frames replayed into a newly admitted candidate
+    history: int = 150        # H: stream frames replayed into a newly admitted candidate
     ttl: int = 30             # answered frames a candidate survives without a hit
     capacity: int = 64        # most candidates alive at once
-    admissions: int = 8       # most candidates admitted or re-anchored per frame
+    admissions: int = 2       # most candidates admitted or re-anchored per frame
     start: str = "anchored"   # the stretch starts where the replay starts, or anywhere
     cost: str = "squared"     # pair cost: squared or plain Euclidean distance
 
@@ -167,7 +168,7 @@ def proposals(grouped: dict[int, list[int]], anchors: dict[int, int], stale: set
 def _push_all(slots: np.ndarray, lengths: np.ndarray, segments_t: np.ndarray,
               columns: np.ndarray, starts: np.ndarray, parity: np.ndarray,
               counts: np.ndarray, frames: np.ndarray, anchored: bool, squared: bool) -> None:
-    """Every row of ``frames (n, D)`` into each slot of ``slots``: `spring._spring_step` on
+    """Every row of ``frames (n, D)`` into each slot of ``slots``: `spring.spring_step` on
     the first ``lengths[s]`` columns of the slot's segment ``segments_t[s]`` ``(D, longest)``
     and of its two columns, ``parity[s]`` naming the newest one, ``counts[s]`` the frames
     it has taken (whole C-contiguous rows: slices would not vectorise)."""
@@ -176,7 +177,7 @@ def _push_all(slots: np.ndarray, lengths: np.ndarray, segments_t: np.ndarray,
         for n in range(frames.shape[0]):
             p = parity[s]
             q = 1 - p
-            _spring_step(segments_t[s], length, frames[n:n + 1], columns[s, p],
+            spring_step(segments_t[s], length, frames[n:n + 1], columns[s, p],
                          starts[s, p], columns[s, q], starts[s, q], counts[s], anchored,
                          squared)
             parity[s] = q

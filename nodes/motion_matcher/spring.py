@@ -14,7 +14,7 @@ as the offline kernel. The start is free, not a sliding window: a window whose s
 needs recomputation (a path's start can leave the window while a worse, younger one was
 discarded); long matches are penalised anyway, each extra stream frame adding its cost. The
 node keeps one `SpringMatcher` per live candidate and ranks candidates by the match ending
-now, normalised by its length. `live` runs the same recurrence (`_spring_step`) for all its
+now, normalised by its length. `live` runs the same recurrence (`spring_step`) for all its
 candidates at once, reading every prefix of a segment from the column; ``anchored`` and
 ``squared`` are the two variants it offers (a stretch that starts where the candidate's
 stream starts, and squared pair costs).
@@ -41,7 +41,7 @@ class SpringMatch:
 
 
 @numba.njit(cache=True)
-def _spring_step(
+def spring_step(
     segment_t: np.ndarray, m: int, frame: np.ndarray, previous: np.ndarray,
     previous_start: np.ndarray, current: np.ndarray, current_start: np.ndarray, t: int,
     anchored: bool, squared: bool,
@@ -126,7 +126,7 @@ class SpringMatcher:
             raise ValueError(f"frame must have shape ({width},), got {row.shape}")
         if not np.isfinite(row).all():
             raise ValueError("frame must be finite, got NaN or infinity")
-        _spring_step(self._segment_t, self._segment.shape[0], row.reshape(1, width),
+        spring_step(self._segment_t, self._segment.shape[0], row.reshape(1, width),
                      self._previous,
                      self._previous_start, self._current, self._current_start, self._frames,
                      self._anchored, self._squared)
