@@ -26,24 +26,27 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from nodes.index_server.database import DatabaseError, open_database
-from protocol.codec import Header
+from protocol.codec import Header, ProtocolError
 from protocol.index_client import IndexClient, ServiceError, ServiceTimeout
-from protocol.messages import Features, Match
+from protocol.messages import Features, KnnReply, Match
 from protocol.node import Node, Rejected
 from protocol.process import main as node_main
 
 from .featureset import parse_feature_spec
 from .live import LiveMatch, LiveMatcher, LiveOptions
 from .space import FeatureSpace
-from .spring import SpringMatcher
 
 FEATURES_TOPIC = "/features"
 MATCHES_TOPIC = "/matches"
+DEFAULT_FEATURES = "T10+P15"
+"""The best-measured specification (the offline query's default)."""
 LIVE_FILTER = "causal"
 """The filter of the live torque estimator's features."""
 TIMING_FRAMES = 1000
@@ -62,19 +65,21 @@ class MotionMatcherConfig:
 
     db: str = ""                          # feature database folder (torquematch db build)
     index: str = "tcp://127.0.0.1:5570"   # index service endpoints, one per shard, comma-separated
-    features: str = "T10+P15"             # feature specification (featureset grammar)
+    features: str = DEFAULT_FEATURES      # feature specification (featureset grammar)
     k: int = 16                           # nearest database poses per part and frame
     top: int = 5                          # motions published per Match
     hop: int = 3                          # frames between publications
     timeout_ms: float = 20.0              # kNN budget per frame (all parts)
     retry_ms: float = 500.0               # wait before asking a failed index again
     exclude_subjects: str = ""            # comma-separated performers never matched
-    window_s: float = 2.0                 # segment length up to the anchor hit
+    window_s: float = 5.0                 # segment length up to the anchor hit
     ahead_s: float = 2.0                  # segment length past the anchor hit
-    history_s: float = 4.0                # stream replayed into a new candidate
+    history_s: float = 5.0                # stream replayed into a new candidate
     ttl_s: float = 1.0                    # a candidate's life without a kNN hit
     capacity: int = 64                    # most live candidates
-    admissions: int = 8                   # most candidates admitted per frame
+    admissions: int = 2                   # most candidates admitted per frame
+    start: str = "anchored"               # a candidate's stream stretch: anchored or free
+    cost: str = "squared"                 # pair cost: squared or euclidean
     allow_filter_mismatch: bool = False   # accept a database of another filter (warned)
 
     def __post_init__(self) -> None:
@@ -108,17 +113,28 @@ class MotionMatcherConfig:
             ahead=_seconds_to_frames("ahead_s", self.ahead_s, rate_hz, least=0),
             history=_seconds_to_frames("history_s", self.history_s, rate_hz, least=1),
             ttl=_seconds_to_frames("ttl_s", self.ttl_s, rate_hz, least=1),
-            capacity=self.capacity, admissions=self.admissions)
+            capacity=self.capacity, admissions=self.admissions, start=self.start,
+            cost=self.cost)
+
+
+class KnnService(Protocol):
+    """What `FrameProcessor` asks for neighbours: `protocol.index_client.IndexClient`."""
+
+    def knn(self, feature_set: str, queries: np.ndarray, k: int, *,
+            exclude_subjects: Sequence[str] = (), filter: str = "",
+            timeout_s: float | None = None) -> KnnReply:
+        """The ``k`` nearest database poses of raw queries ``(N, D)`` (global rows)."""
 
 
 class FrameProcessor:
-    """One frame's work, the node's and `tools.bench_match`'s: scale, kNN, live update.
+    """One frame's work, the node's and `tools.bench_match`'s: scale, kNN, live update,
+    the `Match` every hop.
 
     ``knn_filter`` is sent with every request (the index refuses features of another
     filter; "" skips the check).
     """
 
-    def __init__(self, space: FeatureSpace, client: IndexClient, config: MotionMatcherConfig,
+    def __init__(self, space: FeatureSpace, client: KnnService, config: MotionMatcherConfig,
                  *, knn_filter: str) -> None:
         self.space, self.client, self.config = space, client, config
         self.knn_filter = knn_filter
@@ -129,6 +145,8 @@ class FrameProcessor:
         self.failure = ""             # the last kNN failure while degraded, "" when healthy
         self.knn_s = 0.0              # wall time of the last frame's kNN, s
         self.failures = 0
+        self.stream: tuple[str, int] | None = None   # clip and frame of the last frame
+        self.since_publication = 0
 
     @property
     def degraded(self) -> bool:
@@ -138,6 +156,7 @@ class FrameProcessor:
         """Located hits ``(motions, frames)`` of one frame, parts interleaved by rank, or
         None when the index is skipped (retry pending) or fails (then degraded)."""
         now = time.monotonic()
+        self.knn_s = 0.0
         if now < self.retry_at:
             return None
         budget = self.config.timeout_ms / 1e3
@@ -154,7 +173,7 @@ class FrameProcessor:
                                         exclude_subjects=self.config.subjects,
                                         filter=self.knn_filter, timeout_s=remaining)
                 rows.append(np.asarray(reply.rows)[0])
-        except (ServiceTimeout, ServiceError) as exc:
+        except (ServiceTimeout, ServiceError, ProtocolError) as exc:   # a bad reply too
             self.failure = str(exc)
             self.failures += 1
             self.retry_at = time.monotonic() + self.config.retry_ms / 1e3
@@ -174,12 +193,46 @@ class FrameProcessor:
             raise ValueError("features are not finite")
         self.matcher.push(x, self.knn(raw))
 
+    def step(self, message: Features, header: Header) -> Match | None:
+        """The node's work for one frame: restart the stream on a change of clip or a frame
+        that does not follow, `process`, and every ``hop`` frames the `Match` to publish.
+
+        Raises `ValueError` for features that are not finite (the stream restarts)."""
+        if self.stream != (message.clip, message.frame - 1):
+            self.matcher.reset()
+            self.since_publication = 0
+        self.stream = (message.clip, message.frame)
+        try:
+            self.process(message)
+        except ValueError:
+            self.stream = None
+            raise
+        self.since_publication += 1
+        if self.since_publication < self.config.hop:
+            return None
+        self.since_publication = 0
+        return self.to_match(message, header, self.matcher.top(self.config.top))
+
+    def to_match(self, message: Features, header: Header, top: list[LiveMatch]) -> Match:
+        """The `Match` of the candidates ``top`` after frame ``message``."""
+        motions = [self.space.db.motions[m.motion] for m in top]
+        return Match(clip=message.clip, frame=message.frame, time_ns=message.time_ns,
+                     pose_stamp_ns=message.pose_stamp_ns, features_stamp_ns=header.stamp_ns,
+                     motions=tuple(m.name for m in motions),
+                     labels=tuple(m.label for m in motions),
+                     subjects=tuple(m.subject for m in motions),
+                     scores=np.array([m.score for m in top], dtype=np.float32),
+                     spans=np.array([[m.first, m.last] for m in top],
+                                    dtype=np.int32).reshape(len(top), 2))
+
 
 def warm_up(width: int) -> None:
     """Load (or compile) the streaming kernels, so that the first frames are not late."""
-    matcher = SpringMatcher(np.zeros((2, width)))
-    matcher.extend(np.zeros((2, width)))
-    matcher.push(np.zeros(width))
+    live = LiveMatcher(lambda motion, start, stop: np.zeros((stop - start, width)),
+                       np.array([4]), LiveOptions(window=2, ahead=1, history=2))
+    for _ in range(2):
+        live.push(np.zeros(width), (np.array([0]), np.array([1])))
+    live.matches()
 
 
 class MotionMatcherNode(Node):
@@ -215,8 +268,6 @@ class MotionMatcherNode(Node):
                                   timeout_s=config.timeout_ms / 1e3)
         self.processor = FrameProcessor(space, self.client, config,
                                         knn_filter="" if self.filter_note else db.filter)
-        self.stream: tuple[str, int] | None = None   # clip and frame of the last frame
-        self.since_publication = 0
         self.times_ms: deque[float] = deque(maxlen=TIMING_FRAMES)
         self.subscribe(Features, FEATURES_TOPIC, self.on_features)
         self.create_timer(1.0, self._update_detail)
@@ -230,37 +281,15 @@ class MotionMatcherNode(Node):
 
     def on_features(self, message: Features, header: Header) -> None:
         started = time.perf_counter()
-        if self.stream != (message.clip, message.frame - 1):
-            self.processor.matcher.reset()
-            self.since_publication = 0
-        self.stream = (message.clip, message.frame)
         try:
-            self.processor.process(message)
+            match = self.processor.step(message, header)
         except ValueError as exc:
-            self.stream = None
             raise Rejected(str(exc)) from exc
-        own = time.perf_counter() - started - self.processor.knn_s
-        self.times_ms.append(1e3 * own)
-        self.since_publication += 1
-        if self.since_publication >= self.config.hop:
-            self.since_publication = 0
-            self.publish(MATCHES_TOPIC, self.to_match(message, header,
-                                                      self.processor.matcher.top(
-                                                          self.config.top)))
+        self.times_ms.append(1e3 * (time.perf_counter() - started - self.processor.knn_s))
+        if match is not None:
+            self.publish(MATCHES_TOPIC, match)
         if self.processor.degraded != self.detail.startswith("degraded"):
             self._update_detail()
-
-    def to_match(self, message: Features, header: Header, top: list[LiveMatch]) -> Match:
-        """The `Match` of the candidates ``top`` after frame ``message``."""
-        motions = [self.db.motions[m.motion] for m in top]
-        return Match(clip=message.clip, frame=message.frame, time_ns=message.time_ns,
-                     pose_stamp_ns=message.pose_stamp_ns, features_stamp_ns=header.stamp_ns,
-                     motions=tuple(m.name for m in motions),
-                     labels=tuple(m.label for m in motions),
-                     subjects=tuple(m.subject for m in motions),
-                     scores=np.array([m.score for m in top], dtype=np.float32),
-                     spans=np.array([[m.first, m.last] for m in top],
-                                    dtype=np.int32).reshape(len(top), 2))
 
     def _update_detail(self) -> None:
         processor = self.processor
