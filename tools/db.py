@@ -139,8 +139,25 @@ def find_clips(data_dir: Path, labels: dict[str, dict[str, str]] | None) -> list
     return clips
 
 
+PIPELINE_PACKAGES = ("nodes.mocap_streamer", "nodes.torque_estimator")
+"""The packages whose code turns a clip into features: their source is part of the cache key."""
+
+
+def pipeline_fingerprint() -> str:
+    """Hex sha256 (first 16 digits) of the feature pipeline's source files, so that a cached
+    clip computed by other code (an edited estimator, another checkout) is never reused."""
+    import importlib
+
+    digest = hashlib.sha256()
+    for name in PIPELINE_PACKAGES:
+        folder = Path(importlib.import_module(name).__file__ or "").parent
+        for path in sorted(folder.glob("*.py")):
+            digest.update(f"{name}/{path.name}".encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def software_versions() -> dict[str, str]:
-    versions = {"python": platform.python_version()}
+    versions = {"python": platform.python_version(), "pipeline": pipeline_fingerprint()}
     for package in ("torquematch", "numpy", "scipy", "mujoco"):
         try:
             versions[package] = metadata.version(package)

@@ -166,3 +166,20 @@ def test_open_database_names_the_broken_file(data: Path, tmp_path: Path) -> None
         open_database(out)
     with pytest.raises(DatabaseError, match="not a database"):
         open_database(tmp_path)
+
+
+def test_the_cache_key_follows_the_pipeline_code(tmp_path: Path, monkeypatch) -> None:
+    from tools import db
+
+    package = tmp_path / "fake_pipeline"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "dynamics.py").write_text("GRAVITY = 9.81\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(db, "PIPELINE_PACKAGES", ("fake_pipeline",))
+    before = db.pipeline_fingerprint()
+    assert db.pipeline_fingerprint() == before
+    (package / "dynamics.py").write_text("GRAVITY = 9.80665\n")
+    edited = db.pipeline_fingerprint()
+    assert edited != before
+    assert db.software_versions()["pipeline"] == edited
