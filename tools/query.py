@@ -47,7 +47,7 @@ from tools.arguments import non_negative_float, positive_int
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_FEATURES = "P30"
+DEFAULT_FEATURES = "T10+P15"
 DEFAULT_DISTANCE = "dtw"
 DEFAULT_K = 16
 DEFAULT_CAP = 64
