@@ -440,7 +440,8 @@ class Match:
     motions: Annotated[tuple[str, ...], Strings("M")]  # database motion names, best first
     labels: Annotated[tuple[str, ...], Strings("M")]  # class labels ("" when unknown)
     subjects: Annotated[tuple[str, ...], Strings("M")]  # performers ("" when unknown)
-    scores: Annotated[np.ndarray, Array("<f4", ("M",))]  # distance S, lower is closer
+    scores: Annotated[np.ndarray, Array("<f4", ("M",))]  # distance, lower is closer (the live
+                                                          # DTW score, nodes/motion_matcher/live)
     spans: Annotated[np.ndarray, Array("<i4", ("M", 2))]  # first, last aligned database frame
 
 
