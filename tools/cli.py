@@ -25,6 +25,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "topic": ("tools.topic", "list, echo or measure topics"),
     "bag": ("tools.bag", "record, play or inspect MCAP bags"),
     "features": ("tools.features", "physics-based features of a clip"),
+    "data": ("tools.data", "download mocap data (the CMU subset)"),
     "db": ("tools.db", "build or inspect a feature database"),
     "query": ("tools.query", "rank database motions by similarity to a clip"),
     "eval": ("tools.eval", "measure retrieval quality over a database"),
