@@ -7,6 +7,15 @@
 #
 # A shard that dies is restarted (respawn); until it is back, the client's calls fail with
 # an error naming it.
+#
+# Shards on other machines, reached over tcp with CURVE (encrypted; clients pin the
+# server key, the server answers only the client keys in DIR/authorized_clients/):
+#
+#   torquematch bus --generate-keys keys/        # once; copy keys/ to every host
+#   torquematch launch launch/sharded.launch.yaml db:=/data/db keys:=keys/ \
+#       endpoint_0:=tcp://*:5570 endpoint_1:=tcp://*:5571
+#
+# Without `keys` the endpoints must be loopback or ipc (a tcp://* endpoint is refused).
 launch:
 - arg:
     name: db
@@ -24,6 +33,10 @@ launch:
     default: exact
     description: exact (cKDTree, equals brute force) or fast (faiss HNSW)
 - arg:
+    name: keys
+    default: ""
+    description: CURVE key directory (torquematch bus --generate-keys); empty = loopback only
+- arg:
     name: sets
     default: ""
     description: comma-separated feature sets to serve (empty serves all nine)
@@ -38,6 +51,7 @@ launch:
     - {name: endpoint, value: $(var endpoint_0)}
     - {name: mode, value: $(var mode)}
     - {name: sets, value: $(var sets)}
+    - {name: keys, value: $(var keys)}
 - node:
     exec: index_server
     name: index_1
@@ -49,3 +63,4 @@ launch:
     - {name: endpoint, value: $(var endpoint_1)}
     - {name: mode, value: $(var mode)}
     - {name: sets, value: $(var sets)}
+    - {name: keys, value: $(var keys)}

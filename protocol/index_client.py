@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from protocol.endpoints import KeyDirectory
 from protocol.messages import KnnReply, KnnRequest, SegmentReply, SegmentRequest
 from protocol.services import ServiceClient, ServiceError, ServiceTimeout
 
@@ -63,17 +64,20 @@ class IndexClient:
     ``endpoints[i]`` is shard ``i`` of ``len(endpoints)``. A shard that does not answer
     within the timeout makes the call raise `ServiceTimeout` naming it; a shard's error
     reply raises `ServiceError` naming it. Later calls reach a shard again once it is back.
+    With ``keys`` every shard is reached as a CURVE client (shards on other hosts).
     """
 
     def __init__(self, endpoints: Sequence[str], *, source: str = "/index_client",
-                 timeout_s: float = 1.0, context: zmq.Context[Any] | None = None) -> None:
+                 timeout_s: float = 1.0, context: zmq.Context[Any] | None = None,
+                 keys: KeyDirectory | None = None) -> None:
         if not endpoints:
             raise ValueError("`endpoints` must name at least one shard")
         if not timeout_s > 0:
             raise ValueError(f"`timeout_s` must be > 0, got {timeout_s}")
         self.endpoints = tuple(endpoints)
         self.timeout_s = timeout_s
-        self._clients = [ServiceClient(e, source=source, context=context) for e in endpoints]
+        self._clients = [ServiceClient(e, source=source, context=context, keys=keys)
+                         for e in endpoints]
         self._pool = (concurrent.futures.ThreadPoolExecutor(len(endpoints))
                       if len(endpoints) > 1 else None)
         self._next_id = 1

@@ -2,13 +2,18 @@
 
 One ROUTER endpoint answers `KnnRequest` (``/index/knn``) and `SegmentRequest`
 (``/index/segment``); a request that cannot be answered gets an error reply and the
-server goes on. ``shard: i/n`` makes it hold every n-th motion (`core.Shard`).
+server goes on. ``shard: i/n`` makes it hold every n-th motion (`core.Shard`). With
+``keys`` (a directory made by ``torquematch bus --generate-keys``) the endpoint is a CURVE
+server that answers only the clients in ``keys/authorized_clients/``; without it the
+endpoint must be loopback or ipc.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
+from protocol.endpoints import KeyDirectory, require_keys_off_host
 from protocol.messages import FEATURE_SETS, KnnRequest, Message, SegmentRequest
 from protocol.node import Node
 from protocol.process import main as node_main
@@ -32,10 +37,12 @@ class IndexConfig:
     sets: str = ""                                # comma-separated sets to build; "" = all
     ef_search: int = DEFAULT_EF_SEARCH            # HNSW search breadth (fast mode)
     ef_construction: int = HNSW_EF_CONSTRUCTION   # HNSW build breadth (fast mode)
+    keys: str = ""                                # CURVE key directory; "" = loopback only
 
     def __post_init__(self) -> None:
         if not self.db:
             raise ValueError("`db` must name a database folder")
+        require_keys_off_host(self.endpoint, self.key_directory, "`endpoint`")
         Shard.parse(self.shard)
         if self.mode not in MODES:
             raise ValueError(f"`mode` must be one of {', '.join(MODES)}, got {self.mode!r}")
@@ -49,6 +56,11 @@ class IndexConfig:
             value = getattr(self, name)
             if not 1 <= value <= 65536:
                 raise ValueError(f"`{name}` must be in [1, 65536], got {value}")
+
+    @property
+    def key_directory(self) -> KeyDirectory | None:
+        """``keys`` as a `KeyDirectory` (None when empty)."""
+        return KeyDirectory(Path(self.keys)) if self.keys else None
 
     @property
     def feature_sets(self) -> tuple[str, ...]:
@@ -72,7 +84,8 @@ class IndexNode(Node):
                               scaling=config.scaling or None, ef_search=config.ef_search,
                               ef_construction=config.ef_construction)
         self.core.build_all(config.feature_sets)
-        self.server = ServiceServer(config.endpoint, source=self.name)
+        self.server = ServiceServer(config.endpoint, source=self.name,
+                                    keys=config.key_directory)
         self.detail = (f"shard {self.core.shard}, {len(self.core.rows)} of {db.rows} rows, "
                        f"{config.mode}, {self.core.scaling}")
         self.log.info("serving %s on %s (%s)", db.path, self.server.endpoint, self.detail)
