@@ -33,6 +33,7 @@ launch:
     - {name: loop, value: $(var loop)}
     - {name: respawn, value: "true"}
     - {name: wait_for, value: /estimator}
+    - {name: skeleton_period_s, value: "0.25"}
 - node:
     exec: torque_estimator
     name: estimator

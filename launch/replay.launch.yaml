@@ -37,6 +37,10 @@ launch:
     name: respawn
     default: "false"
     description: restart the streamer if it dies
+- arg:
+    name: skeleton_period_s
+    default: "1.0"
+    description: seconds between re-sends of the skeleton (what a late or restarted consumer waits for)
 - node:
     exec: mocap_streamer
     name: streamer
@@ -50,3 +54,4 @@ launch:
     - {name: loop, value: $(var loop)}
     - {name: exit_at_end, value: $(var exit_at_end)}
     - {name: wait_for, value: $(var wait_for)}
+    - {name: skeleton_period_s, value: $(var skeleton_period_s)}

@@ -1,0 +1,329 @@
+"""Faults met in practice, on the demo graph really launched (``launch/demo.launch.yaml``):
+
+- every process of the graph killed with SIGKILL in turn while a clip streams is
+  restarted by the launcher, and its traffic resumes within 2 s of the restart;
+- a subscriber too slow for the stream never slows the publisher, and counts what it
+  missed as ``dropped``;
+- malformed frames injected on every topic are counted by each subscriber, never fatal.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zmq
+
+from protocol.bus import MalformedMessage, Subscriber
+from protocol.codec import encode, topic_prefix
+from protocol.endpoints import BusEndpoints
+from protocol.messages import Pose, Status
+from tests.integration.conftest import StatusWatch
+from tools.launch_engine.testing import Command, descendants, free_bus
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "launch" / "demo.launch.yaml"
+REPLAY = ROOT / "launch" / "replay.launch.yaml"
+CLIP = "cmu_asfamc/02/02_01.amc"
+"""A level walk, 343 frames at 120 Hz (2.9 s), looped."""
+RESUME_S = 2.0
+"""The issue's bound: traffic resumes within this long after the launcher's restart."""
+RESTART_LINE = r"restarted {name} \(pid (\d+)\)"
+
+
+class Traffic:
+    """Every message on ``topics`` of a bus, as ``(arrival, topic, source)``, collected by
+    a thread (malformed ones counted)."""
+
+    def __init__(self, bus: str, topics: list[str]) -> None:
+        self.arrivals: list[tuple[float, str, str, int]] = []
+        self.malformed = 0
+        self._subscriber = Subscriber(BusEndpoints.parse(bus), topics)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                got = self._subscriber.receive(0.1)
+            except MalformedMessage:
+                self.malformed += 1
+                continue
+            if got is not None:
+                with self._lock:
+                    self.arrivals.append((time.monotonic(), got.topic, got.header.source,
+                                          got.header.seq))
+
+    def first_after(self, since: float, topic: str, timeout_s: float) -> float | None:
+        """When the first message on ``topic`` arrived after ``since`` (waiting up to
+        ``timeout_s``), or None."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                later = [t for t, name, _, _ in self.arrivals if name == topic and t > since]
+            if later:
+                return min(later)
+            time.sleep(0.02)
+        return None
+
+    def count(self, topic: str, since: float = 0.0) -> int:
+        with self._lock:
+            return sum(1 for t, name, _, _ in self.arrivals if name == topic and t > since)
+
+    def gaps(self, topic: str) -> int:
+        """Messages missing from the sequence numbers of each sender on ``topic``."""
+        last: dict[str, int] = {}
+        missing = 0
+        with self._lock:
+            for _, name, source, seq in self.arrivals:
+                if name != topic:
+                    continue
+                if source in last and seq > last[source] + 1:
+                    missing += seq - last[source] - 1
+                last[source] = seq
+        return missing
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._subscriber.close()
+
+
+@pytest.fixture
+def demo_graph(data_dir: Path) -> Iterator[tuple[Command, str]]:
+    """The demo graph looping a short clip, with a private bus; killed at the end."""
+    bus = free_bus()
+    with Command("launch", str(DEMO), f"clip:={data_dir / CLIP}", "loop:=true",
+                 "--bus", bus) as launch:
+        launch.wait_for_line(r"launched \d+ node\(s\)", timeout=30)
+        yield launch, bus
+        launch.interrupt()
+        assert launch.wait(10) == 0, launch.stderr
+
+
+def _pid_of(launch: Command, name: str) -> int:
+    """The pid of the launched process ``name`` (the bus or a node)."""
+    for pid in descendants(launch.pid):
+        try:
+            words = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except FileNotFoundError:
+            continue
+        if b"tools.cli" in words and (
+                (name == "bus" and b"bus" in words and b"run" not in words)
+                or (b"--name" in words and words[words.index(b"--name") + 1] == name.encode())):
+            return pid
+    raise AssertionError(f"no process {name!r} under the launcher")
+
+
+# the process killed, and the topic whose traffic must resume (carried by that process or,
+# for the bus, by everyone)
+KILLS = [("streamer", "/mocap/pose"), ("estimator", "/features"), ("bus", "/features")]
+STARTUP_LIMIT_S = 20.0
+"""How long a restarted node may take to load its code (imports of MuJoCo, scipy and
+numba: seconds on a loaded 2-core host) before it reports "running"."""
+
+
+def _restarted(launch: Command, name: str, victim: int, since_line: int) -> tuple[float, int]:
+    """When the launcher reported restarting ``name`` (after output line ``since_line``),
+    and the new pid."""
+    pattern = re.compile(RESTART_LINE.format(name=name))
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        for line in launch.lines("err")[since_line:]:
+            match = pattern.search(line)
+            if match:
+                assert int(match.group(1)) != victim
+                return time.monotonic(), int(match.group(1))
+        time.sleep(0.005)
+    raise AssertionError(f"{name} not restarted:\n{launch.stderr}")
+
+
+def _running(watch: StatusWatch, node: str, pid: int, timeout_s: float) -> float:
+    """When node ``node`` with process ``pid`` first reported "running" on /status."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = watch.last.get(node)
+        if status is not None and status.pid == pid and status.state == "running":
+            return time.monotonic()
+        time.sleep(0.005)
+    raise AssertionError(f"{node} (pid {pid}) did not report running in {timeout_s} s")
+
+
+def test_every_process_killed_in_turn_is_restarted_and_traffic_resumes(
+        demo_graph: tuple[Command, str]) -> None:
+    """Resumption is timed from the restarted process's first "running" heartbeat (its
+    code loaded: the bus has none, so from its restart); the load time is reported."""
+    launch, bus = demo_graph
+    traffic = Traffic(bus, ["/mocap/pose", "/features"])
+    watch = StatusWatch(bus)
+    timings: dict[str, tuple[float, float]] = {}
+    try:
+        assert traffic.first_after(0.0, "/features", 60.0) is not None, launch.stderr
+        for name, topic in KILLS:
+            victim = _pid_of(launch, name)
+            before = len(launch.lines("err"))
+            os.kill(victim, signal.SIGKILL)
+            restarted_at, pid = _restarted(launch, name, victim, before)
+            up = restarted_at if name == "bus" else _running(watch, f"/{name}", pid,
+                                                             STARTUP_LIMIT_S)
+            back = traffic.first_after(up, topic, 10.0)
+            assert back is not None, f"no {topic} after {name} restarted:\n{launch.stderr}"
+            timings[name] = (up - restarted_at, back - up)
+    finally:
+        watch.close()
+        traffic.close()
+    print({name: f"loaded in {load:.2f} s, traffic after {resume:.2f} s"
+           for name, (load, resume) in timings.items()})
+    assert all(resume < RESUME_S for _, resume in timings.values()), timings
+
+
+PAUSE_S = 8.0
+"""The slow subscriber stops reading this long: at 4,000 poses/s, more than its queue,
+the bus's queue for it and the socket buffers between them hold."""
+SLOW_NODE = textwrap.dedent(f"""\
+    import sys, time
+    from protocol.messages import Pose
+    from protocol.node import Node
+    from protocol.process import main
+
+    class Slow(Node):
+        NAME = "slow"
+        paused = False
+
+        def setup(self):
+            self.subscribe(Pose, "/mocap/pose", self.on_pose)
+
+        def on_pose(self, message, header):
+            if not self.paused:
+                self.paused = True
+                print("pausing", flush=True)
+                time.sleep({PAUSE_S})
+
+    sys.exit(main(Slow, sys.argv[1:]))
+    """)
+
+
+def test_a_slow_subscriber_never_blocks_the_publisher_and_counts_its_drops(
+        data_dir: Path) -> None:
+    rate = 4000.0
+    bus = free_bus()
+    with Command("launch", str(REPLAY), f"clip:={data_dir / CLIP}", "loop:=true",
+                 f"rate:={rate}", "--bus", bus) as launch:
+        launch.wait_for_line(r"launched 1 node\(s\)", timeout=30)
+        watch = StatusWatch(bus)
+        traffic = Traffic(bus, ["/mocap/pose"])
+        slow = subprocess.Popen([sys.executable, "-c", SLOW_NODE, "--bus", bus], cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                start_new_session=True)
+        try:
+            assert traffic.first_after(0.0, "/mocap/pose", 30.0) is not None, launch.stderr
+            assert slow.stdout is not None and slow.stdout.readline() == b"pausing\n"
+            start, sent_start = time.monotonic(), watch.last["/streamer"].sent
+            received_start = traffic.count("/mocap/pose")
+            time.sleep(PAUSE_S - 2.0)                      # while the slow one reads nothing
+            elapsed = time.monotonic() - start
+            streamer = watch.last["/streamer"]
+            received = traffic.count("/mocap/pose") - received_start
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                late = watch.last.get("/slow")
+                if late is not None and late.dropped > 0:
+                    break
+                time.sleep(0.1)
+        finally:
+            slow.terminate()
+            slow.wait(10)
+            traffic.close()
+            watch.close()
+            launch.interrupt()
+            assert launch.wait(10) == 0, launch.stderr
+    print(f"streamer {(streamer.sent - sent_start) / elapsed:.0f}/s, fast subscriber "
+          f"{received / elapsed:.0f}/s, slow one: {late} ")
+    assert late is not None and late.dropped > 0, late
+    assert late.received > 0
+    # meanwhile the streamer kept its rate, and a subscriber that keeps up lost nothing
+    assert (streamer.sent - sent_start) / elapsed > 0.8 * rate, (streamer, sent_start)
+    assert received / elapsed > 0.8 * rate
+    assert traffic.gaps("/mocap/pose") == 0
+    assert slow.returncode == 0
+
+
+def _malformed_frames(topic: str) -> list[list[bytes]]:
+    """Three bad messages on ``topic``: garbage after the topic, a frame cut short, and a
+    well-formed message of a type no subscriber of ``topic`` takes (a Status on a data
+    topic, a Pose on /status)."""
+    wrong = (Pose(skeleton="x", clip="x", frame=0, time_ns=0,
+                  root_position=np.zeros(3),
+                  rotations=np.tile([1.0, 0, 0, 0], (2, 1)))
+             if topic == "/status" else
+             Status(node="/intruder", pid=1, uptime_s=0.0, received=0, sent=0, dropped=0,
+                    malformed=0, state="running", detail=""))
+    good = encode(wrong, seq=0, stamp_ns=time.time_ns(), source="/intruder", topic=topic)
+    return [[topic_prefix(topic) + b"\xc1\xc1 not msgpack"],
+            [bytes(good[0])[:-3]],
+            [bytes(frame) for frame in good]]
+
+
+TOPICS = ["/mocap/skeleton", "/mocap/pose", "/features", "/matches", "/status"]
+
+
+def test_malformed_frames_on_every_topic_are_counted_and_never_fatal(
+        demo_graph: tuple[Command, str]) -> None:
+    launch, bus = demo_graph
+    endpoints = BusEndpoints.parse(bus)
+    watch = StatusWatch(bus)
+    # `topic echo` takes any message type, so only the two undecodable ones count there
+    echoes = {topic: Command("topic", "echo", topic, "--bus", bus)
+              for topic in ("/features", "/matches", "/status")}
+    traffic = Traffic(bus, ["/features"])
+    context = zmq.Context.instance()
+    intruder = context.socket(zmq.PUB)
+    intruder.linger = 0
+    intruder.connect(endpoints.publish)
+    try:
+        assert traffic.first_after(0.0, "/features", 60.0) is not None, launch.stderr
+        time.sleep(0.5)                             # the intruder's connection is up
+        estimator_before = watch.last["/estimator"]
+        for _ in range(2):
+            for topic in TOPICS:
+                for frames in _malformed_frames(topic):
+                    intruder.send_multipart(frames)
+            time.sleep(0.2)
+        injected = time.monotonic()
+        assert traffic.first_after(injected + 1.5, "/features", 10.0) is not None
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            estimator = watch.last["/estimator"]
+            if estimator.malformed - estimator_before.malformed >= 12:
+                break
+            time.sleep(0.1)
+        for echo in echoes.values():
+            echo.wait_for_line(r"\(4 malformed so far\)", timeout=10)
+        printed = len(echoes["/features"].lines("out"))
+        deadline = time.monotonic() + 10
+        while len(echoes["/features"].lines("out")) == printed and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(echoes["/features"].lines("out")) > printed       # echo goes on
+        assert all(echo.process.poll() is None for echo in echoes.values())
+    finally:
+        intruder.close()
+        traffic.close()
+        watch.close()
+        for echo in echoes.values():
+            echo.kill_tree()
+    assert estimator.pid == estimator_before.pid            # never restarted
+    assert estimator.malformed - estimator_before.malformed == 12   # 6 skeleton + 6 pose
+    assert estimator.errors == 0
+    assert "Traceback" not in launch.stderr
