@@ -11,6 +11,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     "features": ("tools.bench_features", "input frames per second of the feature pipeline"),
     "knn": ("tools.bench_knn", "kNN query times per feature set, beside brute force and the "
             "paper"),
+    "stream": ("tools.bench_stream", "end-to-end latency, sustained pose rate and concurrent "
+               "streams of the whole graph"),
 }
 
 
