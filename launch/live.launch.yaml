@@ -1,14 +1,18 @@
 # Live input: a mocap system's BVH broadcast over TCP (Axis Neuron, Motive or a
 # MotionBuilder plug-in serving the HIERARCHY, then one motion line per frame) through the
-# torque estimator. The streamer connects as a client and reconnects when the broadcaster
-# restarts; a new HIERARCHY (another performer, another skeleton) replaces the body model.
+# torque estimator and the motion matcher. The streamer connects as a client and reconnects
+# when the broadcaster restarts; a new HIERARCHY (another performer, another skeleton)
+# replaces the body model and restarts the matching.
 #
-#   torquematch launch launch/live.launch.yaml host:=192.168.1.20 port:=7001
-#   torquematch topic hz /mocap/pose
+#   torquematch launch launch/live.launch.yaml db:=DB host:=192.168.1.20 port:=7001
+#   torquematch topic echo /matches --field motions
 #
 # The broadcaster's host may be another machine: the streamer reads it over plain TCP, and
 # the bus stays on loopback.
 launch:
+- arg:
+    name: db
+    description: the feature database to match against (db build --filter causal)
 - arg:
     name: host
     default: 127.0.0.1
@@ -34,6 +38,18 @@ launch:
     default: "1.0"
     description: seconds between connection attempts
 - arg:
+    name: index
+    default: tcp://127.0.0.1:5570
+    description: where the index server answers (a loopback or ipc endpoint)
+- arg:
+    name: top
+    default: "5"
+    description: motions in each Match
+- arg:
+    name: exclude_subjects
+    default: ""
+    description: performers of the database never matched (comma-separated)
+- arg:
     name: mass_kg
     default: "70.0"
     description: total body mass of the estimator's body model, kg
@@ -54,11 +70,12 @@ launch:
     - {name: units, value: $(var units)}
     - {name: joint_map, value: $(var joint_map)}
     - {name: reconnect_s, value: $(var reconnect_s)}
-- node:
-    exec: torque_estimator
-    name: estimator
-    respawn: true
-    respawn_delay: "0.2"
-    param:
+- include:
+    file: matching.launch.yaml
+    arg:
+    - {name: db, value: $(var db)}
+    - {name: index, value: $(var index)}
+    - {name: top, value: $(var top)}
+    - {name: exclude_subjects, value: $(var exclude_subjects)}
     - {name: mass_kg, value: $(var mass_kg)}
     - {name: body, value: $(var body)}

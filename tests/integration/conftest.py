@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import csv
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
@@ -63,3 +65,27 @@ def node_errors() -> Iterator[Callable[[str], StatusWatch]]:
     failures = [line for item in watches for line in item.failures()]
     if failures:
         pytest.fail("nodes reported errors:\n" + "\n".join(failures), pytrace=False)
+
+
+MATCHING_SUBJECTS = ("hdm05_bd", "cmu02", "accad_Male2")
+"""The performers of `matching_db`: walks, runs, kicks, squats, jumps and more."""
+
+
+@pytest.fixture(scope="session")
+def matching_db(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A causal database (what the live graph matches against) of the clips of
+    `MATCHING_SUBJECTS`, built by ``torquematch db build --filter causal`` (per-clip
+    features come from the user's feature cache when they are there)."""
+    from tools.launch_engine.testing import Command
+
+    folder = tmp_path_factory.mktemp("matching")
+    with open(data_dir / "labels.csv", newline="", encoding="utf-8") as handle:
+        rows = [row for row in csv.DictReader(handle) if row["subject"] in MATCHING_SUBJECTS]
+    with open(folder / "labels.csv", "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    with Command("db", "build", str(data_dir), "-o", str(folder / "db"), "--labels",
+                 str(folder / "labels.csv"), "--filter", "causal", "--no-progress") as build:
+        assert build.wait(600) == 0, build.stderr
+    return folder / "db"

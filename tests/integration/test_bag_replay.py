@@ -21,7 +21,6 @@ from protocol.messages import Pose
 from tools.launch_engine.testing import Command, free_bus
 
 ROOT = Path(__file__).resolve().parents[2]
-REPLAY = ROOT / "launch" / "replay.launch.yaml"
 CLIP = "hdm05_asfamc/bd/HDM_bd_depositFloorR_001_120.amc"
 SUBSCRIBED_S = 0.5
 """Time for a new subscriber's subscription to travel through the proxy."""
@@ -65,8 +64,8 @@ def recorded(bus: str, data_dir: Path, tmp_path_factory: pytest.TempPathFactory)
     """A bag of one replay of the clip (the streamer exits at its end)."""
     out = tmp_path_factory.mktemp("bags") / "replay.mcap"
     with Recorder(bus, out, "/mocap/pose", "/mocap/skeleton"), Command(
-        "launch", str(REPLAY), f"clip:={data_dir / CLIP}", "exit_at_end:=true", "--no-bus",
-        "--bus", bus, cwd=ROOT,
+        "run", "mocap_streamer", "--param", f"clip={data_dir / CLIP}", "--param",
+        "exit_at_end=true", "--bus", bus, cwd=ROOT,
     ) as launch:
         assert launch.wait(60) == 0, launch.stderr
     return out

@@ -1,5 +1,6 @@
 """``torquematch launch launch/replay.launch.yaml`` with real processes on a private bus:
-the rate and content of the stream, respawn after SIGKILL, and Ctrl-C ending every child."""
+the rate and content of the stream, matches of the clip out of the whole graph, respawn
+after SIGKILL, and Ctrl-C ending every child."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ import pytest
 from nodes.mocap_streamer.loader import load_clip
 from protocol.bus import Subscriber
 from protocol.endpoints import BusEndpoints
-from protocol.messages import Pose
-from tools.launch_engine.testing import Command, alive, free_bus, wait_until_gone
+from protocol.messages import Match, Pose
+from tools.launch_engine.testing import Command, alive, free_bus, free_port, wait_until_gone
 
 ROOT = Path(__file__).resolve().parents[2]
 REPLAY = ROOT / "launch" / "replay.launch.yaml"
@@ -34,13 +35,20 @@ def bus() -> str:
     return free_bus()
 
 
+STARTUP_S = 120.0
+"""The streamer waits for the estimator and the matcher, which load MuJoCo and numba."""
+
+
 @pytest.fixture
-def launch(bus: str, clip: Path) -> Iterator[Command]:
+def launch(bus: str, clip: Path, matching_db: Path) -> Iterator[Command]:
     """The replay graph, looping the clip, with the streamer respawning; the bus comes from
     ``TORQUEMATCH_BUS`` (the launcher's default)."""
-    with Command("launch", str(REPLAY), f"clip:={clip}", "loop:=true", "respawn:=true",
+    with Command("launch", str(REPLAY), f"clip:={clip}", f"db:={matching_db}", "loop:=true",
+                 "respawn:=true", f"index:=tcp://127.0.0.1:{free_port()}",
                  env={"TORQUEMATCH_BUS": bus}, cwd=ROOT) as command:
-        command.wait_for_line(r"launched 1 node\(s\)", timeout=20)
+        command.wait_for_line(r"launched 4 node\(s\)", timeout=20)
+        with Subscriber(BusEndpoints.parse(bus), ["/mocap/pose"]) as poses:
+            assert poses.receive(timeout_s=STARTUP_S) is not None, command.stderr
         yield command
 
 
@@ -52,6 +60,17 @@ def _streamer_pid(launch: Command, *, not_pid: int = 0, timeout: float) -> int:
                 return pid
         time.sleep(0.01)
     raise TimeoutError(f"no streamer process within {timeout} s:\n{launch.stderr}")
+
+
+def test_replay_matches_the_clip_through_the_whole_graph(launch: Command, bus: str) -> None:
+    """The clip (HDM05 bd, in the database) finds itself: bd is not excluded here."""
+    with Subscriber(BusEndpoints.parse(bus), ["/matches"]) as matches:
+        got = [matches.receive(timeout_s=30) for _ in range(10)]
+    found = [item.message for item in got if item is not None]
+    assert len(found) == 10 and all(isinstance(m, Match) for m in found), launch.stderr
+    named = [m for m in found if isinstance(m, Match) and m.motions]
+    assert named and Path(CLIP).stem in {m.motions[0] for m in named}
+    assert all(m.clip == Path(CLIP).stem and m.pose_stamp_ns > 0 for m in named)
 
 
 def test_replay_publishes_at_the_clips_rate_and_echo_decodes_a_pose(
@@ -79,7 +98,7 @@ def test_ctrl_c_ends_every_child_within_two_seconds(launch: Command, bus: str) -
     with Subscriber(BusEndpoints.parse(bus), ["/mocap/pose"]) as poses:
         assert poses.receive(timeout_s=15) is not None, launch.stderr
     children = launch.descendants()
-    assert len(children) >= 2, children  # the bus and the streamer
+    assert len(children) >= 5, children  # the bus, streamer, estimator, index, matcher
     started = time.monotonic()
     launch.interrupt()
     assert launch.wait(5) == 0, launch.stderr
