@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -21,6 +22,8 @@ class StatusWatch:
     def __init__(self, bus: str) -> None:
         self.last: dict[str, Status] = {}
         """The latest heartbeat of each node."""
+        self.arrival: dict[str, tuple[float, Status]] = {}
+        """The latest heartbeat of each node with its arrival (``time.monotonic()``)."""
         self._subscriber = Subscriber(BusEndpoints.parse(bus), ["/status"])
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -36,6 +39,7 @@ class StatusWatch:
             if got is not None and isinstance(got.message, Status):
                 with self._lock:
                     self.last[got.message.node] = got.message
+                    self.arrival[got.message.node] = (time.monotonic(), got.message)
 
     def failures(self) -> list[str]:
         """One line per node whose latest heartbeat counts errors."""

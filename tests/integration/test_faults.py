@@ -1,7 +1,12 @@
-"""Faults met in practice, on the demo graph really launched (``launch/demo.launch.yaml``):
+"""Faults met in practice, on the demo graph really launched (``launch/demo.launch.yaml``:
+bus, streamer, torque estimator, index server, motion matcher):
 
 - every process of the graph killed with SIGKILL in turn while a clip streams is
-  restarted by the launcher, and its traffic resumes within 2 s of the restart;
+  restarted by the launcher, and its traffic (matches, for the index and the matcher)
+  resumes within 2 s of the restarted process reporting "running";
+- the index server down (stopped, so that its socket stays but nothing answers) makes the
+  matcher report ``degraded`` and go on consuming features without hanging, and it
+  recovers when the index returns;
 - a subscriber too slow for the stream never slows the publisher, and counts what it
   missed as ``dropped``;
 - malformed frames injected on every topic are counted by each subscriber, never fatal.
@@ -29,16 +34,18 @@ from protocol.codec import encode, topic_prefix
 from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose, Status
 from tests.integration.conftest import StatusWatch
-from tools.launch_engine.testing import Command, descendants, free_bus
+from tools.launch_engine.testing import Command, descendants, free_bus, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "launch" / "demo.launch.yaml"
-REPLAY = ROOT / "launch" / "replay.launch.yaml"
 CLIP = "cmu_asfamc/02/02_01.amc"
 """A level walk, 343 frames at 120 Hz (2.9 s), looped."""
 RESUME_S = 2.0
 """The issue's bound: traffic resumes within this long after the launcher's restart."""
 RESTART_LINE = r"restarted {name} \(pid (\d+)\)"
+STARTUP_LIMIT_S = 30.0
+"""How long a restarted node may take to load its code (imports of MuJoCo, scipy and
+numba, the index's trees: seconds on a loaded 2-core host) before it reports "running"."""
 
 
 class Traffic:
@@ -102,12 +109,16 @@ class Traffic:
 
 
 @pytest.fixture
-def demo_graph(data_dir: Path) -> Iterator[tuple[Command, str]]:
-    """The demo graph looping a short clip, with a private bus; killed at the end."""
+def demo_graph(data_dir: Path, matching_db: Path) -> Iterator[tuple[Command, str]]:
+    """The demo graph looping a short clip (its performer excluded from matching), with a
+    private bus and index port, matches flowing; killed at the end."""
     bus = free_bus()
-    with Command("launch", str(DEMO), f"clip:={data_dir / CLIP}", "loop:=true",
-                 "--bus", bus) as launch:
-        launch.wait_for_line(r"launched \d+ node\(s\)", timeout=30)
+    with Command("launch", str(DEMO), f"clip:={data_dir / CLIP}", f"db:={matching_db}",
+                 "exclude_subjects:=cmu02", f"index:=tcp://127.0.0.1:{free_port()}",
+                 "loop:=true", "--bus", bus) as launch:
+        launch.wait_for_line(r"launched 4 node\(s\)", timeout=30)
+        with Subscriber(BusEndpoints.parse(bus), ["/matches"]) as matches:
+            assert matches.receive(timeout_s=STARTUP_LIMIT_S * 3) is not None, launch.stderr
         yield launch, bus
         launch.interrupt()
         assert launch.wait(10) == 0, launch.stderr
@@ -129,10 +140,8 @@ def _pid_of(launch: Command, name: str) -> int:
 
 # the process killed, and the topic whose traffic must resume (carried by that process or,
 # for the bus, by everyone)
-KILLS = [("streamer", "/mocap/pose"), ("estimator", "/features"), ("bus", "/features")]
-STARTUP_LIMIT_S = 20.0
-"""How long a restarted node may take to load its code (imports of MuJoCo, scipy and
-numba: seconds on a loaded 2-core host) before it reports "running"."""
+KILLS = [("streamer", "/mocap/pose"), ("estimator", "/features"), ("index", "/matches"),
+         ("matcher", "/matches"), ("bus", "/matches")]
 
 
 def _restarted(launch: Command, name: str, victim: int, since_line: int) -> tuple[float, int]:
@@ -161,16 +170,29 @@ def _running(watch: StatusWatch, node: str, pid: int, timeout_s: float) -> float
     raise AssertionError(f"{node} (pid {pid}) did not report running in {timeout_s} s")
 
 
+def _recovered(watch: StatusWatch, since: float, timeout_s: float) -> float | None:
+    """When the matcher first reported a healthy (not degraded) heartbeat after ``since``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        arrived, status = watch.arrival.get("/matcher", (0.0, None))
+        if status is not None and arrived > since and not status.detail.startswith("degraded"):
+            return arrived
+        time.sleep(0.01)
+    return None
+
+
 def test_every_process_killed_in_turn_is_restarted_and_traffic_resumes(
         demo_graph: tuple[Command, str]) -> None:
     """Resumption is timed from the restarted process's first "running" heartbeat (its
-    code loaded: the bus has none, so from its restart); the load time is reported."""
+    code loaded: the bus has none, so from its restart); the load time is reported. The
+    matcher goes on publishing while the index is away, so for the index resumption is
+    the matcher's first healthy heartbeat."""
     launch, bus = demo_graph
-    traffic = Traffic(bus, ["/mocap/pose", "/features"])
+    traffic = Traffic(bus, ["/mocap/pose", "/features", "/matches"])
     watch = StatusWatch(bus)
     timings: dict[str, tuple[float, float]] = {}
     try:
-        assert traffic.first_after(0.0, "/features", 60.0) is not None, launch.stderr
+        assert traffic.first_after(0.0, "/matches", 60.0) is not None, launch.stderr
         for name, topic in KILLS:
             victim = _pid_of(launch, name)
             before = len(launch.lines("err"))
@@ -178,7 +200,8 @@ def test_every_process_killed_in_turn_is_restarted_and_traffic_resumes(
             restarted_at, pid = _restarted(launch, name, victim, before)
             up = restarted_at if name == "bus" else _running(watch, f"/{name}", pid,
                                                              STARTUP_LIMIT_S)
-            back = traffic.first_after(up, topic, 10.0)
+            back = (_recovered(watch, up, 10.0) if name == "index"
+                    else traffic.first_after(up, topic, 10.0))
             assert back is not None, f"no {topic} after {name} restarted:\n{launch.stderr}"
             timings[name] = (up - restarted_at, back - up)
     finally:
@@ -187,6 +210,42 @@ def test_every_process_killed_in_turn_is_restarted_and_traffic_resumes(
     print({name: f"loaded in {load:.2f} s, traffic after {resume:.2f} s"
            for name, (load, resume) in timings.items()})
     assert all(resume < RESUME_S for _, resume in timings.values()), timings
+
+
+def test_with_the_index_down_the_matcher_is_degraded_keeps_consuming_and_recovers(
+        demo_graph: tuple[Command, str]) -> None:
+    launch, bus = demo_graph
+    watch = StatusWatch(bus)
+    traffic = Traffic(bus, ["/matches"])
+    index = _pid_of(launch, "index")
+    try:
+        assert _recovered(watch, 0.0, 30.0) is not None, launch.stderr
+        healthy = watch.last["/matcher"]
+        os.kill(index, signal.SIGSTOP)               # down: connected, never answering
+        stopped = time.monotonic()
+        deadline = stopped + 10
+        while not watch.last["/matcher"].detail.startswith("degraded"):
+            assert time.monotonic() < deadline, watch.last["/matcher"]
+            time.sleep(0.05)
+        degraded = watch.last["/matcher"]
+        time.sleep(3.0)
+        later = watch.last["/matcher"]
+        matches_while_down = traffic.count("/matches", since=stopped + 1.0)
+        os.kill(index, signal.SIGCONT)
+        resumed = time.monotonic()
+        back = _recovered(watch, resumed, 10.0)
+    finally:
+        os.kill(index, signal.SIGCONT)
+        traffic.close()
+        watch.close()
+    assert "degraded: index" in degraded.detail
+    assert later.detail.startswith("degraded")
+    assert later.pid == healthy.pid and later.state == "running"      # not hung, not dead
+    assert later.received - degraded.received >= 2 * 30 * 0.8      # still consuming, 30 Hz
+    assert later.dropped == healthy.dropped and later.errors == 0
+    assert matches_while_down >= 10                                  # still publishing
+    assert back is not None and back - resumed < RESUME_S, watch.last["/matcher"]
+    assert _pid_of(launch, "index") == index                         # recovered, no restart
 
 
 PAUSE_S = 8.0
@@ -215,11 +274,26 @@ SLOW_NODE = textwrap.dedent(f"""\
     """)
 
 
+STREAMER_ALONE = textwrap.dedent("""\
+    launch:
+    - arg: {name: clip}
+    - arg: {name: rate}
+    - node:
+        exec: mocap_streamer
+        name: streamer
+        param:
+        - {name: clip, value: $(var clip)}
+        - {name: rate, value: $(var rate)}
+        - {name: loop, value: "true"}
+    """)
+
+
 def test_a_slow_subscriber_never_blocks_the_publisher_and_counts_its_drops(
-        data_dir: Path) -> None:
+        data_dir: Path, tmp_path: Path) -> None:
     rate = 4000.0
     bus = free_bus()
-    with Command("launch", str(REPLAY), f"clip:={data_dir / CLIP}", "loop:=true",
+    (tmp_path / "streamer.launch.yaml").write_text(STREAMER_ALONE)
+    with Command("launch", str(tmp_path / "streamer.launch.yaml"), f"clip:={data_dir / CLIP}",
                  f"rate:={rate}", "--bus", bus) as launch:
         launch.wait_for_line(r"launched 1 node\(s\)", timeout=30)
         watch = StatusWatch(bus)
@@ -294,8 +368,15 @@ def test_malformed_frames_on_every_topic_are_counted_and_never_fatal(
     intruder.connect(endpoints.publish)
     try:
         assert traffic.first_after(0.0, "/features", 60.0) is not None, launch.stderr
+        for echo in echoes.values():                # each echo is connected and printing
+            echo.wait_for_line(r"^---$", timeout=60, stream="out")
         time.sleep(0.5)                             # the intruder's connection is up
+        deadline = time.monotonic() + 10
+        while not {"/estimator", "/matcher"} <= watch.last.keys():
+            assert time.monotonic() < deadline, watch.last
+            time.sleep(0.05)
         estimator_before = watch.last["/estimator"]
+        matcher_before = watch.last["/matcher"]
         for _ in range(2):
             for topic in TOPICS:
                 for frames in _malformed_frames(topic):
@@ -305,8 +386,9 @@ def test_malformed_frames_on_every_topic_are_counted_and_never_fatal(
         assert traffic.first_after(injected + 1.5, "/features", 10.0) is not None
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
-            estimator = watch.last["/estimator"]
-            if estimator.malformed - estimator_before.malformed >= 12:
+            estimator, matcher = watch.last["/estimator"], watch.last["/matcher"]
+            if (estimator.malformed - estimator_before.malformed >= 12
+                    and matcher.malformed - matcher_before.malformed >= 6):
                 break
             time.sleep(0.1)
         for echo in echoes.values():
@@ -326,4 +408,7 @@ def test_malformed_frames_on_every_topic_are_counted_and_never_fatal(
     assert estimator.pid == estimator_before.pid            # never restarted
     assert estimator.malformed - estimator_before.malformed == 12   # 6 skeleton + 6 pose
     assert estimator.errors == 0
+    assert matcher.pid == matcher_before.pid
+    assert matcher.malformed - matcher_before.malformed == 6             # 6 on /features
+    assert matcher.errors == 0
     assert "Traceback" not in launch.stderr
