@@ -1,7 +1,8 @@
 """Live input through ``launch/live.launch.yaml``: a test process plays mocap software,
 serving a real 120 Hz clip as a ``tcp-bvh`` broadcast in real time (the HIERARCHY, then
 one motion line every 1/120 s), and the graph follows it live: every frame becomes a
-pose as it is sent, and features come out at 30 Hz while the performance goes on."""
+pose as it is sent, features come out at 30 Hz and matches every 3 feature frames while
+the performance goes on (its performer, CMU subject 10, is not in the database)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,9 @@ import numpy as np
 from nodes.mocap_streamer import load_clip
 from protocol.bus import MalformedMessage, Received, Subscriber
 from protocol.endpoints import BusEndpoints
-from protocol.messages import Features, Pose
+from protocol.messages import Features, Match, Pose
 from tests.integration.conftest import StatusWatch
-from tools.launch_engine.testing import Command, free_bus
+from tools.launch_engine.testing import Command, free_bus, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 LIVE = ROOT / "launch" / "live.launch.yaml"
@@ -77,7 +78,8 @@ class LiveBroadcaster:
         self.server.close()
 
 
-def test_a_live_120hz_broadcast_is_followed_frame_by_frame(data_dir: Path) -> None:
+def test_a_live_120hz_broadcast_is_followed_and_matched_frame_by_frame(
+        data_dir: Path, matching_db: Path) -> None:
     clip = load_clip(data_dir / CLIP)
     assert clip.rate_hz == RATE_HZ
     broadcaster = LiveBroadcaster((data_dir / CLIP).read_text(encoding="latin-1"))
@@ -85,15 +87,18 @@ def test_a_live_120hz_broadcast_is_followed_frame_by_frame(data_dir: Path) -> No
     bus = free_bus()
     arrivals: list[tuple[float, Received]] = []
     watch = StatusWatch(bus)
-    with Subscriber(BusEndpoints.parse(bus), ["/mocap/pose", "/features"]) as subscriber, \
-            Command("launch", str(LIVE), f"port:={broadcaster.port}", "reconnect_s:=0.2",
+    with Subscriber(BusEndpoints.parse(bus), ["/mocap/pose", "/features", "/matches"]
+                    ) as subscriber, \
+            Command("launch", str(LIVE), f"db:={matching_db}", f"port:={broadcaster.port}",
+                    "reconnect_s:=0.2", f"index:=tcp://127.0.0.1:{free_port()}",
                     "--bus", bus) as launch:
         try:
             launch.wait_for_line(r"\[streamer\].*connected to tcp://", timeout=60)
             deadline = time.monotonic() + 60
-            while not _running(watch, "/estimator") and time.monotonic() < deadline:
+            graph = ("/estimator", "/index", "/matcher")
+            while not all(_running(watch, n) for n in graph) and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert _running(watch, "/estimator"), launch.stderr
+            assert all(_running(watch, n) for n in graph), launch.stderr
             time.sleep(0.3)                           # its subscriptions reach the bus
             broadcaster.go.set()
             deadline = time.monotonic() + 60
@@ -106,7 +111,7 @@ def test_a_live_120hz_broadcast_is_followed_frame_by_frame(data_dir: Path) -> No
                 if got is not None:
                     arrivals.append((time.monotonic(), got))
                     poses += isinstance(got.message, Pose)
-            end = time.monotonic() + 1.0             # the features of the last frames
+            end = time.monotonic() + 1.5             # the features and matches of the end
             while time.monotonic() < end:
                 got = subscriber.receive(0.1)
                 if got is not None:
@@ -133,3 +138,11 @@ def test_a_live_120hz_broadcast_is_followed_frame_by_frame(data_dir: Path) -> No
     assert all(np.isfinite(f.torques).all() for _, f in features)
     during = [t for t, _ in features if t < broadcaster.sent_at[-1]]
     assert len(during) >= 0.8 * len(features)            # computed while the performer moves
+    matches = [(t, r) for t, r in arrivals if isinstance(r.message, Match)]
+    assert len(matches) >= 0.8 * len(features) / 3
+    assert all(r.message.clip == poses_in[0][1].clip for _, r in matches)
+    assert any(r.message.motions for _, r in matches)
+    end_to_end_s = [(r.header.stamp_ns - r.message.pose_stamp_ns) / 1e9 for _, r in matches]
+    assert 0 < np.median(end_to_end_s) < 0.5             # pose published -> match published
+    live = [t for t, _ in matches if t < broadcaster.sent_at[-1]]
+    assert len(live) >= 0.7 * len(matches)                # matched while it happens
