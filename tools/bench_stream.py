@@ -219,8 +219,16 @@ def _running(seen: Observed, names: list[str]) -> bool:
                for name in names)
 
 
-def _delta(after: dict[str, Status], before: dict[str, Status], node: str, what: str) -> int:
-    return int(getattr(after[node], what)) - int(getattr(before[node], what))
+def _rate(after: dict[str, Status], before: dict[str, Status], node: str, what: str) -> float:
+    """Per second of ``node``'s own clock (its heartbeats' uptimes) between two heartbeats."""
+    span = after[node].uptime_s - before[node].uptime_s
+    change = int(getattr(after[node], what)) - int(getattr(before[node], what))
+    return change / span if span > 0 else 0.0
+
+
+def _lost(after: dict[str, Status], before: dict[str, Status], node: str) -> int:
+    return sum(int(getattr(after[node], what)) - int(getattr(before[node], what))
+               for what in ("dropped", "malformed"))
 
 
 def run_phase(bus: str, args: argparse.Namespace, clip: Path, db: Path, index: str,
@@ -248,32 +256,31 @@ def run_phase(bus: str, args: argparse.Namespace, clip: Path, db: Path, index: s
         before = dict(seen.status)
         start = time.monotonic()
         _watch(sub, seen, start + args.seconds, measuring=True)
-        _watch(sub, seen, time.monotonic() + 1.1, measuring=False)     # their heartbeats
         after = dict(seen.status)
-        elapsed = time.monotonic() - start
         launch.interrupt()
         launch.wait(30)
     per_stream = []
     for ns in spaces:
-        poses = _delta(after, before, f"{ns}/streamer", "sent")
-        features = _delta(after, before, f"{ns}/estimator", "sent")
-        taken = {stage: _delta(after, before, f"{ns}/{stage}", "received")
-                 for stage in ("estimator", "matcher")}
-        lost = sum(_delta(after, before, f"{ns}/{stage}", what)
-                   for stage in ("estimator", "matcher") for what in ("dropped", "malformed"))
-        matches = seen.matches.get(ns, 0)
-        kept_up = (lost == 0 and taken["estimator"] >= 0.98 * poses - 2 * rate_hz
-                   and taken["matcher"] >= 0.98 * features - 30
-                   and matches >= 0.9 * features / HOP - 2
-                   and seen.last_match_s.get(ns, 0.0) > start + elapsed - 1.0)
-        per_stream.append({"stream": ns, "poses_per_s": round(poses / elapsed, 1),
-                           "features_per_s": round(features / elapsed, 1),
-                           "matches_per_s": round(matches / elapsed, 2), "lost": lost,
+        poses = _rate(after, before, f"{ns}/streamer", "sent")
+        taken = _rate(after, before, f"{ns}/estimator", "received")
+        features = _rate(after, before, f"{ns}/estimator", "sent")
+        matched = _rate(after, before, f"{ns}/matcher", "received")
+        matches = seen.matches.get(ns, 0) / args.seconds
+        lost = _lost(after, before, f"{ns}/estimator") + _lost(after, before, f"{ns}/matcher")
+        kept_up = (lost == 0 and taken >= 0.95 * poses and matched >= 0.95 * features
+                   and matches >= 0.9 * features / HOP
+                   and seen.last_match_s.get(ns, 0.0) > start + args.seconds - 1.0)
+        per_stream.append({"stream": ns, "poses_per_s": round(poses, 1),
+                           "estimator_took_per_s": round(taken, 1),
+                           "features_per_s": round(features, 1),
+                           "matcher_took_per_s": round(matched, 1),
+                           "matches_per_s": round(matches, 2), "lost": lost,
+                           "matcher_detail": after[f"{ns}/matcher"].detail,
                            "without_drops": bool(kept_up)})
     latencies = np.array(seen.latencies_ms)
     return {
-        "streams": streams, "pose_rate_hz": rate_hz if speed else "max", "seconds":
-        round(elapsed, 2), "matches": int(latencies.size),
+        "streams": streams, "pose_rate_hz": rate_hz if speed else "max",
+        "seconds": args.seconds, "matches": int(latencies.size),
         "latency_ms": ({"p50": round(float(np.percentile(latencies, 50)), 3),
                         "p99": round(float(np.percentile(latencies, 99)), 3),
                         "max": round(float(latencies.max()), 3)} if latencies.size else None),
