@@ -18,7 +18,7 @@ from tools.launch_engine import LaunchError, load
 from tools.launch_engine.limits import MAX_FILE_BYTES
 
 ROOT = Path(__file__).resolve().parents[4]
-PACKAGES = {"mocap_streamer", "torque_estimator"}
+PACKAGES = {"mocap_streamer", "torque_estimator", "index_server", "motion_matcher"}
 FAST_CASES = 300
 FUZZ_SLOW_CASES = 10_000
 CASE_SECONDS = 5.0
@@ -43,6 +43,14 @@ def _seeds() -> list[bytes]:
     texts = [path.read_text(encoding="utf-8") for path in files]
     texts += [example, _ALIASES, _RECURSIVE, _DEEP]
     return [text.encode("utf-8") for text in texts]
+
+
+def _arguments(data: bytes) -> dict[str, str]:
+    """Values for the required arguments of the launch files here that ``data`` declares
+    (an argument a file does not declare is refused)."""
+    given = {"clip": "a.amc", "db": "/db"}
+    return {name: value for name, value in given.items()
+            if re.search(rb"name: " + name.encode() + rb"\b", data)}
 
 
 def _mutate(data: bytes, rng: random.Random) -> bytes:
@@ -83,7 +91,7 @@ def _run(cases: int, tmp_path: Path) -> None:
         target.write_bytes(data)
         started = time.monotonic()
         try:
-            load(target, arguments={"clip": "a.amc"}, environ=environ, packages=PACKAGES)
+            load(target, arguments=_arguments(data), environ=environ, packages=PACKAGES)
             resolved += 1
         except LaunchError as error:
             refused += 1
