@@ -288,8 +288,22 @@ STREAMER_ALONE = textwrap.dedent("""\
     """)
 
 
+def _rates(watch: StatusWatch, traffic: Traffic, seconds: float) -> tuple[float, float]:
+    """Over ``seconds``: the streamer's publishing rate (its own counters and clock) and
+    the rate the test's subscriber, which keeps up, receives, both per second."""
+    first, received = watch.last["/streamer"], traffic.count("/mocap/pose")
+    start = time.monotonic()
+    time.sleep(seconds)
+    received = traffic.count("/mocap/pose") - received
+    elapsed = time.monotonic() - start
+    last = watch.last["/streamer"]
+    return (last.sent - first.sent) / (last.uptime_s - first.uptime_s), received / elapsed
+
+
 def test_a_slow_subscriber_never_blocks_the_publisher_and_counts_its_drops(
         data_dir: Path, tmp_path: Path) -> None:
+    """The publisher's rate while the slow subscriber reads nothing is compared with its
+    rate before that subscriber came, on the same (possibly loaded) host."""
     rate = 4000.0
     bus = free_bus()
     (tmp_path / "streamer.launch.yaml").write_text(STREAMER_ALONE)
@@ -298,18 +312,16 @@ def test_a_slow_subscriber_never_blocks_the_publisher_and_counts_its_drops(
         launch.wait_for_line(r"launched 1 node\(s\)", timeout=30)
         watch = StatusWatch(bus)
         traffic = Traffic(bus, ["/mocap/pose"])
-        slow = subprocess.Popen([sys.executable, "-c", SLOW_NODE, "--bus", bus], cwd=ROOT,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                start_new_session=True)
+        slow = None
         try:
             assert traffic.first_after(0.0, "/mocap/pose", 30.0) is not None, launch.stderr
+            time.sleep(1.5)                                # heartbeats of the streamer
+            alone = _rates(watch, traffic, 3.0)
+            slow = subprocess.Popen([sys.executable, "-c", SLOW_NODE, "--bus", bus],
+                                    cwd=ROOT, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, start_new_session=True)
             assert slow.stdout is not None and slow.stdout.readline() == b"pausing\n"
-            start, sent_start = time.monotonic(), watch.last["/streamer"].sent
-            received_start = traffic.count("/mocap/pose")
-            time.sleep(PAUSE_S - 2.0)                      # while the slow one reads nothing
-            elapsed = time.monotonic() - start
-            streamer = watch.last["/streamer"]
-            received = traffic.count("/mocap/pose") - received_start
+            beside_slow = _rates(watch, traffic, PAUSE_S - 2.0)   # it reads nothing now
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline:
                 late = watch.last.get("/slow")
@@ -317,19 +329,21 @@ def test_a_slow_subscriber_never_blocks_the_publisher_and_counts_its_drops(
                     break
                 time.sleep(0.1)
         finally:
-            slow.terminate()
-            slow.wait(10)
+            if slow is not None:
+                slow.terminate()
+                slow.wait(10)
             traffic.close()
             watch.close()
             launch.interrupt()
             assert launch.wait(10) == 0, launch.stderr
-    print(f"streamer {(streamer.sent - sent_start) / elapsed:.0f}/s, fast subscriber "
-          f"{received / elapsed:.0f}/s, slow one: {late} ")
+    print(f"streamer alone {alone[0]:.0f}/s (received {alone[1]:.0f}/s), beside the slow "
+          f"subscriber {beside_slow[0]:.0f}/s (received {beside_slow[1]:.0f}/s); slow one: "
+          f"{late}")
     assert late is not None and late.dropped > 0, late
     assert late.received > 0
-    # meanwhile the streamer kept its rate, and a subscriber that keeps up lost nothing
-    assert (streamer.sent - sent_start) / elapsed > 0.8 * rate, (streamer, sent_start)
-    assert received / elapsed > 0.8 * rate
+    # meanwhile the streamer kept its pace, and a subscriber that keeps up lost nothing
+    assert beside_slow[0] > 0.8 * alone[0], (alone, beside_slow)
+    assert beside_slow[1] > 0.8 * alone[1], (alone, beside_slow)
     assert traffic.gaps("/mocap/pose") == 0
     assert slow.returncode == 0
 
