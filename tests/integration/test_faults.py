@@ -33,6 +33,7 @@ from protocol.bus import MalformedMessage, Subscriber
 from protocol.codec import encode, topic_prefix
 from protocol.endpoints import BusEndpoints
 from protocol.messages import Pose, Status
+from protocol.node import HEARTBEAT_S
 from tests.integration.conftest import StatusWatch
 from tools.launch_engine.testing import Command, descendants, free_bus, free_port
 
@@ -209,7 +210,9 @@ def test_every_process_killed_in_turn_is_restarted_and_traffic_resumes(
         traffic.close()
     print({name: f"loaded in {load:.2f} s, traffic after {resume:.2f} s"
            for name, (load, resume) in timings.items()})
-    assert all(resume < RESUME_S for _, resume in timings.values()), timings
+    # the index's recovery is seen through the matcher's heartbeat, up to a period late
+    assert all(resume < RESUME_S + (HEARTBEAT_S if name == "index" else 0.0)
+               for name, (_, resume) in timings.items()), timings
 
 
 def test_with_the_index_down_the_matcher_is_degraded_keeps_consuming_and_recovers(
