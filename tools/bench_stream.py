@@ -243,6 +243,7 @@ def run_phase(bus: str, args: argparse.Namespace, clip: Path, db: Path, index: s
     seen = Observed()
     label = f"{streams} stream(s) at " + (f"{rate_hz:g} Hz" if speed else "full speed")
     print(f"bench stream: {label}", file=sys.stderr)
+    phase_start = time.monotonic()
     with Subscriber(BusEndpoints.parse(bus), topics) as sub, \
             Command("launch", str(path), "--no-bus", "--bus", bus) as launch:
         deadline = time.monotonic() + READY_TIMEOUT_S
@@ -259,6 +260,7 @@ def run_phase(bus: str, args: argparse.Namespace, clip: Path, db: Path, index: s
         after = dict(seen.status)
         launch.interrupt()
         launch.wait(30)
+    print(f"bench stream: {label}: {time.monotonic() - phase_start:.0f} s", file=sys.stderr)
     per_stream = []
     for ns in spaces:
         poses = _rate(after, before, f"{ns}/streamer", "sent")
@@ -334,6 +336,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     started = time.monotonic()
     grown = grown_database(source, motion.subject, args.frames, args.seed)
+    print(f"bench stream: database of {grown.rows:,} frames ready after "
+          f"{time.monotonic() - started:.0f} s", file=sys.stderr)
     bus = free_bus()
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     report: dict[str, Any] = {
@@ -351,6 +355,8 @@ def main(args: argparse.Namespace) -> int:
         try:
             bus_process.wait_for_line(r'"publish"', timeout=30)
             _wait_for_index(endpoint, sets[0], index)
+            print(f"bench stream: the index answers after {time.monotonic() - started:.0f} s",
+                  file=sys.stderr)
 
             def phase(streams: int, rate_hz: float, speed: float = 1.0) -> dict[str, Any]:
                 return run_phase(bus, args, clip, grown.path, endpoint, streams, rate_hz,

@@ -128,7 +128,8 @@ def _database(args: argparse.Namespace, data: Path) -> Database:
         print(f"demo: building the database of {data} into {folder} (reused when up to date)",
               file=sys.stderr)
         built = subprocess.run([sys.executable, "-m", "tools.cli", "db", "build", str(data),
-                                "-o", str(folder), "--filter", DB_FILTER], check=False)
+                                "-o", str(folder), "--filter", DB_FILTER],
+                               stdout=sys.stderr, check=False)
         if built.returncode != 0:
             raise DemoError(f"`torquematch db build {data}` failed (exit {built.returncode})")
     try:
@@ -297,7 +298,9 @@ def _figure(tally: Tally, clip: Path, data: Path, db: Database, out: Path) -> st
     best = tally.best
     if best is None:
         return None
-    motion = next(m for m in db.motions if m.name == best.motions[0])
+    motion = next((m for m in db.motions if m.name == best.motions[0]), None)
+    if motion is None:
+        return None
     first, last = (int(v) for v in best.spans[0])
     rate = motion.rate_hz
     db_frames = np.linspace(first, last, FIGURE_INSTANTS)
