@@ -55,7 +55,10 @@ DEFAULT_FEATURES = "T10+P15"
 HOP = 3
 """Feature frames between matches (the matcher's ``hop``)."""
 READY_TIMEOUT_S = 300.0
-"""How long the graph may take to load (MuJoCo, numba, the index) before streaming."""
+"""How long a phase's graph may take to load (MuJoCo, numba) before streaming."""
+INDEX_TIMEOUT_S = 3600.0
+"""How long the index server may take to build its indexes (HNSW over a million frames:
+minutes)."""
 TARGETS = {"p99_latency_ms_at_120hz": 15.0, "concurrent_30hz_streams": 8}
 FIRST_RAMP_HZ = 120.0
 MAX_RAMP_HZ = 10_000.0
@@ -301,7 +304,7 @@ def _index_server(db: Path, endpoint: str, bus: str, sets: list[str],
 
 def _wait_for_index(endpoint: str, feature_set: str, server: Command) -> None:
     """Until the server answers (it builds its indexes first)."""
-    deadline = time.monotonic() + READY_TIMEOUT_S
+    deadline = time.monotonic() + INDEX_TIMEOUT_S
     with IndexClient([endpoint], timeout_s=1.0) as client:
         while True:
             try:
@@ -354,6 +357,8 @@ def main(args: argparse.Namespace) -> int:
             _index_server(grown.path, endpoint, bus, sets, args) as index:
         try:
             bus_process.wait_for_line(r'"publish"', timeout=30)
+            print(f"bench stream: the index server builds its {args.mode} indexes of "
+                  f"{', '.join(sets)}", file=sys.stderr)
             _wait_for_index(endpoint, sets[0], index)
             print(f"bench stream: the index answers after {time.monotonic() - started:.0f} s",
                   file=sys.stderr)
