@@ -22,7 +22,7 @@ from tools.launch_engine.limits import (
     MAX_YAML_DEPTH,
 )
 
-PACKAGES = {"mocap_streamer", "torque_estimator"}
+PACKAGES = {"mocap_streamer", "torque_estimator", "index_server", "motion_matcher"}
 ROOT = Path(__file__).resolve().parents[4]
 
 
@@ -186,9 +186,10 @@ def test_the_readme_example_is_valid_and_group_children_follow_ros2() -> None:
     example = readme.split("The dialect:\n\n```yaml\n", 1)[1].split("```", 1)[0]
     graph = loads(example, file=str(ROOT / "launch" / "example.launch.yaml"),
                   arguments={"clip": "a.amc"}, environ={"HOME": "/h"}, packages=PACKAGES)
-    studio, replayed = graph.nodes
+    studio, replayed, *matching = graph.nodes
     assert studio.full_name == "/studio/streamer"
     assert replayed.full_name == "/b/streamer"
+    assert [node.full_name for node in matching] == ["/b/estimator", "/b/index", "/b/matcher"]
     assert ("clip", "/h/clips/walk.bvh") in replayed.params
     (problem,) = _problems("""\
         launch:
