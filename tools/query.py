@@ -1,10 +1,12 @@
-"""``torquematch query CLIP --db DB``: the database motions ranked by the paper's distance.
+"""``torquematch query CLIP --db DB``: the database motions most similar to a clip.
 
 The clip's features are computed like the database's (rate, filter, body and cut-off from
 its manifest); for every query frame the k nearest database poses (exact index) give the
-candidate motions, each candidate is aligned by subsequence DTW and scored by ``S`` with
-CCA (or ``--spatial none``), and the motions are printed best first. The query's own file
-is left out when it is in the database. `Retrieval` is the engine `tools.eval` shares.
+candidate motions, which are ranked by plain whole-clip DTW (``--distance dtw``, the
+default, the best measured) or aligned by subsequence DTW and scored by the paper's ``S``
+with CCA or without (``--distance s``, ``--spatial``), and printed best first. The query's
+own file is left out when it is in the database. `Retrieval` is the engine `tools.eval`
+shares.
 """
 
 from __future__ import annotations
@@ -23,7 +25,13 @@ from nodes.index_server.database import Database, DatabaseError, open_database, 
 from nodes.index_server.index import FeatureIndex
 from nodes.motion_matcher.candidates import Candidate, candidate_motions
 from nodes.motion_matcher.dtw import Alignment
-from nodes.motion_matcher.featureset import SCALINGS, FeatureSpec, parse_feature_spec
+from nodes.motion_matcher.featureset import (
+    SCALINGS,
+    FeatureSpec,
+    parse_feature_spec,
+    robust_statistics,
+    robust_transform,
+)
 from nodes.motion_matcher.ranking import (
     ALIGNMENTS,
     Ranked,
@@ -39,7 +47,7 @@ from tools.arguments import non_negative_float, positive_int
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_FEATURES = "T10+P15"
+DEFAULT_FEATURES = "P30"
 DEFAULT_DISTANCE = "dtw"
 DEFAULT_K = 16
 DEFAULT_CAP = 64
@@ -91,8 +99,10 @@ class Retrieval:
 
     def __init__(self, db: Database, spec: FeatureSpec) -> None:
         self.db, self.spec = db, spec
-        self.features = spec.combine({p.name: transform(db.features[p.name],
-                                                        db.scales[p.name], p.scaling)
+        self._robust = {p.name: robust_statistics(db.features[p.name]) for p in spec.parts
+                        if p.scaling == "robust"}
+        self.features = spec.combine({p.name: self._scaled(p.name, p.scaling,
+                                                           db.features[p.name])
                                       for p in spec.parts})
         motions = db.row_motion
         self.index = FeatureIndex(self.features.astype(np.float32),
@@ -100,10 +110,17 @@ class Retrieval:
                                   db.motion_subject[motions], mode="exact")
         self._subject = {s: i for i, s in enumerate(db.subjects)}
 
+    def _scaled(self, name: str, scaling: str, x: np.ndarray) -> np.ndarray:
+        """Raw set ``name`` ``(n, D_p)`` scaled; ``robust`` by the database's statistics
+        computed at load, the others by the manifest's (`database.transform`)."""
+        if scaling == "robust":
+            return robust_transform(x, *self._robust[name])
+        return transform(x, self.db.scales[name], scaling)
+
     def scale(self, raw: Mapping[str, np.ndarray]) -> np.ndarray:
         """A clip's raw feature sets (``name -> (n, D_p)``) in this space, ``(n, D)``."""
-        return self.spec.combine({p.name: transform(raw[p.name], self.db.scales[p.name],
-                                                    p.scaling) for p in self.spec.parts})
+        return self.spec.combine({p.name: self._scaled(p.name, p.scaling, raw[p.name])
+                                  for p in self.spec.parts})
 
     def motion_features(self, motion: int) -> np.ndarray:
         """Features of database motion ``motion`` in this space, ``(frames, D)``."""
@@ -193,7 +210,7 @@ def own_motion(clip: Path, db: Database) -> int | None:
 def feature_spec_type(text: str) -> FeatureSpec:
     """argparse type: a feature specification (`featureset` grammar)."""
     try:
-        return parse_feature_spec(text)
+        return parse_feature_spec(text, offline=True)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
 
@@ -248,7 +265,7 @@ def options_from(args: argparse.Namespace) -> QueryOptions:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        spec = parse_feature_spec(args.features, scaling=args.scaling)
+        spec = parse_feature_spec(args.features, scaling=args.scaling, offline=True)
         options = options_from(args)
     except ValueError as error:
         logger.error("--features/options: %s", error)
