@@ -13,6 +13,8 @@ BENCHES: dict[str, tuple[str, str]] = {
             "paper"),
     "match": ("tools.bench_match", "the motion matcher's processing time per frame, "
               "streaming a held-out performer against the grown database"),
+    "stream": ("tools.bench_stream", "end-to-end latency, sustained pose rate and concurrent "
+               "streams of the whole graph"),
 }
 
 
