@@ -201,9 +201,12 @@ class Tally:
     latencies_ms: list[float] = field(default_factory=list)
     latest: Match | None = None     # the latest with candidates
     stream_s: float = 0.0           # stream time of the latest match, s
-    best: Match | None = None
     top_labels: Counter[str] = field(default_factory=Counter)
     status: dict[str, Status] = field(default_factory=dict)
+    database_rate_hz: float = 30.0  # frame rate of the database motions (Match.spans)
+    closest: dict[str, Match] = field(default_factory=dict)
+    """Per top label, its closest top match whose database stretch fits in the stream so far
+    (a picture of it needs the query's poses of that stretch)."""
 
     def add_match(self, match: Match, stamp_ns: int) -> None:
         self.matches += 1
@@ -212,9 +215,24 @@ class Tally:
             self.latencies_ms.append((stamp_ns - match.pose_stamp_ns) / 1e6)
         if match.motions:
             self.latest = match
-            self.top_labels[match.labels[0] or "?"] += 1
-            if self.best is None or float(match.scores[0]) < float(self.best.scores[0]):
-                self.best = match
+            label = match.labels[0] or "?"
+            self.top_labels[label] += 1
+            first, last = (int(v) for v in match.spans[0])
+            fits = match.time_ns / 1e9 >= (last - first) / self.database_rate_hz
+            held = self.closest.get(label)
+            if fits and (held is None or float(match.scores[0]) < float(held.scores[0])):
+                self.closest[label] = match
+
+    @property
+    def best(self) -> Match | None:
+        """The run's best match: the closest of the most frequent top label (of any label
+        when that one has none that fits the stream)."""
+        if not self.closest:
+            return None
+        verdict = self.top_labels.most_common(1)[0][0]
+        if verdict in self.closest:
+            return self.closest[verdict]
+        return min(self.closest.values(), key=lambda m: float(m.scores[0]))
 
     @property
     def dropped(self) -> int:
@@ -236,10 +254,11 @@ def _row(tally: Tally, since_latency: int) -> str:
     return f"{tally.stream_s:6.1f} {latency} {tally.dropped:5d}  {shown}"
 
 
-def _follow(sub: Subscriber, graph: subprocess.Popen[bytes], loop: bool) -> Tally:
+def _follow(sub: Subscriber, graph: subprocess.Popen[bytes], loop: bool,
+            database_rate_hz: float) -> Tally:
     """Receive until the clip is over (or Ctrl-C); a row at most every `ROW_EVERY_S`
     when there are new matches."""
-    tally = Tally()
+    tally = Tally(database_rate_hz=database_rate_hz)
     start = last_row = time.monotonic()
     since_latency = shown = 0
     with contextlib.suppress(KeyboardInterrupt):
@@ -369,7 +388,8 @@ def main(args: argparse.Namespace) -> int:
         graph = subprocess.Popen(command, stdout=sys.stderr, start_new_session=True)
         try:
             print(HEADER, flush=True)
-            tally = _follow(sub, graph, args.loop)
+            rate = db.motions[0].rate_hz if db.motions else 30.0
+            tally = _follow(sub, graph, args.loop, rate)
         except DemoError as error:
             print(f"torquematch demo: {error}", file=sys.stderr)
             return 1

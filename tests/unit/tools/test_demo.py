@@ -87,6 +87,21 @@ def test_the_tally_keeps_the_best_match_and_counts_drops() -> None:
     assert summary["top_labels"] == {"walking": 3} and summary["matches"] == 4
 
 
+def test_the_best_match_fits_the_stream_and_has_the_most_frequent_label() -> None:
+    tally = Tally(database_rate_hz=30.0)
+    tally.add_match(_match(0.5, [0.1], ["s1"]), stamp_ns=1_004_000_000)  # 37 frames > 0.5 s
+    assert tally.best is None
+    for time_s, score in ((2.0, 0.6), (2.5, 0.4), (3.0, 0.5)):
+        tally.add_match(_match(time_s, [score], ["s1"]), stamp_ns=1_004_000_000)
+    other = _match(3.5, [0.2], ["s2"])
+    other = dataclasses.replace(other, labels=("running",))
+    tally.add_match(other, stamp_ns=1_004_000_000)
+    assert tally.best is not None and tally.best.time_ns == 2_500_000_000  # walking, 4 to 1
+    for time_s in (4.0, 4.5, 5.0, 5.5):
+        tally.add_match(dataclasses.replace(other, time_ns=int(time_s * 1e9)), stamp_ns=1)
+    assert tally.best is not None and tally.best.labels[0] == "running"
+
+
 def test_a_row_before_any_candidate_says_so() -> None:
     tally = Tally()
     tally.add_match(_match(0.4, [], []), stamp_ns=1_030_000_000)
