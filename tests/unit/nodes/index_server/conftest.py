@@ -1,5 +1,6 @@
 """A small synthetic database (no mocap data needed): motions of smooth random walks in
-every feature set, four subjects, written with the real writer."""
+every feature set, four subjects, written with the real writer; and the comparison of a
+kNN answer with the brute-force reference."""
 
 from __future__ import annotations
 
@@ -47,3 +48,25 @@ def synthetic_db(tmp_path_factory: pytest.TempPathFactory) -> Database:
     """23 motions of 40-260 frames (2,988 rows), subjects s0..s3."""
     lengths = [int(40 + (i * 37) % 221) for i in range(23)]
     return write_synthetic(tmp_path_factory.mktemp("db") / "synthetic", lengths)
+
+
+def assert_same_answer(got: tuple[np.ndarray, np.ndarray],
+                       want: tuple[np.ndarray, np.ndarray]) -> None:
+    """Distances to 1e-5 relative; rows equal except among tied distances. ``want`` has
+    one neighbour more than ``got``, to see ties across the k-th place."""
+    gd, gr = got
+    k = gd.shape[1]
+    wd, wr = want[0][:, :k], want[1][:, :k]
+    assert gd.shape == wd.shape and gr.shape == wr.shape
+    finite = np.isfinite(wd)
+    assert np.array_equal(np.isfinite(gd), finite)
+    np.testing.assert_allclose(gd[finite], wd[finite], rtol=1e-5, atol=1e-6)
+    assert np.array_equal(gr[~finite], wr[~finite])
+    gap = np.diff(want[0], axis=1)
+    tol = 1e-5 * np.maximum(want[0][:, 1:], 1e-6)
+    tied = np.zeros_like(want[0], dtype=bool)
+    tied[:, 1:] |= gap <= tol
+    tied[:, :-1] |= gap <= tol
+    distinct = finite & ~tied[:, :k]
+    assert np.array_equal(gr[distinct], wr[distinct])
+    assert distinct.mean() > 0.95      # not vacuous (blended queries make some exact ties)

@@ -1,0 +1,53 @@
+"""The bounded max-heap of the compiled kNN kernels (`kdtree`, `ivf`): the ``k`` best
+candidates so far, the worst at the root, then ranked into the answer."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, inline="always")
+def clear(heap_d: np.ndarray, heap_i: np.ndarray) -> None:
+    for j in range(heap_d.shape[0]):
+        heap_d[j] = np.inf
+        heap_i[j] = -1
+
+
+@numba.njit(cache=True, inline="always")
+def push(heap_d: np.ndarray, heap_i: np.ndarray, distance: float, item: int) -> None:
+    """Put ``item`` in place of the worst candidate when ``distance`` is smaller (the caller
+    checks ``distance < heap_d[0]`` first, the common refusal, to skip the call)."""
+    k = heap_d.shape[0]
+    heap_d[0] = distance
+    heap_i[0] = item
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= k:
+            return
+        big = left
+        if left + 1 < k and heap_d[left + 1] > heap_d[left]:
+            big = left + 1
+        if heap_d[big] <= heap_d[i]:
+            return
+        heap_d[i], heap_d[big] = heap_d[big], heap_d[i]
+        heap_i[i], heap_i[big] = heap_i[big], heap_i[i]
+        i = big
+
+
+@numba.njit(cache=True)
+def finish(heap_d: np.ndarray, heap_i: np.ndarray, order: np.ndarray, rows: np.ndarray,
+           out_d: np.ndarray, out_r: np.ndarray) -> None:
+    """Heap of squared distances and positions -> ``out_d (k,)`` ascending distances
+    (float32, ``inf`` missing) and ``out_r (k,)`` global rows ``rows[order[position]]``
+    (-1 missing)."""
+    ranked = np.argsort(heap_d)
+    for j in range(heap_d.shape[0]):
+        p = heap_i[ranked[j]]
+        if p < 0:
+            out_d[j] = np.inf
+            out_r[j] = -1
+        else:
+            out_d[j] = np.sqrt(heap_d[ranked[j]])
+            out_r[j] = rows[order[p]]

@@ -1,0 +1,195 @@
+"""An inverted-file index (IVF) for fast, approximate kNN in 10-30 dimensions, compiled
+with numba.
+
+The points are clustered by k-means (faiss, on a sample) into ``cells``; each point is
+stored with the cell of its nearest centroid, cells contiguous. A query ranks the centroids
+and scans the points of its ``probes`` nearest cells: recall rises smoothly with
+``probes`` (all cells: exact), and building takes seconds where a graph index takes
+minutes. One compiled call per batch keeps a single query's cost the scan, not the call.
+An optional ``keep`` mask (cell order) leaves points out of the answer.
+
+Glossary: *position* is a point's place in cell order, ``order[position]`` its index in
+the points given to `InvertedFile`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import prange
+
+from . import heap
+
+TRAINING_POINTS_PER_CELL = 40
+"""k-means sees at most this many sampled points per cell (faiss's own default ceiling is
+256; 40 keeps training to seconds at a million points)."""
+DEFAULT_PROBES = 16
+
+
+def default_cells(points: int) -> int:
+    """About 4·sqrt(M) cells for M points, a few hundred points a cell; at most M / 39, the
+    fewest points a cell k-means wants (at least 1)."""
+    return max(1, min(round(4 * math.sqrt(points)), points // 39))
+
+
+@numba.njit(cache=True, fastmath=True)
+def _search(q: np.ndarray, centroids_t: np.ndarray, offsets: np.ndarray, columns: np.ndarray,
+            keep: np.ndarray, scratch: np.ndarray, cell_d: np.ndarray, cell_i: np.ndarray,
+            heap_d: np.ndarray, heap_i: np.ndarray) -> None:
+    """The nearest positions to ``q (D,)`` among the ``len(cell_d)`` nearest cells into the
+    max heaps ``heap_d``/``heap_i`` (squared distances, positions; ``inf``/-1 missing).
+
+    Distances are summed dimension by dimension over contiguous runs (``centroids_t (D,
+    cells)``, ``columns (D, M)``) so that the compiler vectorises them; ``scratch`` holds
+    at least ``max(cells, largest cell)`` float32.
+    """
+    dim, cells = centroids_t.shape
+    near = scratch[:cells]
+    near[:] = 0.0
+    for c in range(dim):
+        v = q[c]
+        row = centroids_t[c]
+        for cell in range(cells):
+            diff = row[cell] - v
+            near[cell] += diff * diff
+    heap.clear(cell_d, cell_i)
+    for cell in range(cells):
+        if near[cell] < cell_d[0]:
+            heap.push(cell_d, cell_i, near[cell], cell)
+    heap.clear(heap_d, heap_i)
+    masked = keep.shape[0] > 0
+    for j in range(cell_d.shape[0]):
+        cell = cell_i[j]
+        if cell < 0:
+            continue
+        start, stop = offsets[cell], offsets[cell + 1]
+        acc = scratch[:stop - start]
+        acc[:] = 0.0
+        for c in range(dim):
+            v = q[c]
+            row = columns[c, start:stop]
+            for p in range(stop - start):
+                diff = row[p] - v
+                acc[p] += diff * diff
+        for p in range(stop - start):
+            if acc[p] < heap_d[0] and not (masked and not keep[start + p]):
+                heap.push(heap_d, heap_i, acc[p], start + p)
+
+
+@numba.njit(cache=True)
+def _query_serial(queries: np.ndarray, k: int, probes: int, centroids_t: np.ndarray,
+                  offsets: np.ndarray, columns: np.ndarray, order: np.ndarray,
+                  rows: np.ndarray, keep: np.ndarray, scratch_size: int, out_d: np.ndarray,
+                  out_r: np.ndarray) -> None:
+    scratch = np.empty(scratch_size, dtype=np.float32)
+    cell_d = np.empty(probes)
+    cell_i = np.empty(probes, dtype=np.int64)
+    heap_d = np.empty(k)
+    heap_i = np.empty(k, dtype=np.int64)
+    for n in range(queries.shape[0]):
+        _search(queries[n], centroids_t, offsets, columns, keep, scratch, cell_d, cell_i,
+                heap_d, heap_i)
+        heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
+
+
+@numba.njit(cache=True, parallel=True)
+def _query_parallel(queries: np.ndarray, k: int, probes: int, centroids_t: np.ndarray,
+                    offsets: np.ndarray, columns: np.ndarray, order: np.ndarray,
+                    rows: np.ndarray, keep: np.ndarray, scratch_size: int, out_d: np.ndarray,
+                    out_r: np.ndarray) -> None:
+    for n in prange(queries.shape[0]):
+        scratch = np.empty(scratch_size, dtype=np.float32)
+        cell_d = np.empty(probes)
+        cell_i = np.empty(probes, dtype=np.int64)
+        heap_d = np.empty(k)
+        heap_i = np.empty(k, dtype=np.int64)
+        _search(queries[n], centroids_t, offsets, columns, keep, scratch, cell_d, cell_i,
+                heap_d, heap_i)
+        heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
+
+
+_PARALLEL_FROM = 16
+"""Batches smaller than this run on the calling thread: starting the workers costs more."""
+
+
+class InvertedFile:
+    """Approximate kNN over ``points (M, D)`` float32 whose global rows are ``rows (M,)``.
+
+    ``cells`` (default `default_cells`) k-means cells, trained with ``seed``; ``probes``
+    cells scanned per query (clipped to ``cells``).
+    """
+
+    def __init__(self, points: np.ndarray, rows: np.ndarray, *, cells: int | None = None,
+                 probes: int = DEFAULT_PROBES, seed: int = 0) -> None:
+        import faiss
+
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] == 0 or len(rows) != len(points):
+            raise ValueError(f"points (M, D) with D > 0 and rows (M,) must agree, got "
+                             f"{points.shape} and {len(rows)}")
+        if len(points) == 0:
+            raise ValueError("an inverted file needs at least one point")
+        cells = default_cells(len(points)) if cells is None else cells
+        if not 1 <= cells <= len(points):
+            raise ValueError(f"`cells` must be in [1, {len(points)}], got {cells}")
+        dim = points.shape[1]
+        sample = points
+        if len(points) > TRAINING_POINTS_PER_CELL * cells:
+            rng = np.random.default_rng(seed)
+            sample = points[np.sort(rng.choice(len(points), TRAINING_POINTS_PER_CELL * cells,
+                                               replace=False))]
+        kmeans = faiss.Kmeans(dim, cells, niter=20, seed=seed + 1, verbose=False,
+                              max_points_per_centroid=TRAINING_POINTS_PER_CELL)
+        kmeans.train(sample)
+        _, assigned = kmeans.index.search(points, 1)
+        cell_of = assigned[:, 0].astype(np.int64)
+        self.order = np.argsort(cell_of, kind="stable")
+        self.offsets = np.zeros(cells + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cell_of, minlength=cells), out=self.offsets[1:])
+        self.centroids_t = np.ascontiguousarray(kmeans.centroids.T, dtype=np.float32)
+        self.columns = np.ascontiguousarray(points[self.order].T)
+        self._scratch = int(max(cells, np.diff(self.offsets).max()))
+        self.rows = np.ascontiguousarray(rows, dtype=np.int64)
+        self.dim = dim
+        self.probes = probes
+        self._all = np.zeros(0, dtype=np.bool_)
+
+    def __len__(self) -> int:
+        return self.columns.shape[1]
+
+    @property
+    def cells(self) -> int:
+        return self.centroids_t.shape[1]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.order, self.offsets, self.centroids_t,
+                                      self.columns))
+
+    def in_cell_order(self, mask: np.ndarray) -> np.ndarray:
+        """A ``(M,)`` bool mask over the given points, reordered for ``keep``."""
+        return np.ascontiguousarray(mask[self.order], dtype=np.bool_)
+
+    def query(self, queries: np.ndarray, k: int, *, keep: np.ndarray | None = None,
+              workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` nearest found for each of ``queries (N, D)`` float32 (C-contiguous).
+
+        ``keep`` is a `in_cell_order` mask of the points allowed; ``workers`` != 1 runs a
+        large batch on numba's threads.
+
+        Returns
+        -------
+        distances : (N, k) float32, ascending, ``inf`` where missing
+        rows : (N, k) int64 global rows, ``-1`` where missing
+        """
+        n = queries.shape[0]
+        out_d = np.empty((n, k), dtype=np.float32)
+        out_r = np.empty((n, k), dtype=np.int64)
+        mask = self._all if keep is None else keep
+        probes = max(1, min(self.probes, self.cells))
+        search = _query_parallel if workers != 1 and n >= _PARALLEL_FROM else _query_serial
+        search(queries, k, probes, self.centroids_t, self.offsets, self.columns, self.order,
+               self.rows, mask, self._scratch, out_d, out_r)
+        return out_d, out_r
