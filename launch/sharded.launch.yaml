@@ -22,7 +22,7 @@ launch:
 - arg:
     name: mode
     default: exact
-    description: exact (cKDTree, equals brute force) or fast (faiss HNSW)
+    description: exact (equals brute force) or fast (approximate above 5 dimensions)
 - arg:
     name: sets
     default: ""

@@ -5,11 +5,12 @@ The pure core (no ZeroMQ), used by the node and by ``torquematch db`` / ``bench 
     from nodes.index_server.database import open_database
     from nodes.index_server.core import IndexCore, Shard
     db = open_database("DB")                  # memory-mapped, no pickle
-    core = IndexCore(db, mode="exact")        # or "fast" (faiss HNSW), shard=Shard(0, 2)
+    core = IndexCore(db, mode="exact")        # or "fast", shard=Shard(0, 2)
     core.index("T30").query(core.scale("T30", raw), 16, exclude_subjects=[3])
     # -> distances (N, 16) float32, global rows (N, 16) int64
 
-Modules: `database` (folder layout, scaling, atomic write), `index` (kd-tree and HNSW,
-exclusions, brute-force reference, recall), `core` (requests -> replies, shards), `node`
-(the process). The client the matcher uses is `protocol.index_client`.
+Modules: `database` (folder layout, scaling, atomic write), `index` (exact and fast kNN,
+exclusions, brute-force reference, recall) over the structures `kdtree`, `flat` and `ivf`
+(compiled kernels sharing `heap`), `core` (structure per set, requests -> replies, shards),
+`node` (the process). The client the matcher uses is `protocol.index_client`.
 """

@@ -3,11 +3,17 @@
 
 A shard ``i/n`` holds the motions whose index ``m`` has ``m % n == i``; its answers carry
 global rows, so the answers of all shards merge exactly (`index.merge`).
+
+Each feature set gets the structure that measured fastest for its mode and dimension
+(`structure_for`; the figures are in the README's ``bench knn`` section). Built indexes are
+kept up to a memory budget, least recently used dropped first.
 """
 
 from __future__ import annotations
 
+import logging
 import re
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,10 +21,19 @@ import numpy as np
 from protocol.messages import FEATURE_SETS, KnnReply, KnnRequest, SegmentReply, SegmentRequest
 
 from .database import SCALINGS, Database, transform
-from .index import DEFAULT_EF_SEARCH, HNSW_EF_CONSTRUCTION, MODES, FeatureIndex
+from .index import MODES, FeatureIndex, default_structure
+from .ivf import DEFAULT_PROBES
 
 _SHARD = re.compile(r"^(\d+)/(\d+)$")
 MAX_SEGMENT_FRAMES = 1 << 20
+DEFAULT_MAX_INDEX_BYTES = 4 << 30
+log = logging.getLogger(__name__)
+
+
+def structure_for(mode: str, feature_set: str) -> str:
+    """The index structure of ``feature_set`` in ``mode`` (`index.default_structure` of its
+    dimension)."""
+    return default_structure(mode, FEATURE_SETS[feature_set])
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,43 +64,76 @@ class Shard:
 class IndexCore:
     """Answers kNN and segment requests over ``db`` (its shard ``shard``).
 
-    Feature-set indexes are built on first use (or all at once by `build_all`).
-    ``scaling`` overrides the database's own (None keeps it).
+    Feature-set indexes are built on first use (or all at once by `build_all`) and kept
+    while their memory (`FeatureIndex.nbytes`) stays within ``max_index_bytes``; beyond
+    it the least recently used are dropped (and rebuilt when asked for again).
+    ``scaling`` overrides the database's own (None keeps it); ``probes`` and ``cells``
+    configure the inverted files of fast mode.
     """
 
     def __init__(self, db: Database, *, shard: Shard = Shard(), mode: str = "exact",
-                 scaling: str | None = None, ef_search: int = DEFAULT_EF_SEARCH,
-                 ef_construction: int = HNSW_EF_CONSTRUCTION) -> None:
+                 scaling: str | None = None, probes: int = DEFAULT_PROBES,
+                 cells: int | None = None,
+                 max_index_bytes: int = DEFAULT_MAX_INDEX_BYTES) -> None:
         if mode not in MODES:
             raise ValueError(f"`mode` must be one of {', '.join(MODES)}, got {mode!r}")
         scaling = db.scaling if scaling is None else scaling
         if scaling not in SCALINGS:
             raise ValueError(f"`scaling` must be one of {', '.join(SCALINGS)}, got {scaling!r}")
+        if max_index_bytes <= 0:
+            raise ValueError(f"`max_index_bytes` must be > 0, got {max_index_bytes}")
         self.db, self.shard, self.mode, self.scaling = db, shard, mode, scaling
-        self.ef_search = ef_search
-        self.ef_construction = ef_construction
+        self.probes, self.cells = probes, cells
+        self.max_index_bytes = max_index_bytes
         held = np.array([shard.holds(m) for m in range(len(db.motions))], dtype=bool)
         self.held_motions = held
         self.rows = np.flatnonzero(held[db.row_motion]).astype(np.int64) if db.rows else (
             np.zeros(0, dtype=np.int64))
         self._subject_index = {s: i for i, s in enumerate(db.subjects)}
-        self._indexes: dict[str, FeatureIndex] = {}
+        self._indexes: OrderedDict[str, FeatureIndex] = OrderedDict()
 
     def index(self, feature_set: str) -> FeatureIndex:
-        """The index of ``feature_set`` (built now if needed)."""
+        """The index of ``feature_set`` (built now if needed).
+
+        Raises `ValueError` for an unknown set, or one whose index alone needs more than
+        ``max_index_bytes``.
+        """
         if feature_set not in FEATURE_SETS:
             raise ValueError(f"unknown feature set {feature_set!r}; known: "
                              f"{', '.join(FEATURE_SETS)}")
         found = self._indexes.get(feature_set)
-        if found is None:
-            points = transform(np.asarray(self.db.features[feature_set][self.rows]),
-                               self.db.scales[feature_set], self.scaling)
-            motions = self.db.row_motion[self.rows]
-            found = FeatureIndex(points, self.rows, motions, self.db.motion_subject[motions],
-                                 mode=self.mode, ef_search=self.ef_search,
-                                 ef_construction=self.ef_construction)
-            self._indexes[feature_set] = found
+        if found is not None:
+            self._indexes.move_to_end(feature_set)
+            return found
+        points = self.points(feature_set)
+        motions = self.db.row_motion[self.rows]
+        found = FeatureIndex(points, self.rows, motions, self.db.motion_subject[motions],
+                             mode=self.mode, structure=structure_for(self.mode, feature_set),
+                             probes=self.probes, cells=self.cells)
+        if found.nbytes > self.max_index_bytes:
+            raise ValueError(f"the {feature_set} index needs {found.nbytes} bytes, more than "
+                             f"the limit of {self.max_index_bytes} (`max_index_bytes`)")
+        self._indexes[feature_set] = found
+        while self.index_bytes > self.max_index_bytes:
+            dropped, _ = self._indexes.popitem(last=False)
+            log.info("dropped the %s index to stay within %d bytes", dropped,
+                     self.max_index_bytes)
         return found
+
+    @property
+    def built(self) -> tuple[str, ...]:
+        """The feature sets whose index is held, least recently used first."""
+        return tuple(self._indexes)
+
+    @property
+    def index_bytes(self) -> int:
+        """Memory of the indexes held, bytes."""
+        return sum(index.nbytes for index in self._indexes.values())
+
+    def points(self, feature_set: str) -> np.ndarray:
+        """This shard's points of ``feature_set`` in the index's space, ``(M, D)`` float32."""
+        return transform(np.asarray(self.db.features[feature_set][self.rows]),
+                         self.db.scales[feature_set], self.scaling)
 
     def build_all(self, feature_sets: tuple[str, ...] = tuple(FEATURE_SETS)) -> None:
         for name in feature_sets:

@@ -5,29 +5,58 @@ features for the database's scaling); *rows* are global database rows (the row i
 database's matrices, also in a shard); distances are Euclidean in the index's space.
 Missing neighbours (fewer than k points left) are ``inf`` distance and row ``-1``.
 
-- ``exact``: scipy `cKDTree`; answers equal `brute_force` (ties aside). Excluding subjects
-  queries a tree built without them (built once, kept for the next queries); excluding
-  motions asks the tree for more neighbours until k remain, so exclusions stay exact.
-- ``fast``: faiss HNSW (M 32); approximate, ``ef_search`` sets the recall (`tune_ef_search`).
-  Exclusions are an id selector inside the graph search.
+A `FeatureIndex` checks the queries, turns exclusions into a mask of the points allowed,
+and asks one of three structures (`default_structure`; a set's is `core.structure_for`):
+
+- ``kdtree`` (`kdtree.KdTree`): exact; a few microseconds a query at 3-10 dimensions.
+- ``scan`` (`flat.ExactScan`): exact; a float32 scan of every point re-ranked in float64,
+  what beats a kd-tree at 15-30 dimensions.
+- ``ivf`` (`ivf.InvertedFile`): approximate; ``probes`` sets the recall (`tune_probes`).
+
+``exact`` mode answers equal `brute_force` (ties aside); ``fast`` mode may use any of them.
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from .flat import ExactScan
+from .ivf import DEFAULT_PROBES, InvertedFile
+from .kdtree import KdTree
 
 MODES = ("exact", "fast")
+STRUCTURES = ("kdtree", "scan", "ivf")
+EXACT_STRUCTURES = ("kdtree", "scan")
 MAX_K = 4096
 MAX_QUERIES = 1 << 16
-HNSW_M = 32
-HNSW_EF_CONSTRUCTION = 128
-DEFAULT_EF_SEARCH = 128
-_COMPLEMENT_CACHE = 4
+MASK_CACHE = 8
+"""Exclusion masks kept per index (one byte a point each): a matcher excluding its own
+performer asks with the same exclusions every frame."""
+
+
+class Structure(Protocol):
+    dim: int
+
+    @property
+    def nbytes(self) -> int: ...
+
+    def query(self, queries: np.ndarray, k: int, *, keep: np.ndarray | None = None,
+              workers: int = 1) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def default_structure(mode: str, dim: int) -> str:
+    """The structure measured fastest for ``dim`` dimensions in ``mode`` (README, ``bench
+    knn``): a kd-tree where it is exact and fastest (up to 10 dimensions; in fast mode up to
+    5, where it also beats the inverted file), else the exact scan (exact mode) or an
+    inverted file (fast mode)."""
+    if mode == "exact":
+        return "kdtree" if dim <= 10 else "scan"
+    return "kdtree" if dim <= 5 else "ivf"
 
 
 def _check_queries(queries: np.ndarray, dim: int, k: int) -> np.ndarray:
@@ -36,7 +65,7 @@ def _check_queries(queries: np.ndarray, dim: int, k: int) -> np.ndarray:
         raise ValueError(f"queries must be (N, {dim}), got {queries.shape}")
     if len(queries) > MAX_QUERIES:
         raise ValueError(f"at most {MAX_QUERIES} queries per batch, got {len(queries)}")
-    if not np.all(np.isfinite(queries)):
+    if not math.isfinite(queries.sum(dtype=np.float64)):
         raise ValueError("queries hold NaN or infinite values")
     if not 1 <= k <= MAX_K:
         raise ValueError(f"`k` must be in [1, {MAX_K}], got {k}")
@@ -90,55 +119,69 @@ class FeatureIndex:
     motions : (M,) int32, motion index of each point
     subjects : (M,) int32, subject index of each point
     mode : "exact" or "fast"
-    ef_search : HNSW search breadth (fast mode)
-    ef_construction : HNSW build breadth (fast mode)
+    structure : one of `STRUCTURES` (exact mode: `EXACT_STRUCTURES`); None:
+        `default_structure`
+    probes : cells an ``ivf`` query scans
+    cells : k-means cells of an ``ivf`` (None: `ivf.default_cells`)
     """
 
     def __init__(self, points: np.ndarray, rows: np.ndarray, motions: np.ndarray,
-                 subjects: np.ndarray, *, mode: str = "exact",
-                 ef_search: int = DEFAULT_EF_SEARCH,
-                 ef_construction: int = HNSW_EF_CONSTRUCTION) -> None:
+                 subjects: np.ndarray, *, mode: str = "exact", structure: str | None = None,
+                 probes: int = DEFAULT_PROBES, cells: int | None = None) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
         points = np.ascontiguousarray(points, dtype=np.float32)
+        if structure is None:
+            structure = default_structure(mode, points.shape[1] if points.ndim == 2 else 0)
+        allowed = EXACT_STRUCTURES if mode == "exact" else STRUCTURES
+        if structure not in allowed:
+            raise ValueError(f"`structure` of {mode} mode must be one of "
+                             f"{', '.join(allowed)}, got {structure!r}")
         if points.ndim != 2 or not (len(rows) == len(motions) == len(subjects) == len(points)):
             raise ValueError(f"points (M, D) and rows, motions, subjects (M,) must agree, got "
                              f"{points.shape}, {len(rows)}, {len(motions)}, {len(subjects)}")
-        self.points = points
         self.dim = points.shape[1]
         self.rows = np.asarray(rows, dtype=np.int64)
         self.motions = np.asarray(motions, dtype=np.int32)
         self.subjects = np.asarray(subjects, dtype=np.int32)
         self.mode = mode
-        self.ef_search = ef_search
-        self.ef_construction = ef_construction
-        self._complements: OrderedDict[frozenset[int], tuple[Any, np.ndarray]] = OrderedDict()
-        self._tree: Any = None
-        self._hnsw: Any = None
-        self._params: Any = None
-        if mode == "exact":
-            self._tree = self._kdtree(np.arange(len(points)))
+        self.structure = structure
+        self._masks: OrderedDict[tuple[frozenset[int], frozenset[int]], np.ndarray] = (
+            OrderedDict())
+        self._search: Structure | None = None
+        if len(points) == 0:
+            return
+        if structure == "kdtree":
+            self._search = KdTree(points, self.rows)
+        elif structure == "ivf":
+            self._search = InvertedFile(points, self.rows, cells=cells, probes=probes)
         else:
-            import faiss
-
-            self._hnsw = self._build_hnsw()
-            self._params = faiss.SearchParametersHNSW()
+            self._search = ExactScan(points, self.rows)
 
     def __len__(self) -> int:
-        return len(self.points)
+        return len(self.rows)
 
-    def _kdtree(self, which: np.ndarray) -> Any:
-        return cKDTree(self.points[which], leafsize=16, balanced_tree=False,
-                       compact_nodes=False) if len(which) else None
+    @property
+    def probes(self) -> int:
+        """Cells an ``ivf`` query scans (0 for the exact structures)."""
+        return self._search.probes if isinstance(self._search, InvertedFile) else 0
 
-    def _build_hnsw(self) -> Any:
-        import faiss
+    @probes.setter
+    def probes(self, value: int) -> None:
+        if isinstance(self._search, InvertedFile):
+            self._search.probes = value
 
-        index = faiss.IndexHNSWFlat(self.dim, HNSW_M)
-        index.hnsw.efConstruction = self.ef_construction
-        if len(self.points):
-            index.add(self.points)
-        return index
+    @property
+    def approximate(self) -> bool:
+        """Whether answers may miss neighbours (an ``ivf``)."""
+        return isinstance(self._search, InvertedFile)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held, bytes (the structure, the row tables and the cached masks)."""
+        tables = self.rows.nbytes + self.motions.nbytes + self.subjects.nbytes
+        masks = sum(m.nbytes for m in self._masks.values())
+        return tables + masks + (self._search.nbytes if self._search is not None else 0)
 
     def query(self, queries: np.ndarray, k: int, *, exclude_motions: Iterable[int] = (),
               exclude_subjects: Iterable[int] = (), workers: int = 1
@@ -149,7 +192,7 @@ class FeatureIndex:
         ----------
         queries : (N, D) array_like, the index's space
         exclude_motions, exclude_subjects : motion / subject indices left out of the answer
-        workers : threads for a batch (exact mode; -1: all cores)
+        workers : threads for a batch (-1: all cores)
 
         Returns
         -------
@@ -157,96 +200,30 @@ class FeatureIndex:
         rows : (N, k) int64 global rows, ``-1`` where missing
         """
         queries = _check_queries(queries, self.dim, k)
-        motions = frozenset(int(m) for m in exclude_motions)
-        subjects = frozenset(int(s) for s in exclude_subjects)
-        if self.mode == "fast":
-            return self._query_fast(queries, k, motions, subjects)
-        tree, local = self._tree, None
-        if subjects:
-            tree, local = self._complement(subjects)
-        if tree is None:
+        if self._search is None:
             return _empty(len(queries), k)
-        if not motions:
-            return self._from_tree(tree, local, queries, k, workers)
-        return self._excluding(tree, local, queries, k, motions, workers)
+        motions = frozenset(map(int, exclude_motions))
+        subjects = frozenset(map(int, exclude_subjects))
+        keep = self._mask(motions, subjects) if motions or subjects else None
+        return self._search.query(queries, k, keep=keep, workers=workers)
 
-    def _complement(self, subjects: frozenset[int]) -> tuple[Any, np.ndarray]:
-        cached = self._complements.get(subjects)
-        if cached is None:
-            which = np.flatnonzero(~np.isin(self.subjects, list(subjects)))
-            cached = (self._kdtree(which), which)
-            self._complements[subjects] = cached
-            while len(self._complements) > _COMPLEMENT_CACHE:
-                self._complements.popitem(last=False)
-        else:
-            self._complements.move_to_end(subjects)
-        return cached
-
-    def _tree_query(self, tree: Any, local: np.ndarray | None, queries: np.ndarray, k: int,
-                    workers: int) -> tuple[np.ndarray, np.ndarray]:
-        """Raw tree answer: distances (N, k) float64 and point indices (N, k), -1 missing."""
-        size = tree.n
-        d, i = tree.query(queries, k=k, workers=workers)
-        d, i = np.asarray(d).reshape(len(queries), k), np.asarray(i).reshape(len(queries), k)
-        missing = i >= size
-        i = np.where(missing, -1, i)
-        if local is not None:
-            i = np.where(missing, -1, local[np.maximum(i, 0)])
-        return d, i
-
-    def _from_tree(self, tree: Any, local: np.ndarray | None, queries: np.ndarray, k: int,
-                   workers: int) -> tuple[np.ndarray, np.ndarray]:
-        if local is None and k <= tree.n:      # the common case, without the bookkeeping
-            d, i = tree.query(queries, k=k, workers=workers)
-            shape = (len(queries), k)
-            return (np.asarray(d, dtype=np.float32).reshape(shape),
-                    self.rows[np.asarray(i).reshape(shape)])
-        d, i = self._tree_query(tree, local, queries, k, workers)
-        rows = np.where(i < 0, -1, self.rows[np.maximum(i, 0)])
-        return d.astype(np.float32), rows
-
-    def _excluding(self, tree: Any, local: np.ndarray | None, queries: np.ndarray, k: int,
-                   motions: frozenset[int], workers: int) -> tuple[np.ndarray, np.ndarray]:
-        """Ask for more neighbours until ``k`` outside ``motions`` remain (exact)."""
-        excluded = np.isin(self.motions, list(motions))
-        out_d = np.full((len(queries), k), np.inf, dtype=np.float32)
-        out_r = np.full((len(queries), k), -1, dtype=np.int64)
-        pending = np.arange(len(queries))
-        ask = min(tree.n, k + 16)
-        while len(pending):
-            d, i = self._tree_query(tree, local, queries[pending], ask, workers)
-            ok = (i >= 0) & ~excluded[np.maximum(i, 0)]
-            enough = (ok.sum(axis=1) >= k) | (ask >= tree.n)
-            for row in np.flatnonzero(enough):
-                take = np.flatnonzero(ok[row])[:k]
-                out_d[pending[row], :len(take)] = d[row, take]
-                out_r[pending[row], :len(take)] = self.rows[i[row, take]]
-            pending = pending[~enough]
-            ask = min(tree.n, ask * 4)
-        return out_d, out_r
-
-    def _query_fast(self, queries: np.ndarray, k: int, motions: frozenset[int],
-                    subjects: frozenset[int]) -> tuple[np.ndarray, np.ndarray]:
-        import faiss
-
-        if len(self.points) == 0:
-            return _empty(len(queries), k)
-        excluding = bool(motions or subjects)
-        params = faiss.SearchParametersHNSW() if excluding else self._params
-        params.efSearch = max(self.ef_search, k)
-        if excluding:
-            excluded = np.isin(self.motions, list(motions)) | np.isin(self.subjects,
-                                                                       list(subjects))
-            bitmap = np.packbits(~excluded, bitorder="little")
-            selector = faiss.IDSelectorBitmap(len(excluded), faiss.swig_ptr(bitmap))
-            params.sel = selector
-        d2, i = self._hnsw.search(queries, k, params=params)
-        missing = i < 0
-        if not missing.any():
-            return np.sqrt(np.maximum(d2, 0.0)).astype(np.float32), self.rows[i]
-        rows = np.where(missing, -1, self.rows[np.maximum(i, 0)])
-        distances = np.where(missing, np.inf, np.sqrt(np.maximum(d2, 0.0)))
-        return distances.astype(np.float32), rows.astype(np.int64)
+    def _mask(self, motions: frozenset[int], subjects: frozenset[int]) -> np.ndarray:
+        """The points allowed, in the structure's order."""
+        key = (motions, subjects)
+        cached = self._masks.get(key)
+        if cached is not None:
+            self._masks.move_to_end(key)
+            return cached
+        keep = ~(np.isin(self.motions, list(motions)) | np.isin(self.subjects, list(subjects)))
+        search = self._search
+        if isinstance(search, KdTree):
+            keep = search.in_tree_order(keep)
+        elif isinstance(search, InvertedFile):
+            keep = search.in_cell_order(keep)
+        self._masks[key] = keep
+        while len(self._masks) > MASK_CACHE:
+            self._masks.popitem(last=False)
+        return keep
 
 
 def _empty(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -264,17 +241,21 @@ def recall(approx_rows: np.ndarray, exact_rows: np.ndarray) -> float:
     return float(hits / total) if total else 1.0
 
 
-def tune_ef_search(index: FeatureIndex, exact: FeatureIndex, queries: np.ndarray, k: int, *,
-                   target: float = 0.95, choices: Sequence[int] = (16, 32, 64, 128, 256, 512,
-                                                                    1024)) -> tuple[int, float]:
-    """The smallest ``ef_search`` of ``choices`` whose recall@k against ``exact`` on
-    ``queries (N, D)`` reaches ``target`` (else the largest), and that recall."""
+def tune_probes(index: FeatureIndex, exact: FeatureIndex, queries: np.ndarray, k: int, *,
+                target: float = 0.95, choices: Sequence[int] = (1, 2, 3, 4, 6, 8, 10, 12, 16,
+                                                                 20, 24, 32, 48, 64, 96, 128)
+                ) -> tuple[int, float]:
+    """The smallest ``probes`` of ``choices`` whose recall@k against ``exact`` on
+    ``queries (N, D)`` reaches ``target`` (else the largest), and that recall; an exact
+    structure needs none (0, its recall)."""
     _, truth = exact.query(queries, k, workers=-1)
     measured = 0.0
-    for ef in choices:
-        index.ef_search = ef
-        _, rows = index.query(queries, k)
+    if not index.approximate:
+        return 0, recall(index.query(queries, k, workers=-1)[1], truth)
+    for probes in choices:
+        index.probes = probes
+        _, rows = index.query(queries, k, workers=-1)
         measured = recall(rows, truth)
         if measured >= target:
-            return ef, measured
-    return index.ef_search, measured
+            break
+    return index.probes, measured

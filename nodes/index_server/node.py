@@ -14,9 +14,10 @@ from protocol.node import Node
 from protocol.process import main as node_main
 from protocol.services import ServiceRequest, ServiceServer
 
-from .core import IndexCore, Shard
+from .core import DEFAULT_MAX_INDEX_BYTES, IndexCore, Shard
 from .database import SCALINGS, DatabaseError, open_database
-from .index import DEFAULT_EF_SEARCH, HNSW_EF_CONSTRUCTION, MODES
+from .index import MODES
+from .ivf import DEFAULT_PROBES
 
 POLL_S = 0.02
 """Longest wait on the service socket before timers (heartbeat, stop) get a look."""
@@ -27,11 +28,12 @@ class IndexConfig:
     db: str = ""                                  # database folder (torquematch db build)
     endpoint: str = "tcp://127.0.0.1:5570"        # where the service binds
     shard: str = "0/1"                            # i/n: hold motions m with m % n == i
-    mode: str = "exact"                           # exact (cKDTree) or fast (HNSW)
+    mode: str = "exact"                           # exact, or fast (approximate above 5-D)
     scaling: str = ""                             # raw, standard, log; "" = the database's
     sets: str = ""                                # comma-separated sets to build; "" = all
-    ef_search: int = DEFAULT_EF_SEARCH            # HNSW search breadth (fast mode)
-    ef_construction: int = HNSW_EF_CONSTRUCTION   # HNSW build breadth (fast mode)
+    probes: int = DEFAULT_PROBES                  # inverted-file cells scanned (fast mode)
+    cells: int = 0                                # inverted-file cells; 0 = about 4·sqrt(M)
+    max_index_mb: int = DEFAULT_MAX_INDEX_BYTES >> 20   # memory for built indexes, MiB
 
     def __post_init__(self) -> None:
         if not self.db:
@@ -45,10 +47,10 @@ class IndexConfig:
         unknown = [s for s in self.feature_sets if s not in FEATURE_SETS]
         if unknown:
             raise ValueError(f"`sets`: unknown feature set(s) {', '.join(unknown)}")
-        for name in ("ef_search", "ef_construction"):
+        for name, low in (("probes", 1), ("cells", 0), ("max_index_mb", 1)):
             value = getattr(self, name)
-            if not 1 <= value <= 65536:
-                raise ValueError(f"`{name}` must be in [1, 65536], got {value}")
+            if not low <= value <= 1 << 20:
+                raise ValueError(f"`{name}` must be in [{low}, {1 << 20}], got {value}")
 
     @property
     def feature_sets(self) -> tuple[str, ...]:
@@ -69,8 +71,9 @@ class IndexNode(Node):
         except DatabaseError as exc:
             raise ValueError(str(exc)) from exc
         self.core = IndexCore(db, shard=Shard.parse(config.shard), mode=config.mode,
-                              scaling=config.scaling or None, ef_search=config.ef_search,
-                              ef_construction=config.ef_construction)
+                              scaling=config.scaling or None, probes=config.probes,
+                              cells=config.cells or None,
+                              max_index_bytes=config.max_index_mb << 20)
         self.core.build_all(config.feature_sets)
         self.server = ServiceServer(config.endpoint, source=self.name)
         self.detail = (f"shard {self.core.shard}, {len(self.core.rows)} of {db.rows} rows, "

@@ -7,9 +7,10 @@ import pytest
 
 from nodes.index_server.core import IndexCore, Shard
 from nodes.index_server.database import Database
-from nodes.index_server.index import FeatureIndex, brute_force, recall, tune_ef_search
+from nodes.index_server.index import FeatureIndex, brute_force, recall, tune_probes
 from protocol.index_client import merge
 from protocol.messages import FEATURE_SETS, KnnRequest
+from tests.unit.nodes.index_server.conftest import assert_same_answer
 
 QUERIES = 1000
 
@@ -23,28 +24,6 @@ def queries_for(db: Database, name: str, seed: int) -> np.ndarray:
     near = a + 0.02 * x.std(axis=0) * rng.normal(size=a.shape)
     blend = 0.5 * (a + b)
     return np.where(np.arange(QUERIES)[:, None] % 2 == 0, near, blend).astype(np.float32)
-
-
-def assert_same_answer(got: tuple[np.ndarray, np.ndarray],
-                       want: tuple[np.ndarray, np.ndarray]) -> None:
-    """Distances to 1e-5 relative; rows equal except among tied distances. ``want`` has
-    one neighbour more than ``got``, to see ties across the k-th place."""
-    gd, gr = got
-    k = gd.shape[1]
-    wd, wr = want[0][:, :k], want[1][:, :k]
-    assert gd.shape == wd.shape and gr.shape == wr.shape
-    finite = np.isfinite(wd)
-    assert np.array_equal(np.isfinite(gd), finite)
-    np.testing.assert_allclose(gd[finite], wd[finite], rtol=1e-5, atol=1e-6)
-    assert np.array_equal(gr[~finite], wr[~finite])
-    gap = np.diff(want[0], axis=1)
-    tol = 1e-5 * np.maximum(want[0][:, 1:], 1e-6)
-    tied = np.zeros_like(want[0], dtype=bool)
-    tied[:, 1:] |= gap <= tol
-    tied[:, :-1] |= gap <= tol
-    distinct = finite & ~tied[:, :k]
-    assert np.array_equal(gr[distinct], wr[distinct])
-    assert distinct.mean() > 0.95      # not vacuous (blended queries make some exact ties)
 
 
 def reference(core: IndexCore, name: str, raw: np.ndarray, k: int, *,
@@ -143,8 +122,9 @@ def test_fast_mode_reaches_the_recall_target_and_honours_exclusions(
     fast = IndexCore(synthetic_db, mode="fast")
     raw = queries_for(synthetic_db, "T30", seed=3)
     scaled = exact.scale("T30", raw)
-    ef, measured = tune_ef_search(fast.index("T30"), exact.index("T30"), scaled, 16)
-    assert measured >= 0.95, (ef, measured)
+    probes, measured = tune_probes(fast.index("T30"), exact.index("T30"), scaled, 16)
+    assert measured >= 0.95, (probes, measured)
+    assert probes < fast.index("T30")._search.cells     # not an exhaustive scan
     _, truth = exact.index("T30").query(scaled, 16)
     _, rows = fast.index("T30").query(scaled, 16)
     assert recall(rows, truth) == pytest.approx(measured)
@@ -163,3 +143,32 @@ def test_shard_parse() -> None:
     for bad in ("3/3", "a/2", "1"):
         with pytest.raises(ValueError, match="shard"):
             Shard.parse(bad)
+
+
+def test_built_indexes_stay_within_the_memory_limit(synthetic_db: Database) -> None:
+    one = IndexCore(synthetic_db).index("T30").nbytes     # the 30-D sets are all this size
+    core = IndexCore(synthetic_db, max_index_bytes=int(2.5 * one))
+    first = core.index("T30")
+    core.index("P30")
+    assert core.built == ("T30", "P30") and core.index("T30") is first   # kept, not rebuilt
+    core.index("J30")                       # three do not fit: the least recently used goes
+    assert core.built == ("T30", "J30") and core.index_bytes <= core.max_index_bytes
+    core.index("C3")                        # a small one fits beside them
+    assert core.built == ("T30", "J30", "C3")
+    core.index("P30")
+    assert core.built == ("J30", "C3", "P30")
+    assert core.index("T30") is not first and core.built == ("C3", "P30", "T30")   # rebuilt
+    with pytest.raises(ValueError, match=r"T30 index needs \d+ bytes, more than the limit"):
+        IndexCore(synthetic_db, max_index_bytes=one // 2).index("T30")
+    with pytest.raises(ValueError, match="max_index_bytes"):
+        IndexCore(synthetic_db, max_index_bytes=0)
+
+
+def test_fast_mode_is_exact_where_it_uses_a_kd_tree(synthetic_db: Database) -> None:
+    exact, fast = IndexCore(synthetic_db, mode="exact"), IndexCore(synthetic_db, mode="fast")
+    for name in ("C3", "T5"):
+        raw = queries_for(synthetic_db, name, seed=5)
+        assert fast.index(name).structure == "kdtree" and not fast.index(name).approximate
+        want = reference(exact, name, raw, 16, subjects=("s1",))
+        reply = fast.knn(request(name, raw, 16, subjects=("s1",)))
+        assert_same_answer((reply.distances, reply.rows), want)

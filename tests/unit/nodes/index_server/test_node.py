@@ -91,6 +91,8 @@ def test_an_internal_failure_is_an_error_reply_and_the_node_goes_on(
     ({"db": "x", "mode": "quick"}, "`mode` must be one of exact, fast"),
     ({"db": "x", "sets": "T30,T99"}, "unknown feature set"),
     ({"db": "x", "scaling": "sqrt"}, "`scaling` must be one of raw, standard, log"),
+    ({"db": "x", "probes": 0}, r"`probes` must be in \[1, 1048576\], got 0"),
+    ({"db": "x", "max_index_mb": 0}, r"`max_index_mb` must be in \[1, "),
 ])
 def test_config_errors_name_the_parameter(params: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
