@@ -8,18 +8,21 @@ the same code as production (`IndexCore`, and the index server process for the s
 figure). The performers of ``--holdout`` (default: every tenth subject) are left out of it
 and their frames are the queries (``unseen``), the real use; queries made by perturbing
 augmented rows (``perturbed``) are reported beside them, labelled, because they answer much
-faster and flatter any index. Per set, k in (16, 64) and mode (``exact`` cKDTree, ``fast``
-faiss HNSW, one thread, ``ef_search`` tuned on separate unseen queries to recall@k >= 0.97
-against exact): single-query latency (mean, p50, p99 ms), batched throughput (all cores),
-brute force (faiss flat, the same queries, same run), exactness against a float64 brute
-force (exact mode) or recall@k against exact (fast mode), and the paper's figure. The
-service figure is the round trip of single 16NN T30 queries through an index server process
-(`protocol.index_client.IndexClient`). Prints one JSON object on stdout.
+faster and flatter any index. Per set, k in (16, 64) and mode (``exact`` and ``fast``, each
+set on the structure `core.structure_for` gives it; an inverted file's ``probes`` tuned on
+separate unseen queries to recall@k >= 0.97 against exact): the index build time,
+single-query latency (mean, p50, p99 ms, one thread), batched throughput (all cores), brute
+force (faiss flat, the same queries, same run), exactness against a float64 brute force
+(exact mode) or recall@k against exact (fast mode), the paper's figure, and whether the
+issue's targets are met. The service figure is the round trip of single 16NN T30 queries
+through an index server process (`protocol.index_client.IndexClient`). Prints one JSON
+object on stdout.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -34,21 +37,17 @@ from typing import Any
 
 import numpy as np
 
-from nodes.index_server.core import IndexCore
+from nodes.index_server.core import IndexCore, structure_for
 from nodes.index_server.database import (
     SCALINGS,
     Database,
+    DatabaseError,
     Motion,
     open_database,
     write_database,
 )
-from nodes.index_server.index import (
-    DEFAULT_EF_SEARCH,
-    HNSW_EF_CONSTRUCTION,
-    FeatureIndex,
-    recall,
-    tune_ef_search,
-)
+from nodes.index_server.index import FeatureIndex, recall, tune_probes
+from nodes.index_server.ivf import DEFAULT_PROBES
 from protocol.messages import END_EFFECTORS, FEATURE_SETS, SEMANTIC_JOINTS
 from tools.arguments import positive_int
 
@@ -90,14 +89,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="single queries timed per set, k and mode (default 1000)")
     parser.add_argument("--check", type=positive_int, default=200,
                         help="queries checked against float64 brute force (default 200)")
+    parser.add_argument("--tune", type=positive_int, default=500,
+                        help="other unseen queries that tune fast mode's probes (default 500)")
     parser.add_argument("--no-service", action="store_true", help="skip the service figure")
     parser.add_argument("--scaling", choices=SCALINGS,
                         help="distance space (default: the database's)")
-    parser.add_argument("--ef-construction", type=positive_int, default=HNSW_EF_CONSTRUCTION,
-                        help=f"HNSW build breadth (default {HNSW_EF_CONSTRUCTION})")
+    parser.add_argument("--cells", type=positive_int,
+                        help="inverted-file cells of fast mode (default about 4·sqrt(frames))")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep", type=Path, metavar="DIR",
-                        help="write the augmented database under DIR and keep it")
+                        help="write the augmented database under DIR and keep it; a later "
+                        "run with the same database, size, holdout, scaling and seed reuses it")
 
 
 # ------------------------------------------------------------------------ augmentation
@@ -178,7 +180,15 @@ def augmented_parts(db: Database, base: list[int], plan: list[tuple[int, bool, f
 
 def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
                     seed: int, scaling: str | None = None) -> Database:
-    """A database of ``frames`` rows from the motions of subjects not in ``holdout``."""
+    """A database of ``frames`` rows from the motions of subjects not in ``holdout``; one
+    already in ``folder`` made from the same inputs is opened instead."""
+    recipe = {"source": str(db.path), "source_rows": db.rows, "frames": frames, "seed": seed,
+              "holdout": sorted(holdout), "scaling": scaling or db.scaling}
+    if (folder / "manifest.json").is_file():
+        with contextlib.suppress(DatabaseError):
+            found = open_database(folder)
+            if found.manifest["build"].get("augmentation_recipe") == recipe:
+                return found
     base = [i for i, m in enumerate(db.motions) if m.subject not in holdout and m.frames > 0]
     plan = augmentation_plan([db.motions[i] for i in base], frames, seed)
     lengths = [len(p) for p in _lengths(db, base, plan)]
@@ -192,7 +202,7 @@ def build_augmented(db: Database, holdout: set[str], frames: int, folder: Path,
         first += length
     spread = {name: db.scales[name].std for name in FEATURE_SETS}
     manifest = {"build": {**db.manifest["build"], "augmented_from": str(db.path),
-                          "augmentation": NOTE},
+                          "augmentation": NOTE, "augmentation_recipe": recipe},
                 "scaling": scaling or db.scaling, "software": db.manifest["software"]}
     write_database(folder, motions=motions, parts=augmented_parts(db, base, plan, lengths, spread),
                    manifest=manifest)
@@ -304,8 +314,8 @@ def exactness(index: FeatureIndex, points: np.ndarray, queries: np.ndarray, k: i
             "max_rel_distance_error": float(rel.max())}
 
 
-def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_search: int,
-                       ef_construction: int) -> dict[str, Any]:
+def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, probes: int,
+                       cells: int | None) -> dict[str, Any]:
     """Single 16NN T30 queries through an index server process, ms per round trip."""
     from protocol.index_client import IndexClient, ServiceTimeout
     from tools.launch_engine.testing import free_bus, free_port
@@ -313,9 +323,9 @@ def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_sear
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     process = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "run", "index_server", "--param", f"db={folder}",
-         "--param", "sets=T30", "--param", f"mode={mode}", "--param", f"ef_search={ef_search}",
-         "--param", f"ef_construction={ef_construction}",
-         "--param", f"endpoint={endpoint}", "--bus", free_bus()],
+         "--param", "sets=T30", "--param", f"mode={mode}", "--param", f"probes={probes}",
+         "--param", f"cells={cells or 0}", "--param", f"endpoint={endpoint}",
+         "--bus", free_bus()],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         start_new_session=True)
     try:
@@ -342,7 +352,7 @@ def service_round_trip(folder: Path, raw_queries: np.ndarray, mode: str, ef_sear
             process.kill()
             process.wait(10)
     times *= 1e3
-    return {"set": "T30", "k": 16, "mode": mode, "ef_search": ef_search,
+    return {"set": "T30", "k": 16, "mode": mode, "probes": probes,
             "queries": len(raw_queries), "p50_ms": float(np.percentile(times, 50)),
             "p99_ms": float(np.percentile(times, 99)), "mean_ms": float(times.mean()),
             "target_p50_ms": 1.0}
@@ -363,31 +373,30 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
                                          sorted(holdout))[db.row_motion])
     if len(unseen_rows) == 0:
         raise ValueError(f"the held-out subjects {sorted(holdout)} have no frames")
-    picks = rng.choice(unseen_rows, size=min(len(unseen_rows), args.queries + args.check),
-                       replace=len(unseen_rows) < args.queries + args.check)
+    wanted = args.queries + args.tune
+    picks = rng.choice(unseen_rows, size=min(len(unseen_rows), wanted),
+                       replace=len(unseen_rows) < wanted)
     timing_rows, tuning_rows = picks[:args.queries], picks[args.queries:]
     perturbed_rows = rng.integers(0, aug.rows, args.queries)
     paper = min(PAPER_SIZES, key=lambda n: abs(PAPER_SIZES[n] - frames))
     results: list[dict[str, Any]] = []
-    ef_for: dict[tuple[str, int], int] = {}
+    probes_for: dict[tuple[str, int], int] = {}
     for name in sets:
         exact_core = IndexCore(aug, mode="exact")
-        exact = exact_core.index(name)
-        points = exact.points
+        points = exact_core.points(name)
+        exact, exact_build_s = _timed_build(exact_core, name)
         unseen = exact_core.scale(name, np.asarray(db.features[name])[timing_rows])
         tuning = exact_core.scale(name, np.asarray(db.features[name])[tuning_rows])
         noise = 0.01 * points.std(axis=0)
         perturbed = (points[perturbed_rows] + noise * rng.standard_normal(
             (len(perturbed_rows), points.shape[1]))).astype(np.float32)
         brute = BruteForce(points)
-        _threads(os.cpu_count() or 1)
-        fast = (IndexCore(aug, mode="fast", ef_construction=args.ef_construction).index(name)
-                if "fast" in modes else None)
+        fast, fast_build_s = (_timed_build(IndexCore(aug, mode="fast", cells=args.cells), name)
+                              if "fast" in modes else (None, 0.0))
         for k in KS:
-            _threads(1)
-            ef, tuned_recall = (tune_ef_search(fast, exact, tuning, k, target=TUNING_TARGET)
-                                if fast is not None else (0, 0.0))
-            ef_for[(name, k)] = ef
+            probes, tuned_recall = (tune_probes(fast, exact, tuning, k, target=TUNING_TARGET)
+                                    if fast is not None else (0, 0.0))
+            probes_for[(name, k)] = probes
             for kind, queries in (("unseen", unseen), ("perturbed", perturbed)):
                 brute_single = brute.single(queries[:min(200, len(queries))], k)
                 brute_batch = brute.batch(queries, k)
@@ -397,6 +406,8 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
                     _threads(1)
                     row: dict[str, Any] = {
                         "set": name, "k": k, "mode": mode, "queries": kind,
+                        "structure": structure_for(mode, name),
+                        "build_s": exact_build_s if mode == "exact" else fast_build_s,
                         "single": single_latency(index, queries, k),
                         "batch": batch_throughput(index, queries, k),
                         "brute_force_single": brute_single, "brute_force_batch": brute_batch,
@@ -406,9 +417,9 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
                         row["exactness"] = exactness(exact, points, queries[:args.check], k)
                     else:
                         _, truth = exact.query(queries, k, workers=-1)
-                        _, got = index.query(queries, k)
+                        _, got = index.query(queries, k, workers=-1)
                         row["recall"] = recall(got, truth)
-                        row["ef_search"] = ef
+                        row["probes"] = probes
                         row["tuning_recall"] = tuned_recall
                     row["speedup_single_vs_paper"] = row["paper_ms"] / row["single"]["mean_ms"]
                     row["speedup_batch_vs_paper"] = row["paper_ms"] / row["batch"]["ms_per_query"]
@@ -417,22 +428,37 @@ def run_size(db: Database, holdout: set[str], frames: int, args: argparse.Namesp
                           f"{row['single']['mean_ms']:.3f} ms (paper {row['paper_ms']})",
                           file=sys.stderr)
         del brute, fast, exact_core, exact
-    summary = _summary(results)
     out: dict[str, Any] = {"frames": aug.rows, "paper_db": paper, "augment_s": build_s,
-                           "results": results, "summary": summary}
+                           "results": results}
     if not args.no_service and "T30" in sets:
         raw = np.asarray(db.features["T30"])[timing_rows[:min(1000, len(timing_rows))]]
-        out["service"] = [service_round_trip(folder, raw, "exact", DEFAULT_EF_SEARCH,
-                                             args.ef_construction)]
+        out["service"] = [service_round_trip(folder, raw, "exact", DEFAULT_PROBES, None)]
         if "fast" in modes:
-            out["service"].append(service_round_trip(folder, raw, "fast", ef_for[("T30", 16)],
-                                                     args.ef_construction))
+            out["service"].append(service_round_trip(folder, raw, "fast",
+                                                     probes_for[("T30", 16)], args.cells))
+    out["summary"] = _summary(results, out.get("service", []))
     return out
 
 
-def _summary(results: list[dict[str, Any]]) -> dict[str, Any]:
+def _timed_build(core: IndexCore, name: str) -> tuple[FeatureIndex, float]:
+    """The index of set ``name`` built now (all cores), and the seconds it took."""
+    _threads(os.cpu_count() or 1)
+    started = time.perf_counter()
+    index = core.index(name)
+    elapsed = time.perf_counter() - started
+    _threads(1)
+    return index, elapsed
+
+
+SINGLE_TARGET = {3: 3.0, 5: 3.0, 10: 3.0, 15: 10.0, 30: 10.0}
+"""Issue 10: single queries at least this much faster than the paper, by dimension."""
+TARGETS = {"single_speedup_geomean": 30.0, "batch_speedup_min": 10.0, "recall_min": 0.95,
+           "p99_over_paper_mean_max": 1.0, "service_p50_ms": 1.0}
+
+
+def _summary(results: list[dict[str, Any]], service: list[dict[str, Any]]) -> dict[str, Any]:
     """Per mode, over the unseen-performer rows: geometric mean of the speed-ups against the
-    paper, the smallest of them, and the worst recall."""
+    paper, the smallest of them, the worst recall, and issue 10's targets (fast mode)."""
     summary: dict[str, Any] = {}
     for mode in ("exact", "fast"):
         rows = [r for r in results if r["mode"] == mode and r["queries"] == "unseen"]
@@ -448,6 +474,22 @@ def _summary(results: list[dict[str, Any]]) -> dict[str, Any]:
         }
         if mode == "fast":
             entry["recall_min"] = min(r["recall"] for r in rows)
+            missed = [f"{r['set']} {r['k']}NN single {r['speedup_single_vs_paper']:.1f}x"
+                      for r in rows if r["speedup_single_vs_paper"]
+                      < SINGLE_TARGET[FEATURE_SETS[r["set"]]]]
+            missed += [f"{r['set']} {r['k']}NN batched {r['speedup_batch_vs_paper']:.1f}x"
+                       for r in rows if r["speedup_batch_vs_paper"] < TARGETS["batch_speedup_min"]]
+            missed += [f"{r['set']} {r['k']}NN recall {r['recall']:.3f}" for r in rows
+                       if r["recall"] < TARGETS["recall_min"]]
+            missed += [f"{r['set']} {r['k']}NN p99 {r['single']['p99_ms']:.3f} ms" for r in rows
+                       if r["single"]["p99_ms"] > r["paper_ms"]]
+            if len(rows) == 2 * len(FEATURE_SETS) and (
+                    entry["single_speedup_geomean"] < TARGETS["single_speedup_geomean"]):
+                missed.append(f"geometric mean {entry['single_speedup_geomean']:.1f}x")
+            missed += [f"service p50 {s['p50_ms']:.3f} ms" for s in service
+                       if s["mode"] == "fast" and s["p50_ms"] > TARGETS["service_p50_ms"]]
+            entry["targets"] = TARGETS
+            entry["targets_missed"] = missed
         else:
             entry["rows_equal_untied_min"] = min(r["exactness"]["rows_equal_untied"]
                                                  for r in rows)
@@ -468,7 +510,7 @@ def main(args: argparse.Namespace) -> int:
         holdout = set(db.subjects[::10])
     sizes = sorted(PAPER_SIZES.values(), reverse=True) if args.sizes else [args.frames]
     report: dict[str, Any] = {
-        "note": NOTE, "ef_construction": args.ef_construction, "db": str(args.db),
+        "note": NOTE, "cells": args.cells, "db": str(args.db),
         "db_frames": db.rows,
         "scaling": args.scaling or db.scaling,
         "filter": db.filter, "holdout_subjects": sorted(holdout),

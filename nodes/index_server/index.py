@@ -18,11 +18,11 @@ and asks one of three structures (`default_structure`; a set's is `core.structur
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from typing import Protocol
 
+import numba
 import numpy as np
 
 from .flat import ExactScan
@@ -59,17 +59,32 @@ def default_structure(mode: str, dim: int) -> str:
     return "kdtree" if dim <= 5 else "ivf"
 
 
+@numba.njit(cache=True)
+def _all_finite(x: np.ndarray) -> bool:
+    """Whether every value of ``x (N, D)`` is finite (compiled: numpy's check costs more
+    than a kd-tree query)."""
+    for n in range(x.shape[0]):
+        for d in range(x.shape[1]):
+            if not np.isfinite(x[n, d]):
+                return False
+    return True
+
+
 def _check_queries(queries: np.ndarray, dim: int, k: int) -> np.ndarray:
-    queries = np.asarray(queries)
+    """``queries`` as C-contiguous float32 ``(N, dim)``, or `ValueError` naming the problem
+    (a float32 C-contiguous batch, the common case, is not copied)."""
+    if not (isinstance(queries, np.ndarray) and queries.dtype == np.float32
+            and queries.flags.c_contiguous):
+        queries = np.ascontiguousarray(queries, dtype=np.float32)
     if queries.ndim != 2 or queries.shape[1] != dim:
         raise ValueError(f"queries must be (N, {dim}), got {queries.shape}")
     if len(queries) > MAX_QUERIES:
         raise ValueError(f"at most {MAX_QUERIES} queries per batch, got {len(queries)}")
-    if not math.isfinite(queries.sum(dtype=np.float64)):
+    if not _all_finite(queries):
         raise ValueError("queries hold NaN or infinite values")
     if not 1 <= k <= MAX_K:
         raise ValueError(f"`k` must be in [1, {MAX_K}], got {k}")
-    return np.ascontiguousarray(queries, dtype=np.float32)
+    return queries
 
 
 def brute_force(points: np.ndarray, rows: np.ndarray, queries: np.ndarray, k: int, *,
