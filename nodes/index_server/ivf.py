@@ -22,9 +22,11 @@ from numba import prange
 
 from . import heap
 
-TRAINING_POINTS_PER_CELL = 40
-"""k-means sees at most this many sampled points per cell (faiss's own default ceiling is
-256; 40 keeps training to seconds at a million points)."""
+TRAINING_POINTS_PER_CELL = 16
+KMEANS_ITERATIONS = 10
+"""k-means sees at most this many sampled points per cell, this many times (faiss's
+defaults, 256 and 25, train for minutes at a million points; cells this rough cost a probe
+or two at the same recall)."""
 DEFAULT_PROBES = 16
 
 
@@ -140,8 +142,8 @@ class InvertedFile:
             rng = np.random.default_rng(seed)
             sample = points[np.sort(rng.choice(len(points), TRAINING_POINTS_PER_CELL * cells,
                                                replace=False))]
-        kmeans = faiss.Kmeans(dim, cells, niter=20, seed=seed + 1, verbose=False,
-                              max_points_per_centroid=TRAINING_POINTS_PER_CELL)
+        kmeans = faiss.Kmeans(dim, cells, niter=KMEANS_ITERATIONS, seed=seed + 1,
+                              verbose=False, max_points_per_centroid=TRAINING_POINTS_PER_CELL)
         kmeans.train(sample)
         _, assigned = kmeans.index.search(points, 1)
         cell_of = assigned[:, 0].astype(np.int64)
