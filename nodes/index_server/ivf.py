@@ -18,9 +18,9 @@ import math
 
 import numba
 import numpy as np
-from numba import prange
 
 from . import heap
+from .threads import CHUNK, in_chunks
 
 TRAINING_POINTS_PER_CELL = 16
 KMEANS_ITERATIONS = 10
@@ -80,8 +80,8 @@ def _search(q: np.ndarray, centroids_t: np.ndarray, offsets: np.ndarray, columns
                 heap.push(heap_d, heap_i, acc[p], start + p)
 
 
-@numba.njit(cache=True)
-def _query_serial(queries: np.ndarray, k: int, probes: int, centroids_t: np.ndarray,
+@numba.njit(cache=True, nogil=True)
+def _query(queries: np.ndarray, k: int, probes: int, centroids_t: np.ndarray,
                   offsets: np.ndarray, columns: np.ndarray, order: np.ndarray,
                   rows: np.ndarray, keep: np.ndarray, scratch_size: int, out_d: np.ndarray,
                   out_r: np.ndarray) -> None:
@@ -94,26 +94,6 @@ def _query_serial(queries: np.ndarray, k: int, probes: int, centroids_t: np.ndar
         _search(queries[n], centroids_t, offsets, columns, keep, scratch, cell_d, cell_i,
                 heap_d, heap_i)
         heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
-
-
-@numba.njit(cache=True, parallel=True)
-def _query_parallel(queries: np.ndarray, k: int, probes: int, centroids_t: np.ndarray,
-                    offsets: np.ndarray, columns: np.ndarray, order: np.ndarray,
-                    rows: np.ndarray, keep: np.ndarray, scratch_size: int, out_d: np.ndarray,
-                    out_r: np.ndarray) -> None:
-    for n in prange(queries.shape[0]):
-        scratch = np.empty(scratch_size, dtype=np.float32)
-        cell_d = np.empty(probes)
-        cell_i = np.empty(probes, dtype=np.int64)
-        heap_d = np.empty(k)
-        heap_i = np.empty(k, dtype=np.int64)
-        _search(queries[n], centroids_t, offsets, columns, keep, scratch, cell_d, cell_i,
-                heap_d, heap_i)
-        heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
-
-
-_PARALLEL_FROM = 16
-"""Batches smaller than this run on the calling thread: starting the workers costs more."""
 
 
 class InvertedFile:
@@ -143,14 +123,15 @@ class InvertedFile:
             sample = points[np.sort(rng.choice(len(points), TRAINING_POINTS_PER_CELL * cells,
                                                replace=False))]
         kmeans = faiss.Kmeans(dim, cells, niter=KMEANS_ITERATIONS, seed=seed + 1,
-                              verbose=False, max_points_per_centroid=TRAINING_POINTS_PER_CELL)
+                              verbose=False, max_points_per_centroid=TRAINING_POINTS_PER_CELL,
+                              min_points_per_centroid=1)     # the sample is small on purpose
         kmeans.train(sample)
         _, assigned = kmeans.index.search(points, 1)
         cell_of = assigned[:, 0].astype(np.int64)
         self.order = np.argsort(cell_of, kind="stable")
         self.offsets = np.zeros(cells + 1, dtype=np.int64)
         np.cumsum(np.bincount(cell_of, minlength=cells), out=self.offsets[1:])
-        self.centroids_t = np.ascontiguousarray(kmeans.centroids.T, dtype=np.float32)
+        self.centroids_t = np.ascontiguousarray(np.asarray(kmeans.centroids, dtype=np.float32).T)
         self.columns = np.ascontiguousarray(points[self.order].T)
         self._scratch = int(max(cells, np.diff(self.offsets).max()))
         self.rows = np.ascontiguousarray(rows, dtype=np.int64)
@@ -159,11 +140,11 @@ class InvertedFile:
         self._all = np.zeros(0, dtype=np.bool_)
 
     def __len__(self) -> int:
-        return self.columns.shape[1]
+        return int(self.columns.shape[1])
 
     @property
     def cells(self) -> int:
-        return self.centroids_t.shape[1]
+        return int(self.centroids_t.shape[1])
 
     @property
     def nbytes(self) -> int:
@@ -178,8 +159,8 @@ class InvertedFile:
               workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` nearest found for each of ``queries (N, D)`` float32 (C-contiguous).
 
-        ``keep`` is a `in_cell_order` mask of the points allowed; ``workers`` != 1 runs a
-        large batch on numba's threads.
+        ``keep`` is a `in_cell_order` mask of the points allowed; a batch runs on
+        ``workers`` threads (-1: all cores).
 
         Returns
         -------
@@ -191,7 +172,15 @@ class InvertedFile:
         out_r = np.empty((n, k), dtype=np.int64)
         mask = self._all if keep is None else keep
         probes = max(1, min(self.probes, self.cells))
-        search = _query_parallel if workers != 1 and n >= _PARALLEL_FROM else _query_serial
-        search(queries, k, probes, self.centroids_t, self.offsets, self.columns, self.order,
-               self.rows, mask, self._scratch, out_d, out_r)
+        if n < 2 * CHUNK or workers == 1:             # the single query: no closure, no pool
+            _query(queries, k, probes, self.centroids_t, self.offsets, self.columns, self.order,
+                   self.rows, mask, self._scratch, out_d, out_r)
+            return out_d, out_r
+
+        def search(start: int, stop: int) -> None:
+            _query(queries[start:stop], k, probes, self.centroids_t, self.offsets, self.columns,
+                   self.order, self.rows, mask, self._scratch, out_d[start:stop],
+                   out_r[start:stop])
+
+        in_chunks(search, n, workers)
         return out_d, out_r

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from numba import prange
 
 from . import heap
+from .threads import CHUNK, in_chunks
 
 LEAF_SIZE = 16
 _STACK = 128
@@ -161,8 +161,8 @@ def _search(q: np.ndarray, k: int, points: np.ndarray, nodes: np.ndarray, boxes:
             stack_bound[top] = near_bound
 
 
-@numba.njit(cache=True)
-def _query_serial(queries: np.ndarray, k: int, points: np.ndarray, nodes: np.ndarray,
+@numba.njit(cache=True, nogil=True)
+def _query(queries: np.ndarray, k: int, points: np.ndarray, nodes: np.ndarray,
                   boxes: np.ndarray, order: np.ndarray, rows: np.ndarray, keep: np.ndarray,
                   out_d: np.ndarray, out_r: np.ndarray) -> None:
     heap_d = np.empty(k)
@@ -173,24 +173,6 @@ def _query_serial(queries: np.ndarray, k: int, points: np.ndarray, nodes: np.nda
         _search(queries[n], k, points, nodes, boxes, keep, heap_d, heap_i, stack_node,
                 stack_bound)
         heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
-
-
-@numba.njit(cache=True, parallel=True)
-def _query_parallel(queries: np.ndarray, k: int, points: np.ndarray, nodes: np.ndarray,
-                    boxes: np.ndarray, order: np.ndarray, rows: np.ndarray, keep: np.ndarray,
-                    out_d: np.ndarray, out_r: np.ndarray) -> None:
-    for n in prange(queries.shape[0]):
-        heap_d = np.empty(k)
-        heap_i = np.empty(k, dtype=np.int64)
-        stack_node = np.empty(_STACK, dtype=np.int64)
-        stack_bound = np.empty(_STACK)
-        _search(queries[n], k, points, nodes, boxes, keep, heap_d, heap_i, stack_node,
-                stack_bound)
-        heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
-
-
-_PARALLEL_FROM = 64
-"""Batches smaller than this run on the calling thread: starting the workers costs more."""
 
 
 class KdTree:
@@ -225,8 +207,8 @@ class KdTree:
               workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` nearest of each of ``queries (N, D)`` float32 (C-contiguous).
 
-        ``keep`` is a `in_tree_order` mask of the points allowed; ``workers`` != 1 runs a
-        large batch on numba's threads.
+        ``keep`` is a `in_tree_order` mask of the points allowed; a batch runs on
+        ``workers`` threads (-1: all cores).
 
         Returns
         -------
@@ -237,7 +219,14 @@ class KdTree:
         out_d = np.empty((n, k), dtype=np.float32)
         out_r = np.empty((n, k), dtype=np.int64)
         mask = self._all if keep is None else keep
-        search = _query_parallel if workers != 1 and n >= _PARALLEL_FROM else _query_serial
-        search(queries, k, self.points, self.nodes, self.boxes, self.order, self.rows, mask,
-               out_d, out_r)
+        if n < 2 * CHUNK or workers == 1:             # the single query: no closure, no pool
+            _query(queries, k, self.points, self.nodes, self.boxes, self.order, self.rows, mask,
+                   out_d, out_r)
+            return out_d, out_r
+
+        def search(start: int, stop: int) -> None:
+            _query(queries[start:stop], k, self.points, self.nodes, self.boxes, self.order,
+                   self.rows, mask, out_d[start:stop], out_r[start:stop])
+
+        in_chunks(search, n, workers)
         return out_d, out_r
