@@ -115,11 +115,12 @@ def _box_distance2(q: np.ndarray, boxes: np.ndarray, node: int) -> float:
 
 
 @numba.njit(cache=True)
-def _search(q: np.ndarray, k: int, points: np.ndarray, nodes: np.ndarray, boxes: np.ndarray,
+def _search(q: np.ndarray, points: np.ndarray, nodes: np.ndarray, boxes: np.ndarray,
             keep: np.ndarray, heap_d: np.ndarray, heap_i: np.ndarray, stack_node: np.ndarray,
             stack_bound: np.ndarray) -> None:
-    """The ``k`` nearest positions to ``q (D,)`` into the max-heaps ``heap_d`` (squared
-    float64 distances, ``inf`` where missing) and ``heap_i`` (positions, -1 missing)."""
+    """The ``len(heap_d)`` nearest positions to ``q (D,)`` into the max-heaps ``heap_d``
+    (squared float64 distances, ``inf`` where missing) and ``heap_i`` (positions, -1
+    missing)."""
     d = q.shape[0]
     masked = keep.shape[0] > 0
     heap.clear(heap_d, heap_i)
@@ -170,8 +171,7 @@ def _query(queries: np.ndarray, k: int, points: np.ndarray, nodes: np.ndarray,
     stack_node = np.empty(_STACK, dtype=np.int64)
     stack_bound = np.empty(_STACK)
     for n in range(queries.shape[0]):
-        _search(queries[n], k, points, nodes, boxes, keep, heap_d, heap_i, stack_node,
-                stack_bound)
+        _search(queries[n], points, nodes, boxes, keep, heap_d, heap_i, stack_node, stack_bound)
         heap.finish(heap_d, heap_i, order, rows, out_d[n], out_r[n])
 
 
