@@ -14,7 +14,7 @@ launch:
 - arg:
     name: index_mode
     default: exact
-    description: exact (cKDTree, equals brute force) or fast (faiss HNSW)
+    description: exact (equals brute force) or fast (approximate inverted file above 5 dimensions)
 - arg:
     name: features
     default: T10+P15

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from nodes.index_server.database import Database, DatabaseError, open_database
+from nodes.index_server.ivf import DEFAULT_PROBES
 from nodes.motion_matcher.featureset import parse_feature_spec
 from nodes.motion_matcher.node import (
     DEFAULT_FEATURES,
@@ -68,8 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="use index servers already serving the augmented database "
                              "(its folder under --keep) at these endpoints instead of "
                              "starting one")
-    parser.add_argument("--ef-search", type=positive_int, default=64,
-                        help="HNSW search breadth in fast mode (default 64)")
+    parser.add_argument("--probes", type=positive_int, default=DEFAULT_PROBES,
+                        help="inverted-file cells a fast query scans (default "
+                             f"{DEFAULT_PROBES})")
     parser.add_argument("--limit", type=positive_int, default=3000,
                         help="frames streamed at most (default 3000)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -176,7 +178,7 @@ def serve(aug: Database, spec_sets: list[str], args: argparse.Namespace) -> tupl
     process = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "run", "index_server", "--param", f"db={aug.path}",
          "--param", f"sets={','.join(spec_sets)}", "--param", f"mode={args.mode}",
-         "--param", f"ef_search={args.ef_search}", "--param", f"endpoint={endpoint}",
+         "--param", f"probes={args.probes}", "--param", f"endpoint={endpoint}",
          "--bus", free_bus()],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         start_new_session=True)
@@ -256,7 +258,7 @@ def main(args: argparse.Namespace) -> int:
     report = {"note": NOTE, "db": str(args.db), "filter": db.filter, "db_frames": aug.rows,
               "augment_s": build_s, "augment_reused": reused,
               "index": args.index or {"mode": args.mode,
-                                      "ef_search": args.ef_search if args.mode == "fast"
+                                      "probes": args.probes if args.mode == "fast"
                                       else None},
               "index_start_s": index_s, "features": config.features,
               "holdout_subjects": sorted(holdout), "params": dict(params),

@@ -57,8 +57,8 @@ HOP = 3
 READY_TIMEOUT_S = 300.0
 """How long a phase's graph may take to load (MuJoCo, numba) before streaming."""
 INDEX_TIMEOUT_S = 3600.0
-"""How long the index server may take to build its indexes (HNSW over a million frames:
-minutes)."""
+"""How long the index server may take to build its indexes (over a million frames on a busy
+host: minutes)."""
 TARGETS = {"p99_latency_ms_at_120hz": 15.0, "concurrent_30hz_streams": 8}
 FIRST_RAMP_HZ = 120.0
 MAX_RAMP_HZ = 10_000.0
