@@ -204,9 +204,9 @@ class Tally:
     top_labels: Counter[str] = field(default_factory=Counter)
     status: dict[str, Status] = field(default_factory=dict)
     database_rate_hz: float = 30.0  # frame rate of the database motions (Match.spans)
-    closest: dict[str, Match] = field(default_factory=dict)
-    """Per top label, its closest top match whose database stretch fits in the stream so far
-    (a picture of it needs the query's poses of that stretch)."""
+    closest: dict[tuple[str, bool], Match] = field(default_factory=dict)
+    """Per top label and whether its database stretch fits in the stream so far (a picture
+    of it then has the query's poses of the whole stretch), the closest top match."""
 
     def add_match(self, match: Match, stamp_ns: int) -> None:
         self.matches += 1
@@ -218,20 +218,21 @@ class Tally:
             label = match.labels[0] or "?"
             self.top_labels[label] += 1
             first, last = (int(v) for v in match.spans[0])
-            fits = match.time_ns / 1e9 >= (last - first) / self.database_rate_hz
-            held = self.closest.get(label)
-            if fits and (held is None or float(match.scores[0]) < float(held.scores[0])):
-                self.closest[label] = match
+            key = (label, match.time_ns / 1e9 >= (last - first) / self.database_rate_hz)
+            held = self.closest.get(key)
+            if held is None or float(match.scores[0]) < float(held.scores[0]):
+                self.closest[key] = match
 
     @property
     def best(self) -> Match | None:
-        """The run's best match: the closest of the most frequent top label (of any label
-        when that one has none that fits the stream)."""
+        """The run's best match: the closest of the most frequent top label, one whose
+        stretch fits in the stream if there is such."""
         if not self.closest:
             return None
         verdict = self.top_labels.most_common(1)[0][0]
-        if verdict in self.closest:
-            return self.closest[verdict]
+        for key in ((verdict, True), (verdict, False)):
+            if key in self.closest:
+                return self.closest[key]
         return min(self.closest.values(), key=lambda m: float(m.scores[0]))
 
     @property
@@ -323,8 +324,10 @@ def _figure(tally: Tally, clip: Path, data: Path, db: Database, out: Path) -> st
     first, last = (int(v) for v in best.spans[0])
     rate = motion.rate_hz
     db_frames = np.linspace(first, last, FIGURE_INSTANTS)
-    query_end_s = best.time_ns / 1e9
-    query_times = tuple(float(query_end_s - (last - f) / rate) for f in db_frames)
+    query_end_s = best.time_ns / 1e9  # the database stretch laid over the stream's last
+    query_start_s = max(0.0, query_end_s - (last - first) / rate)  # stretch, in time
+    query_times = tuple(float(t) for t in np.linspace(query_start_s, query_end_s,
+                                                       FIGURE_INSTANTS))
     match_times = tuple(float(f / rate) for f in db_frames)
     try:
         query = load_clip(clip)

@@ -90,11 +90,11 @@ def test_the_tally_keeps_the_best_match_and_counts_drops() -> None:
 def test_the_best_match_fits_the_stream_and_has_the_most_frequent_label() -> None:
     tally = Tally(database_rate_hz=30.0)
     tally.add_match(_match(0.5, [0.1], ["s1"]), stamp_ns=1_004_000_000)  # 37 frames > 0.5 s
-    assert tally.best is None
+    assert tally.best is not None and tally.best.time_ns == 500_000_000  # nothing fits yet
     for time_s, score in ((2.0, 0.6), (2.5, 0.4), (3.0, 0.5)):
         tally.add_match(_match(time_s, [score], ["s1"]), stamp_ns=1_004_000_000)
-    other = _match(3.5, [0.2], ["s2"])
-    other = dataclasses.replace(other, labels=("running",))
+    assert tally.best is not None and tally.best.time_ns == 2_500_000_000  # fits, though farther
+    other = dataclasses.replace(_match(3.5, [0.2], ["s2"]), labels=("running",))
     tally.add_match(other, stamp_ns=1_004_000_000)
     assert tally.best is not None and tally.best.time_ns == 2_500_000_000  # walking, 4 to 1
     for time_s in (4.0, 4.5, 5.0, 5.5):
