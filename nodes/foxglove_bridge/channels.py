@@ -1,0 +1,45 @@
+"""The Foxglove channels of `core.TOPICS` in one SDK context, and logging outputs to them.
+
+The same `Channels` serve the WebSocket server (the node) and an MCAP writer (``bag
+export``): whatever sink the context has receives the messages.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import foxglove
+from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
+from foxglove.messages import FrameTransforms, SceneUpdate
+
+from .core import TOPICS, Output
+
+
+class Channels:
+    """One channel per Foxglove topic in ``context``; `log` sends outputs to them."""
+
+    def __init__(self, context: foxglove.Context) -> None:
+        self._channels: dict[str, Any] = {}
+        for topic, kind in TOPICS.items():
+            if kind is SceneUpdate:
+                self._channels[topic] = SceneUpdateChannel(topic, context=context)
+            elif kind is FrameTransforms:
+                self._channels[topic] = FrameTransformsChannel(topic, context=context)
+            else:
+                self._channels[topic] = foxglove.Channel(topic, schema=kind, context=context)
+        self.logged = {topic: 0 for topic in TOPICS}
+
+    def wanted(self, topic: str) -> bool:
+        """Whether any sink (a subscribed client, a file) takes ``topic``."""
+        return bool(self._channels[topic].has_sinks())
+
+    def log(self, outputs: Iterable[Output]) -> None:
+        """Log each output at its log time (never blocks: the SDK queues per client)."""
+        for output in outputs:
+            self._channels[output.topic].log(output.message, log_time=output.log_time_ns)
+            self.logged[output.topic] += 1
+
+    def close(self) -> None:
+        for channel in self._channels.values():
+            channel.close()
