@@ -10,7 +10,13 @@
   A damaged message or a time stamp that jumps is skipped or played at once, with where it
   is on stderr, and also gives status 1.
 - ``info FILE``: topics, message types, counts, duration; whether the bag is complete
-  (every CRC checked) and what its checksums cover.
+  (every CRC checked) and what its checksums cover. Another MCAP file (such as an export)
+  is described from its summary: topics, schemas, counts, duration.
+- ``export FILE --foxglove -o OUT.mcap [--db DB] [--data DIR] [--force]``: the viewer's
+  Foxglove messages of a bag (``nodes.foxglove_bridge.core``: one scene and transform per
+  pose, plots per feature frame and match), in an MCAP file with Foxglove's schemas, every
+  message at the log time of the bag message it comes from. Malformed messages are counted
+  and skipped; a damaged bag exports what it holds up to the damage, then exits 1.
 """
 
 from __future__ import annotations
@@ -59,7 +65,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "subscriptions reach the player (default 0.5)")
     info = verbs.add_parser("info", help="what a bag holds")
     info.add_argument("file", metavar="FILE")
-
+    export = verbs.add_parser("export", help="convert a bag for another viewer")
+    export.add_argument("file", metavar="FILE")
+    export.add_argument("--foxglove", action="store_true", required=True,
+                        help="write Foxglove messages (scene, transforms, plots)")
+    export.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
+    export.add_argument("--db", metavar="DB", help="feature database whose motions the "
+                        "match figure shows (default: no match figure)")
+    export.add_argument("--data", metavar="DIR", help="the mocap folder the database was "
+                        "built from (default: TORQUEMATCH_DATA, else the database's own)")
+    export.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
 
 
 
@@ -254,7 +269,12 @@ def _stamp(ns: int | None) -> str:
 def _info(args: argparse.Namespace) -> int:
     try:
         summary = summarize(args.file)
-    except (BagError, OSError) as error:
+    except BagError as error:
+        if "not a torquematch bag" in str(error):
+            return _info_mcap(args.file)
+        print(f"bag info: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
         print(f"bag info: {error}", file=sys.stderr)
         return 2
     complete = "yes" if summary.complete else f"no: {summary.damage}"
@@ -279,8 +299,78 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _info_mcap(path: str) -> int:
+    """``bag info`` of an MCAP file that is not a torquematch bag, from its summary."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as handle:
+            header = make_reader(handle).get_header()
+            handle.seek(0)
+            summary = make_reader(handle).get_summary()
+    except (McapError, OSError, ValueError, EOFError) as error:
+        print(f"bag info: {path}: unreadable MCAP summary: {error}", file=sys.stderr)
+        return 2
+    if summary is None or summary.statistics is None:
+        print(f"bag info: {path}: an MCAP file without a summary (statistics)", file=sys.stderr)
+        return 2
+    stats = summary.statistics
+    duration_s = (stats.message_end_time - stats.message_start_time) / 1e9
+    lines = [
+        f"path:      {path}",
+        f"size:      {Path(path).stat().st_size} bytes",
+        f"profile:   {header.profile or '(none)'} (not a torquematch bag: no replay)",
+        f"duration:  {duration_s:.3f} s",
+        f"start:     {_stamp(stats.message_start_time)}",
+        f"end:       {_stamp(stats.message_end_time)}",
+        f"messages:  {stats.message_count}",
+        "topics:",
+    ]
+    channels = sorted(summary.channels.values(), key=lambda c: c.topic)
+    width = max((len(c.topic) for c in channels), default=0)
+    for channel in channels:
+        count = stats.channel_message_counts.get(channel.id, 0)
+        schema = summary.schemas.get(channel.schema_id)
+        kind = f"{schema.name} {channel.message_encoding}" if schema else \
+            channel.message_encoding
+        rate = f", {(count - 1) / duration_s:.2f}/s" if duration_s > 0 and count > 1 else ""
+        lines.append(f"  {channel.topic:<{width}}  {count:>7} msgs  [{kind}]{rate}")
+    print("\n".join(lines))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from nodes.foxglove_bridge.export import export_foxglove
+
+    if not Path(args.file).is_file():
+        print(f"bag export: {args.file} does not exist", file=sys.stderr)
+        return 2
+    if Path(args.output).exists() and not args.force:
+        print(f"bag export: {args.output} exists; use --force to overwrite it", file=sys.stderr)
+        return 2
+    try:
+        report = export_foxglove(args.file, args.output, db=args.db, data_dir=args.data)
+    except BagError as error:
+        print(f"bag export: {error}", file=sys.stderr)
+        return 2
+    except ValueError as error:  # an unreadable database
+        print(f"bag export: --db {args.db}: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"bag export: writing {args.output} failed: {error}", file=sys.stderr)
+        return 1
+    for problem in report.problems:
+        print(f"bag export: {args.file}: {problem}", file=sys.stderr)
+    counts = ", ".join(f"{topic} {count}" for topic, count in report.written.items())
+    print(f"bag export: {report.read} messages read, {sum(report.written.values())} written "
+          f"to {args.output} ({counts})", file=sys.stderr)
+    return 1 if report.damage else 0
+
+
 def main(args: argparse.Namespace) -> int:
-    verb = {"record": _record, "play": _play, "info": _info}[args.bag_verb]
+    verb = {"record": _record, "play": _play, "info": _info,
+            "export": _export}[args.bag_verb]
     try:
         return verb(args)
     except KeyboardInterrupt:

@@ -122,7 +122,11 @@ class BridgeCore:
         return []
 
     def on_features(self, features: Features, stamp_ns: int, log_time_ns: int) -> list[Output]:
-        """The ground force and torque plots of one feature frame."""
+        """The ground force and torque plots of one feature frame (``ValueError`` for one
+        with non-finite numbers: JSON has no NaN)."""
+        if not (np.isfinite(features.contact_force).all()
+                and np.isfinite(features.torques).all()):
+            raise ValueError("features have non-finite ground force or torques")
         force = np.asarray(features.contact_force, dtype=np.float64) / GRAVITY
         self.force_bw = force
         self.vertical_bw = float(force[2])
@@ -138,7 +142,9 @@ class BridgeCore:
 
     def on_match(self, match: Match, stamp_ns: int, log_time_ns: int) -> list[Output]:
         """The match list and latency of one `Match`; its best motion becomes the match
-        figure (its clip starts loading)."""
+        figure (its clip starts loading). ``ValueError`` for non-finite scores."""
+        if not np.isfinite(match.scores).all():
+            raise ValueError("match scores are not finite")
         scores = [float(s) for s in np.asarray(match.scores)]
         spans = np.asarray(match.spans).reshape(-1, 2)
         top = [{"rank": i + 1, "motion": match.motions[i], "label": match.labels[i],
@@ -163,11 +169,14 @@ class BridgeCore:
 
     def on_pose(self, pose: Pose, stamp_ns: int, log_time_ns: int) -> list[Output]:
         """The scene and frame transforms of one pose (nothing for a pose of another
-        skeleton than the current one, counted in ``skipped_poses``)."""
+        skeleton than the current one, counted in ``skipped_poses``). ``ValueError`` for
+        a pose that does not fit the skeleton or has non-finite numbers."""
         body = self.body
         if body is None or pose.skeleton != self.fingerprint:
             self.skipped_poses += 1
             return []
+        if not (np.isfinite(pose.root_position).all() and np.isfinite(pose.rotations).all()):
+            raise ValueError("pose has non-finite numbers")
         positions, root_rotation = body.positions(pose)
         yaw = body.heading_yaw(positions)
         feet = positions[body.feet]

@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass
 
 import foxglove
-import numpy as np
 
 from protocol.codec import Header
 from protocol.messages import Features, Match, Pose, Skeleton
@@ -143,8 +142,6 @@ class FoxgloveBridgeNode(Node):
         if now - self.last_scene_ns < self.min_gap_ns:
             self.coalesced += 1
             return
-        if not (np.isfinite(pose.root_position).all() and np.isfinite(pose.rotations).all()):
-            raise Rejected("pose has non-finite numbers")
         try:
             outputs = self.core.on_pose(pose, header.stamp_ns, time.time_ns())
         except ValueError as exc:
@@ -154,16 +151,18 @@ class FoxgloveBridgeNode(Node):
         self.counters.sent += len(outputs)
 
     def on_features(self, features: Features, header: Header) -> None:
-        if not all(np.isfinite(a).all() for a in (features.contact_force, features.torques)):
-            raise Rejected("features have non-finite numbers")
-        outputs = self.core.on_features(features, header.stamp_ns, time.time_ns())
+        try:
+            outputs = self.core.on_features(features, header.stamp_ns, time.time_ns())
+        except ValueError as exc:
+            raise Rejected(str(exc)) from exc
         self.channels.log(outputs)
         self.counters.sent += len(outputs)
 
     def on_match(self, match: Match, header: Header) -> None:
-        if not np.isfinite(match.scores).all():
-            raise Rejected("match scores are not finite")
-        outputs = self.core.on_match(match, header.stamp_ns, time.time_ns())
+        try:
+            outputs = self.core.on_match(match, header.stamp_ns, time.time_ns())
+        except ValueError as exc:
+            raise Rejected(str(exc)) from exc
         self.channels.log(outputs)
         self.counters.sent += len(outputs)
 
