@@ -190,7 +190,7 @@ class BridgeCore:
             arrows = [] if arrow is None else [arrow]
         performer = scene.figure_entity(
             "performer", stamp_ns, positions, body.bones, color=scene.PERFORMER,
-            highlight=dict(zip(body.feet.tolist(), weights.tolist(), strict=True)),
+            highlight=dict(zip(body.feet.tolist(), body.per_foot(weights).tolist(), strict=True)),
             arrows=arrows, label=f"{pose.clip} #{pose.frame}",
             label_at=positions[body.head] + [0.0, 0.0, 0.3])
         entities = [performer]

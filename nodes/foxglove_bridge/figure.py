@@ -36,6 +36,7 @@ class Body:
     skeleton: Skeleton
     bones: np.ndarray       # (B, 2) int64, parent and child joint of each bone
     feet: np.ndarray        # (F,) int64, joints of both feet (ankles and below)
+    foot_side: np.ndarray   # (F,) int64, 0 for the left foot's joints, 1 for the right's
     hips: tuple[int, int]   # left and right hip joints (the knees' parents)
     chest: int              # the semantic chest joint
     head: int               # the semantic head joint
@@ -48,12 +49,13 @@ class Body:
         parents = np.asarray(skeleton.parents, dtype=np.int64)
         children = np.arange(1, len(parents), dtype=np.int64)
         semantic = np.asarray(skeleton.semantic, dtype=np.int64)
-        feet = sorted({*skeleton.descendants(int(semantic[_INDEX["lankle"]])),
-                       *skeleton.descendants(int(semantic[_INDEX["rankle"]]))})
+        left = set(skeleton.descendants(int(semantic[_INDEX["lankle"]])))
+        feet = sorted(left | set(skeleton.descendants(int(semantic[_INDEX["rankle"]]))))
         return cls(
             skeleton=skeleton,
             bones=np.stack([parents[children], children], axis=1),
             feet=np.asarray(feet, dtype=np.int64),
+            foot_side=np.array([0 if j in left else 1 for j in feet], dtype=np.int64),
             hips=(int(parents[semantic[_INDEX["lknee"]]]), int(parents[semantic[_INDEX["rknee"]]])),
             chest=int(semantic[_INDEX["chest"]]),
             head=int(semantic[_INDEX["head"]]),
@@ -83,6 +85,12 @@ class Body:
             world[level] = world[above] @ local[level]
         root = Rotation.from_matrix(world[0]).as_quat(scalar_first=True)
         return positions, root
+
+    def per_foot(self, weights: np.ndarray) -> np.ndarray:
+        """``(F,)``: each foot point gets its foot's largest contact weight (a foot is in
+        contact when any of its points is), for colouring whole feet."""
+        sides = np.array([weights[self.foot_side == s].max(initial=0.0) for s in (0, 1)])
+        return np.asarray(sides[self.foot_side], dtype=np.float64)
 
     def heading_yaw(self, positions: np.ndarray) -> float:
         """Yaw of the body about world Z, radians: forward from the hips' left-right axis and

@@ -1,5 +1,6 @@
-"""Test helpers for the viewer: a plain Foxglove WebSocket client and protobuf decoding
-from a channel's advertised schema (needs the test extra: ``websockets``, ``protobuf``).
+"""Test helpers for the viewer: a plain Foxglove WebSocket client, protobuf decoding from
+a channel's advertised schema (these need the test extra: ``websockets``, ``protobuf``),
+and a small humanoid with random poses.
 
 The client speaks the SDK's subprotocol (``foxglove.sdk.v1``): JSON text frames for
 ``serverInfo``/``advertise``/``subscribe``, binary ``messageData`` frames (opcode 1, u32
@@ -15,8 +16,12 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from scipy.spatial.transform import Rotation
 from websockets.sync.client import ClientConnection, connect
+
+from protocol.messages import SEMANTIC_JOINTS, Pose, Skeleton
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 MESSAGE_DATA = 0x01
@@ -114,3 +119,42 @@ class FoxgloveClient:
             message = decoder.FromString(payload) if decoder else json.loads(payload)
             return Received(channel["topic"], log_time, message)
         return None
+
+
+HUMANOID: tuple[tuple[str, int, tuple[float, float, float]], ...] = (
+    ("pelvis", -1, (0.0, 0.0, 0.0)),
+    ("lhip", 0, (0.0, 0.09, -0.06)), ("lknee", 1, (0.0, 0.0, -0.42)),
+    ("lankle", 2, (0.0, 0.0, -0.42)), ("ltoe", 3, (0.14, 0.0, -0.06)),
+    ("rhip", 0, (0.0, -0.09, -0.06)), ("rknee", 5, (0.0, 0.0, -0.42)),
+    ("rankle", 6, (0.0, 0.0, -0.42)), ("rtoe", 7, (0.14, 0.0, -0.06)),
+    ("spine", 0, (0.0, 0.0, 0.12)), ("chest", 9, (0.0, 0.0, 0.25)),
+    ("head", 10, (0.0, 0.0, 0.3)), ("head_end", 11, (0.0, 0.0, 0.15)),
+    ("lshoulder", 10, (0.0, 0.18, 0.18)), ("lelbow", 13, (0.0, 0.28, 0.0)),
+    ("lwrist", 14, (0.0, 0.26, 0.0)), ("rshoulder", 10, (0.0, -0.18, 0.18)),
+    ("relbow", 16, (0.0, -0.28, 0.0)), ("rwrist", 17, (0.0, -0.26, 0.0)),
+)
+"""A small humanoid (x forward, y left, z up, metres): name, parent index, offset."""
+
+
+def humanoid() -> Skeleton:
+    """`HUMANOID` as a `Skeleton`, facing +X, the pelvis 0.96 m above its soles."""
+    names = tuple(name for name, _, _ in HUMANOID)
+    return Skeleton(
+        name="viewer test humanoid", joint_names=names,
+        parents=np.array([p for _, p, _ in HUMANOID], dtype=np.int32),
+        offsets=np.array([o for _, _, o in HUMANOID], dtype=np.float64),
+        rest_rotations=np.tile([1.0, 0.0, 0.0, 0.0], (len(names), 1)),
+        semantic=np.array([names.index(s) for s in SEMANTIC_JOINTS], dtype=np.int32))
+
+
+def random_pose(skeleton: Skeleton, rng: np.random.Generator, *, frame: int = 0,
+                rate_hz: float = 120.0, yaw: float = 0.0, spread: float = 0.5,
+                root: tuple[float, float, float] = (0.0, 0.0, 0.96)) -> Pose:
+    """A pose of ``skeleton``: random joint rotations (rotation vectors of about ``spread``
+    radians), the root turned by ``yaw`` about Z on top of its own random tilt."""
+    joints = len(skeleton.joint_names)
+    local = Rotation.from_rotvec(rng.normal(scale=spread, size=(joints, 3)))
+    local = Rotation.concatenate([Rotation.from_euler("z", yaw) * local[0], local[1:]])
+    return Pose(skeleton=skeleton.fingerprint(), clip="test", frame=frame,
+                time_ns=round(frame * 1e9 / rate_hz), root_position=np.array(root),
+                rotations=local.as_quat(scalar_first=True))
