@@ -23,7 +23,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "run": ("tools.run", "run one node"),
     "bus": ("tools.bus_cmd", "run the message bus on its own"),
     "topic": ("tools.topic", "list, echo or measure topics"),
-    "bag": ("tools.bag", "record, play or inspect MCAP bags"),
+    "bag": ("tools.bag", "record, play, inspect or export MCAP bags"),
     "features": ("tools.features", "physics-based features of a clip"),
     "db": ("tools.db", "build or inspect a feature database"),
     "query": ("tools.query", "rank database motions by similarity to a clip"),

@@ -10,6 +10,7 @@ subscription id, u64 log time, payload), and never waits without a timeout.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import struct
 import time
@@ -47,14 +48,15 @@ class FoxgloveClient:
     """Connects, lists advertised channels, subscribes and decodes what arrives."""
 
     def __init__(self, url: str, *, timeout_s: float = 10.0) -> None:
-        self.connection: ClientConnection = connect(
-            url, subprotocols=[SUBPROTOCOL], open_timeout=timeout_s, max_size=64 * 2**20)
+        self._stack = contextlib.ExitStack()
+        self.connection: ClientConnection = self._stack.enter_context(connect(
+            url, subprotocols=[SUBPROTOCOL], open_timeout=timeout_s, max_size=64 * 2**20))
         self.channels: dict[int, dict[str, Any]] = {}
         self._subscriptions: dict[int, dict[str, Any]] = {}
         self._classes: dict[int, type[Any]] = {}
 
     def close(self) -> None:
-        self.connection.close()
+        self._stack.close()
 
     def __enter__(self) -> FoxgloveClient:
         return self
