@@ -1,4 +1,5 @@
-"""``include``: the actions of another launch file (``file``, ``arg`` list of ``{name, value}``).
+"""``include``: the actions of another launch file (``file``, ``arg`` list of ``{name, value}``,
+optional ``if``/``unless``, `condition`).
 
 ``file`` is relative to the including file. The included file sees only the arguments the
 ``arg`` list gives it (and its own defaults), not the includer's, so what it depends on is
@@ -12,6 +13,8 @@ from dataclasses import dataclass, replace
 from functools import partial
 from typing import TYPE_CHECKING
 
+from tools.launch_engine.condition import ATTRIBUTES as CONDITION_ATTRIBUTES
+from tools.launch_engine.condition import Condition
 from tools.launch_engine.context import NAME, LaunchContext, Scope
 from tools.launch_engine.entity import Entity
 from tools.launch_engine.errors import Collector
@@ -50,6 +53,7 @@ class IncludeAction:
     entity: Entity
     file: Text
     arguments: tuple[ArgumentItem, ...]
+    condition: Condition
 
     @classmethod
     def parse(cls, entity: Entity, parser: Parser) -> IncludeAction:
@@ -58,11 +62,15 @@ class IncludeAction:
         arguments = [argument for item in problems.attempt(partial(entity.get_entities, "arg"))
                      or () if (argument := problems.attempt(partial(parse_argument_item, item)))
                      is not None]
-        problems.attempt(partial(entity.check_unknown, ("file", "arg")))
+        condition = problems.attempt(partial(Condition.parse, entity))
+        problems.attempt(partial(entity.check_unknown, ("file", "arg", *CONDITION_ATTRIBUTES)))
         problems.raise_if_any()
-        return cls(entity=entity, file=file or (), arguments=tuple(arguments))
+        return cls(entity=entity, file=file or (), arguments=tuple(arguments),
+                   condition=condition or Condition(entity=entity, if_true=None, unless=None))
 
     def resolve(self, context: LaunchContext, scope: Scope) -> Scope:
+        if not self.condition.holds(context, scope):
+            return scope
         context.count_include(self.entity)
         if len(scope.includes) >= MAX_INCLUDE_DEPTH:
             raise self.entity.error(f"is nested {len(scope.includes) + 1} includes deep; the "
