@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import csv
 import json
 import math
 import os
 import re
 import socket
+import subprocess
+import sys
 import textwrap
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,21 +26,42 @@ import pytest
 
 from nodes.foxglove_bridge.core import TOPICS
 from nodes.foxglove_bridge.testing import SUBPROTOCOL, FoxgloveClient
-from nodes.index_server.database import Motion, write_database
-from nodes.mocap_streamer import forward_kinematics, load_clip, resample
-from protocol.bus import MalformedMessage, Publisher, Subscriber
+from nodes.mocap_streamer import forward_kinematics
+from protocol.bus import MalformedMessage, Subscriber
 from protocol.endpoints import BusEndpoints
-from protocol.messages import FEATURE_SETS, Match, Pose, Skeleton
-from tools.launch_engine.testing import Command, free_bus
+from protocol.messages import Pose, Skeleton
+from tools.launch_engine.testing import Command, free_bus, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 CLIP = "cmu_asfamc/01/01_01.amc"
-MOTION = "01_01"
+DB_CLIPS = ("01_01", "02_01", "HDM_bk_hopBothLegs1hops_013_120", "HDM_bk_squat1Reps_013_120")
 
 
-def _graph(tmp_path: Path, *, viewer: dict[str, str]) -> Path:
-    """A replay graph with the estimator and the viewer fragment, its arguments given."""
+def _graph(tmp_path: Path, *, viewer: dict[str, str], db: Path | None = None) -> Path:
+    """A replay graph with the estimator and the viewer fragment, its arguments given; with
+    ``db``, also an index server and the motion matcher on it."""
     items = "".join(f"\n    - {{name: {k}, value: \"{v}\"}}" for k, v in viewer.items())
+    matcher = "" if db is None else textwrap.dedent(f"""\
+        - node:
+            exec: index_server
+            name: index
+            param:
+            - {{name: db, value: "{db}"}}
+            - {{name: endpoint, value: "tcp://127.0.0.1:{free_port()}"}}
+            - {{name: sets, value: "T10,P15"}}
+        """)
+    if db is not None:
+        endpoint = re.search(r"tcp://127\.0\.0\.1:\d+", matcher)
+        assert endpoint is not None
+        matcher += textwrap.dedent(f"""\
+            - node:
+                exec: motion_matcher
+                name: matcher
+                param:
+                - {{name: db, value: "{db}"}}
+                - {{name: index, value: "{endpoint.group(0)}"}}
+            """)
+    waited = "/estimator" if db is None else "/estimator,/matcher,/index"
     path = tmp_path / "viewer_graph.launch.yaml"
     path.write_text(textwrap.dedent(f"""\
         launch:
@@ -48,24 +71,34 @@ def _graph(tmp_path: Path, *, viewer: dict[str, str]) -> Path:
             arg:
             - {{name: clip, value: $(var clip)}}
             - {{name: loop, value: "true"}}
-            - {{name: wait_for, value: /estimator}}
+            - {{name: wait_for, value: "{waited}"}}
         - node: {{exec: torque_estimator, name: estimator}}
+        """) + matcher + textwrap.dedent(f"""\
         - include:
             file: {ROOT / 'launch' / 'viewer.launch.yaml'}
             arg:""") + items + "\n")
     return path
 
 
-def _database(path: Path, data_dir: Path) -> Path:
-    """A database of one motion, the replayed clip itself (features are not used here)."""
-    frames = resample(load_clip(data_dir / CLIP), 30.0).frames
-    motion = Motion(name=MOTION, file=CLIP, subject="cmu_01", label="jumping", first_row=0,
-                    frames=frames, rate_hz=30.0)
-    write_database(path, motions=[motion], parts=[
-        {name: np.zeros((frames, dim), np.float32) for name, dim in FEATURE_SETS.items()}],
-        manifest={"build": {"rate_hz": 30.0, "filter": "causal", "data_dir": str(data_dir)},
-                  "scaling": "standard", "software": {}})
-    return path
+@pytest.fixture(scope="module")
+def causal_db(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A causal database (the live filter) of the replayed clip and three others."""
+    with open(data_dir / "labels.csv", newline="", encoding="utf-8") as handle:
+        rows = [r for r in csv.DictReader(handle) if r["clip_id"] in DB_CLIPS]
+    assert len(rows) == len(DB_CLIPS), rows
+    folder = tmp_path_factory.mktemp("viewer-db")
+    labels = folder / "labels.csv"
+    with open(labels, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    command = [sys.executable, "-m", "tools.cli", "db", "build", str(data_dir), "-o",
+               str(folder / "db"), "--labels", str(labels), "--filter", "causal",
+               "--cache", str(folder / "cache"), "--jobs", "2", "--no-progress", "--strict"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False,
+                          cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return folder / "db"
 
 
 @pytest.fixture
@@ -74,8 +107,9 @@ def bus() -> str:
 
 
 @contextlib.contextmanager
-def _started(tmp_path: Path, bus: str, data_dir: Path, **viewer: str) -> Iterator[Command]:
-    graph = _graph(tmp_path, viewer={"viewer_port": "0", **viewer})
+def _started(tmp_path: Path, bus: str, data_dir: Path, *, matcher_db: Path | None = None,
+             **viewer: str) -> Iterator[Command]:
+    graph = _graph(tmp_path, viewer={"viewer_port": "0", **viewer}, db=matcher_db)
     with Command("launch", str(graph), f"clip:={data_dir / CLIP}",
                  env={"TORQUEMATCH_BUS": bus, "TORQUEMATCH_DATA": str(data_dir)},
                  cwd=ROOT) as command:
@@ -83,87 +117,56 @@ def _started(tmp_path: Path, bus: str, data_dir: Path, **viewer: str) -> Iterato
 
 
 def _url(launch: Command) -> str:
-    line = launch.wait_for_line(r"Foxglove WebSocket on ws://", timeout=60)
+    line = launch.wait_for_line(r"Foxglove WebSocket on ws://", timeout=90)
     found = re.search(r"ws://[0-9.]+:\d+", line)
     assert found, line
     return found.group(0)
 
 
-class MatchFeed:
-    """Publishes a `Match` naming the replayed clip's motion every 0.1 s, as the matcher
-    would, with latency stamps 5 and 8 ms before publication."""
-
-    def __init__(self, bus: str) -> None:
-        self._publisher = Publisher(BusEndpoints.parse(bus), source="/test_matcher")
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        frame = 0
-        while not self._stop.wait(0.1):
-            now = time.time_ns()
-            self._publisher.publish("/matches", Match(
-                clip=CLIP, frame=frame, time_ns=frame * 33_333_333, pose_stamp_ns=now - 8 * 10**6,
-                features_stamp_ns=now - 5 * 10**6, motions=(MOTION, "other"),
-                labels=("jumping", "walking"), subjects=("cmu_01", "cmu_02"),
-                scores=np.array([0.25, 0.5], np.float32),
-                spans=np.array([[0, 10 + frame], [0, 5]], np.int32)), stamp_ns=now)
-            frame += 3
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-        self._publisher.close()
+def _done(seen: dict[str, list], checked_scenes: int) -> bool:
+    return (checked_scenes >= 20 and all(len(seen.get(t, ())) >= 3 for t in TOPICS)
+            and any(_entity(u, "match") for u in seen["/viewer/scene"]))
 
 
 def test_the_viewer_shows_the_performer_its_match_and_the_plots(
-        tmp_path: Path, bus: str, data_dir: Path, node_errors) -> None:
-    db = _database(tmp_path / "db", data_dir)
+        tmp_path: Path, bus: str, data_dir: Path, causal_db: Path, node_errors) -> None:
     node_errors(bus)
-    with _started(tmp_path, bus, data_dir, db=str(db)) as launch:
+    with _started(tmp_path, bus, data_dir, matcher_db=causal_db, db=str(causal_db)) as launch:
         url = _url(launch)
         poses: dict[int, Pose] = {}
         skeletons: list[Skeleton] = []
-        feed = None
+        seen: dict[str, list] = {}
+        checked_scenes = 0
         with Subscriber(BusEndpoints.parse(bus), ["/mocap/pose", "/mocap/skeleton"]) as graph, \
                 FoxgloveClient(url) as client:
             ids = client.wait_for_topics(set(TOPICS), timeout_s=30)
             client.subscribe(list(ids.values()))
-            feed = MatchFeed(bus)
-            try:
-                seen: dict[str, list] = {}
-                checked_scenes = 0
-                deadline = time.monotonic() + 60
-                while time.monotonic() < deadline and not (
-                        checked_scenes >= 20 and all(len(seen.get(t, ())) >= 3 for t in TOPICS)
-                        and any(_entity(u, "match") for u in seen["/viewer/scene"])):
-                    while (got := _receive_quietly(graph)) is not None:
-                        if isinstance(got.message, Pose):
-                            poses[got.header.stamp_ns] = got.message
-                        elif isinstance(got.message, Skeleton) and not skeletons:
-                            skeletons.append(got.message)
-                    item = client.receive(1.0)
-                    if item is None:
-                        continue
-                    seen.setdefault(item.topic, []).append(item.message)
-                    if item.topic == "/viewer/scene" and skeletons:
-                        checked_scenes += _check_performer(item.message, poses, skeletons[0])
-            finally:
-                feed.close()
-        assert checked_scenes >= 20, (checked_scenes, {t: len(v) for t, v in seen.items()},
-                                      launch.stderr[-3000:])
-        assert all(len(seen.get(t, ())) >= 3 for t in TOPICS), {t: len(v) for t, v in
-                                                                seen.items()}
+            deadline = time.monotonic() + 90
+            while time.monotonic() < deadline and not _done(seen, checked_scenes):
+                while (got := _receive_quietly(graph)) is not None:
+                    if isinstance(got.message, Pose):
+                        poses[got.header.stamp_ns] = got.message
+                    elif isinstance(got.message, Skeleton) and not skeletons:
+                        skeletons.append(got.message)
+                item = client.receive(1.0)
+                if item is None:
+                    continue
+                seen.setdefault(item.topic, []).append(item.message)
+                if item.topic == "/viewer/scene" and skeletons:
+                    checked_scenes += _check_performer(item.message, poses, skeletons[0])
+        counts = {t: len(v) for t, v in seen.items()}
+        assert _done(seen, checked_scenes), (checked_scenes, counts, launch.stderr[-3000:])
         match = next(_entity(u, "match") for u in seen["/viewer/scene"] if _entity(u, "match"))
-        assert len(match.spheres) == len(skeletons[0].joint_names)
+        best = seen["/viewer/match"][-1]["top"][0]
+        assert best["motion"] in DB_CLIPS
+        assert len(match.spheres) >= 20  # the matched clip's whole skeleton
         label = match.texts[0].text
-        assert "jumping" in label and "cmu_01" in label and "01_01 #" in label
+        assert re.fullmatch(r"\S+ · \S+ · S \S+ · \S+ #\d+", label), label
         for topic in ("/viewer/grf", "/viewer/torques", "/viewer/match", "/viewer/latency"):
             for message in seen[topic]:
                 numbers = _numbers(message)
                 assert numbers and all(math.isfinite(x) for x in numbers), (topic, message)
-        assert seen["/viewer/latency"][-1]["match_ms"] > 0
+        assert all(m["match_ms"] > 0 for m in seen["/viewer/latency"])
         assert 0.5 < max(m["vertical_bw"] for m in seen["/viewer/grf"]) < 5.0
 
 
