@@ -105,3 +105,19 @@ def test_centre_of_pressure_is_the_weighted_centre_on_the_lowest_point() -> None
         centre_of_pressure(feet, np.array([1.0, 3.0, 0.0]), np.zeros(3)), [0.75, 0.0, 0.0])
     fallback = np.array([9.0, 9.0, 9.0])
     np.testing.assert_array_equal(centre_of_pressure(feet, np.zeros(3), fallback), fallback)
+
+
+def test_heading_agrees_with_the_estimators_on_a_real_clip(data_dir: Path) -> None:
+    """The ground force arrives in the estimator's heading frame; the viewer turns it back
+    with its own yaw, so the two must agree (the estimator's comes from filtered poses)."""
+    from nodes.torque_estimator import BodyConfig, build_body, estimate
+
+    motion = load_clip(data_dir / "hdm05_asfamc/bd/HDM_bd_depositFloorR_001_120.amc")
+    track = estimate(build_body(motion.skeleton, BodyConfig()), motion.root_positions,
+                     motion.rotations, motion.rate_hz)
+    body = Body.of(motion.skeleton)
+    ours = np.array([body.heading_yaw(body.positions(motion.pose(int(i)))[0])
+                     for i in track.input_frame])
+    difference = np.degrees(np.abs(np.angle(np.exp(1j * (ours - track.features.yaw)))))
+    assert np.median(difference) < 1.0 and difference.max() < 3.0, np.percentile(
+        difference, [50, 100])
