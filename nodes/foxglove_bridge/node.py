@@ -138,7 +138,7 @@ class FoxgloveBridgeNode(Node):
         if not (self.channels.wanted(SCENE_TOPIC) or self.channels.wanted(TF_TOPIC)):
             self.unwatched += 1
             return
-        now = time.monotonic_ns()
+        now = self.now_ns()
         if now - self.last_scene_ns < self.min_gap_ns:
             self.coalesced += 1
             return

@@ -105,6 +105,10 @@ def test_the_rate_cap_skips_and_counts_poses() -> None:
         node.spin_once(0.0)
         assert node.channels.logged[SCENE_TOPIC] == 1
         assert node.coalesced == 4
+        bus.advance(1.0)  # one period later the next pose is drawn
+        bus.inject("/mocap/pose", random_pose(skeleton, rng, frame=5))
+        node.spin_once(0.0)
+        assert node.channels.logged[SCENE_TOPIC] == 2
     finally:
         node.shutdown()
 
