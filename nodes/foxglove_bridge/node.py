@@ -103,9 +103,13 @@ class FoxgloveBridgeNode(Node):
             match_offset_m=config.match_offset_m, metres_per_bw=config.metres_per_bw))
         self.context = foxglove.Context()
         self.channels = Channels(self.context)
-        self.server = foxglove.start_server(
-            name="torquematch", host=config.host, port=config.port, context=self.context,
-            message_backlog_size=config.backlog)
+        try:
+            self.server = foxglove.start_server(
+                name="torquematch", host=config.host, port=config.port, context=self.context,
+                message_backlog_size=config.backlog)
+        except RuntimeError as exc:  # the SDK's FoxgloveError, e.g. the port is taken
+            raise OSError(f"cannot serve the WebSocket on {config.host}:{config.port}: "
+                          f"{exc}") from exc
         self.url = f"ws://{config.host}:{self.server.port}"
         self.sdk_drops = _Counter()
         logging.getLogger(SDK_DROP_LOGGER).addHandler(self.sdk_drops)
@@ -113,6 +117,7 @@ class FoxgloveBridgeNode(Node):
         self.last_scene_ns = -(10**18)
         self.coalesced = 0
         self.unwatched = 0
+        self.last_problem = ""
         self.subscribe(Skeleton, SKELETON_TOPIC, self.on_skeleton)
         self.subscribe(Pose, POSE_TOPIC, self.on_pose)
         self.subscribe(Features, FEATURES_TOPIC, self.on_features)
@@ -167,11 +172,16 @@ class FoxgloveBridgeNode(Node):
         self.counters.sent += len(outputs)
 
     def _report(self) -> None:
+        """The status detail: the URL, the counts, and the last refused message (which the
+        base class writes into ``detail``) once there is one."""
+        if self.detail and not self.detail.startswith(self.url):
+            self.last_problem = self.detail
         loading = "" if self.poses is None else f", match clips unreadable {self.poses.failures}"
+        problem = f"; last: {self.last_problem}" if self.last_problem else ""
         self.detail = (f"{self.url}: scenes {self.channels.logged[SCENE_TOPIC]}, coalesced "
                        f"{self.coalesced}, unwatched {self.unwatched}, full-outbox reports "
                        f"{self.sdk_drops.count}, match figures {self.core.match_figures}"
-                       f"{loading}")
+                       f"{loading}{problem}")[:500]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,6 +3,7 @@ a client receives, what happens with no client, refused input and parameters."""
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Iterator
 
 import numpy as np
@@ -128,6 +129,19 @@ def test_unusable_messages_are_rejected_and_counted(
     assert node.counters.rejected == 2
     assert node.counters.received == 1
     assert "skeleton 'bad': Skeleton.rest_rotations: joint 3" in node.detail
+    node._report()  # the heartbeat's detail keeps the counts and the last problem
+    assert node.detail.startswith(node.url)
+    assert "last: rejected message on /mocap/skeleton" in node.detail
+
+
+def test_a_taken_port_is_a_clear_start_up_error() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        node = FoxgloveBridgeNode(FoxgloveBridgeConfig(port=port), port=FakeBus())
+        with pytest.raises(OSError, match=f"cannot serve the WebSocket on 127.0.0.1:{port}"):
+            node.start()
 
 
 @pytest.mark.parametrize("params, message", [
