@@ -147,3 +147,45 @@ def test_a_cut_bag_exports_what_it_holds_and_exits_1(
     assert cli(["bag", "export", str(bag), "--foxglove", "-o", str(out)]) == 1
     assert "exported the messages before it" in capsys.readouterr().err
     assert out.is_file()
+
+
+def test_with_a_database_the_export_shows_the_match_figure(
+        tmp_path: Path, data_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from nodes.index_server.database import Motion, write_database
+    from nodes.mocap_streamer import load_clip, resample
+    from protocol.messages import FEATURE_SETS
+
+    clip = "cmu_asfamc/01/01_01.amc"
+    frames = resample(load_clip(data_dir / clip), 30.0).frames
+    motions = [Motion(name=name, file=clip, subject=f"subject_{name}", label=f"label_{name}",
+                      first_row=i * frames, frames=frames, rate_hz=30.0)
+               for i, name in enumerate(("a", "b"))]
+    write_database(tmp_path / "db", motions=motions, parts=[
+        {n: np.zeros((frames, d), np.float32) for n, d in FEATURE_SETS.items()}] * 2,
+        manifest={"build": {"rate_hz": 30.0, "filter": "causal", "data_dir": str(data_dir)},
+                  "scaling": "standard", "software": {}})
+    bag, out = tmp_path / "session.mcap", tmp_path / "out.mcap"
+    _bag(bag)
+    assert cli(["bag", "export", str(bag), "--foxglove", "-o", str(out), "--db",
+                str(tmp_path / "db")]) == 0
+    scenes = [update for _, update in _read(out)["/viewer/scene"]]
+    first_match = 7  # the first Match follows pose 7
+    for k, update in enumerate(scenes):
+        ids = [e.id for e in update.entities]
+        if k <= first_match:
+            assert ids == ["performer"] and [d.id for d in update.deletions] == ["match"]
+        else:
+            assert ids == ["performer", "match"]
+            label = update.entities[1].texts[0].text
+            assert label.startswith("label_a · subject_a · S 0.25 · a #"), label
+            assert len(update.entities[1].spheres) == 38  # the CMU skeleton, end sites too
+
+
+def test_an_unreadable_database_is_refused_before_writing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag, out = tmp_path / "session.mcap", tmp_path / "out.mcap"
+    _bag(bag)
+    assert cli(["bag", "export", str(bag), "--foxglove", "-o", str(out), "--db",
+                str(tmp_path / "no-db")]) == 2
+    assert f"--db {tmp_path / 'no-db'}" in capsys.readouterr().err
+    assert not out.exists()
