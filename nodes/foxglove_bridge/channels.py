@@ -11,23 +11,20 @@ from typing import Any
 
 import foxglove
 from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
-from foxglove.messages import FrameTransforms, SceneUpdate
 
-from .core import TOPICS, Output
+from .core import JSON_SCHEMAS, SCENE_TOPIC, TF_TOPIC, TOPICS, Output
 
 
 class Channels:
     """One channel per Foxglove topic in ``context``; `log` sends outputs to them."""
 
     def __init__(self, context: foxglove.Context) -> None:
-        self._channels: dict[str, Any] = {}
-        for topic, kind in TOPICS.items():
-            if kind is SceneUpdate:
-                self._channels[topic] = SceneUpdateChannel(topic, context=context)
-            elif kind is FrameTransforms:
-                self._channels[topic] = FrameTransformsChannel(topic, context=context)
-            else:
-                self._channels[topic] = foxglove.Channel(topic, schema=kind, context=context)
+        self._channels: dict[str, Any] = {
+            SCENE_TOPIC: SceneUpdateChannel(SCENE_TOPIC, context=context),
+            TF_TOPIC: FrameTransformsChannel(TF_TOPIC, context=context),
+            **{topic: foxglove.Channel(topic, schema=schema, context=context)
+               for topic, schema in JSON_SCHEMAS.items()},
+        }
         self.logged = {topic: 0 for topic in TOPICS}
 
     def wanted(self, topic: str) -> bool:
