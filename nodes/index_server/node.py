@@ -2,21 +2,27 @@
 
 One ROUTER endpoint answers `KnnRequest` (``/index/knn``) and `SegmentRequest`
 (``/index/segment``); a request that cannot be answered gets an error reply and the
-server goes on. ``shard: i/n`` makes it hold every n-th motion (`core.Shard`).
+server goes on. ``shard: i/n`` makes it hold every n-th motion (`core.Shard`). With
+``keys`` (a directory made by ``torquematch bus --generate-keys``) the endpoint is a CURVE
+server that answers only the clients in ``keys/authorized_clients/``; without it the
+endpoint must be loopback or ipc.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
+from protocol.endpoints import KeyDirectory, require_keys_off_host
 from protocol.messages import FEATURE_SETS, KnnRequest, Message, SegmentRequest
 from protocol.node import Node
 from protocol.process import main as node_main
 from protocol.services import ServiceRequest, ServiceServer
 
-from .core import IndexCore, Shard
+from .core import DEFAULT_MAX_INDEX_BYTES, IndexCore, Shard
 from .database import SCALINGS, DatabaseError, open_database
-from .index import DEFAULT_EF_SEARCH, HNSW_EF_CONSTRUCTION, MODES
+from .index import MODES
+from .ivf import DEFAULT_PROBES
 
 POLL_S = 0.02
 """Longest wait on the service socket before timers (heartbeat, stop) get a look."""
@@ -27,15 +33,18 @@ class IndexConfig:
     db: str = ""                                  # database folder (torquematch db build)
     endpoint: str = "tcp://127.0.0.1:5570"        # where the service binds
     shard: str = "0/1"                            # i/n: hold motions m with m % n == i
-    mode: str = "exact"                           # exact (cKDTree) or fast (HNSW)
+    mode: str = "exact"                           # exact, or fast (approximate above 5-D)
     scaling: str = ""                             # raw, standard, log; "" = the database's
     sets: str = ""                                # comma-separated sets to build; "" = all
-    ef_search: int = DEFAULT_EF_SEARCH            # HNSW search breadth (fast mode)
-    ef_construction: int = HNSW_EF_CONSTRUCTION   # HNSW build breadth (fast mode)
+    probes: int = DEFAULT_PROBES                  # inverted-file cells scanned (fast mode)
+    cells: int = 0                                # inverted-file cells; 0 = about 4·sqrt(M)
+    max_index_mb: int = DEFAULT_MAX_INDEX_BYTES >> 20   # memory for built indexes, MiB
+    keys: str = ""                                # CURVE key directory; "" = loopback only
 
     def __post_init__(self) -> None:
         if not self.db:
             raise ValueError("`db` must name a database folder")
+        require_keys_off_host(self.endpoint, self.key_directory, "`endpoint`")
         Shard.parse(self.shard)
         if self.mode not in MODES:
             raise ValueError(f"`mode` must be one of {', '.join(MODES)}, got {self.mode!r}")
@@ -45,10 +54,15 @@ class IndexConfig:
         unknown = [s for s in self.feature_sets if s not in FEATURE_SETS]
         if unknown:
             raise ValueError(f"`sets`: unknown feature set(s) {', '.join(unknown)}")
-        for name in ("ef_search", "ef_construction"):
+        for name, low in (("probes", 1), ("cells", 0), ("max_index_mb", 1)):
             value = getattr(self, name)
-            if not 1 <= value <= 65536:
-                raise ValueError(f"`{name}` must be in [1, 65536], got {value}")
+            if not low <= value <= 1 << 20:
+                raise ValueError(f"`{name}` must be in [{low}, {1 << 20}], got {value}")
+
+    @property
+    def key_directory(self) -> KeyDirectory | None:
+        """``keys`` as a `KeyDirectory` (None when empty)."""
+        return KeyDirectory(Path(self.keys)) if self.keys else None
 
     @property
     def feature_sets(self) -> tuple[str, ...]:
@@ -69,10 +83,12 @@ class IndexNode(Node):
         except DatabaseError as exc:
             raise ValueError(str(exc)) from exc
         self.core = IndexCore(db, shard=Shard.parse(config.shard), mode=config.mode,
-                              scaling=config.scaling or None, ef_search=config.ef_search,
-                              ef_construction=config.ef_construction)
+                              scaling=config.scaling or None, probes=config.probes,
+                              cells=config.cells or None,
+                              max_index_bytes=config.max_index_mb << 20)
         self.core.build_all(config.feature_sets)
-        self.server = ServiceServer(config.endpoint, source=self.name)
+        self.server = ServiceServer(config.endpoint, source=self.name,
+                                    keys=config.key_directory)
         self.detail = (f"shard {self.core.shard}, {len(self.core.rows)} of {db.rows} rows, "
                        f"{config.mode}, {self.core.scaling}")
         self.log.info("serving %s on %s (%s)", db.path, self.server.endpoint, self.detail)

@@ -11,9 +11,16 @@ import pytest
 from nodes.index_server.core import IndexCore
 from nodes.index_server.database import Database
 from nodes.motion_matcher.featureset import parse_feature_spec
-from nodes.motion_matcher.live import LiveMatch, LiveMatcher, LiveOptions, live_reference
+from nodes.motion_matcher.live import (
+    LiveMatch,
+    LiveMatcher,
+    LiveOptions,
+    _prefix_column,
+    live_reference,
+)
 from nodes.motion_matcher.space import FeatureSpace
 from nodes.motion_matcher.spring import SpringMatcher
+from nodes.motion_matcher.whole import whole_dtw
 from protocol.messages import KnnRequest
 
 Hits = tuple[np.ndarray, np.ndarray] | None
@@ -44,9 +51,14 @@ def random_hits(rng: np.random.Generator, lengths: np.ndarray, frames: int, k: i
 
 @pytest.mark.parametrize(("options", "unanswered_every"), [
     (LiveOptions(window=10, ahead=8, history=20, ttl=6, capacity=5, admissions=2), 17),
+    (LiveOptions(window=10, ahead=8, history=20, ttl=6, capacity=5, admissions=2,
+                 start="free", cost="euclidean"), 17),
     (LiveOptions(window=1, ahead=0, history=1, ttl=1, capacity=1, admissions=1), 0),
-    (LiveOptions(window=30, ahead=30, history=60, ttl=40, capacity=64, admissions=8), 5),
-    (LiveOptions(window=5, ahead=3, history=7, ttl=3, capacity=3, admissions=3), 2),
+    (LiveOptions(window=30, ahead=30, history=60, ttl=40, capacity=64, admissions=8,
+                 start="free"), 5),
+    (LiveOptions(window=5, ahead=3, history=7, ttl=3, capacity=3, admissions=3,
+                 cost="euclidean"), 2),
+    (LiveOptions(window=4, ahead=2, history=3, ttl=50, capacity=8, admissions=8), 0),
 ])
 def test_synthetic_stream_equals_the_reference(options: LiveOptions,
                                                unanswered_every: int) -> None:
@@ -69,6 +81,24 @@ def test_synthetic_stream_equals_the_reference(options: LiveOptions,
             checked += len(expected)
     assert checked > 0 and live.admitted > 0
     assert live.candidates <= options.capacity
+
+
+def test_short_clip_scores_are_whole_clip_dtw() -> None:
+    """Defaults, a clip shorter than the window and the history: at its last frame every
+    candidate covering a whole motion scores the offline plain whole-clip DTW."""
+    rng = np.random.default_rng(5)
+    lengths = np.array([25, 40, 33])
+    motions = [rng.normal(size=(n, 4)).cumsum(axis=0) for n in lengths]
+    clip = rng.normal(size=(45, 4)).cumsum(axis=0)
+    live = LiveMatcher(lambda m, a, b: motions[m][a:b], lengths,
+                       LiveOptions(window=60, ahead=10, history=60))
+    for t in range(len(clip)):
+        live.push(clip[t], (np.array([t % 3]), np.array([min(t, lengths[t % 3] - 1)])))
+    found = live.matches()
+    assert {m.motion for m in found} == {0, 1, 2}
+    for m in found:
+        assert (m.first, m.last, m.stream_start) == (0, lengths[m.motion] - 1, 0)
+        assert m.score == pytest.approx(whole_dtw(clip, motions[m.motion]), rel=1e-12)
 
 
 def test_real_stream_equals_the_reference(causal_db: Database) -> None:
@@ -105,33 +135,26 @@ def test_real_stream_equals_the_reference(causal_db: Database) -> None:
         assert m.last - m.first + 1 >= min(options.window, causal_db.motions[m.motion].frames)
 
 
-def test_extend_equals_pushes_and_the_column_is_every_prefix() -> None:
+@pytest.mark.parametrize(("start", "cost"), [("anchored", "squared"), ("free", "euclidean"),
+                                            ("anchored", "euclidean"), ("free", "squared")])
+def test_spring_variants_equal_the_plain_table(start: str, cost: str) -> None:
+    """`SpringMatcher`'s anchored and squared variants, frame by frame, against the
+    reference's table rebuilt from scratch (the full segment's cell)."""
     rng = np.random.default_rng(3)
     segment = rng.normal(size=(6, 2)).cumsum(axis=0)
     stream = rng.normal(size=(15, 2)).cumsum(axis=0)
-    one, batch = SpringMatcher(segment), SpringMatcher(segment)
-    position = 0
-    for size in (1, 4, 0, 3, 7):
-        last = batch.extend(stream[position:position + size])
-        for t in range(position, position + size):
-            pushed = one.push(stream[t])
-        position += size
-        if size:
-            assert last == pushed
-        assert batch.best == one.best and batch.frames == one.frames == position
-        for got, expected in zip(batch.column, one.column, strict=True):
-            np.testing.assert_array_equal(got, expected)
-    distances, starts = batch.column
-    for i in range(len(segment)):
-        prefix = SpringMatcher(segment[:i + 1])
-        prefix.extend(stream)
-        assert distances[i] == pytest.approx(prefix.column[0][-1], rel=1e-12)
-        assert starts[i] == prefix.column[1][-1]
-    assert not distances.flags.writeable
-    with pytest.raises(ValueError, match=r"frames must have shape \(n, 2\), got \(3,\)"):
-        batch.extend(np.zeros(3))
-    with pytest.raises(ValueError, match="frames must be finite"):
-        batch.extend(np.full((1, 2), math.nan))
+    options = LiveOptions(start=start, cost=cost)
+    matcher = SpringMatcher(segment, anchored=start == "anchored", squared=cost == "squared")
+    for t in range(len(stream)):
+        now = matcher.push(stream[t])
+        costs, starts = _prefix_column(segment.tolist(), stream[:t + 1].tolist(), options)
+        assert now.distance == pytest.approx(costs[-1], rel=1e-12)
+        assert now.start == starts[-1] and now.end == t
+        if start == "anchored":
+            assert now.start == 0
+    if (start, cost) == ("anchored", "squared"):
+        assert math.sqrt(now.distance / (len(segment) + len(stream))) == pytest.approx(
+            whole_dtw(stream, segment), rel=1e-12)
 
 
 def test_frame_errors_and_reset() -> None:
@@ -151,7 +174,27 @@ def test_frame_errors_and_reset() -> None:
     ({"ahead": -1}, "`ahead` must be an int >= 0, got -1"),
     ({"ttl": 1.5}, "`ttl` must be an int >= 1, got 1.5"),
     ({"capacity": 2, "admissions": 3}, r"`admissions` \(3\) must be <= `capacity` \(2\)"),
+    ({"start": "sliding"}, "`start` must be one of anchored, free, got 'sliding'"),
+    ({"cost": "l1"}, "`cost` must be one of squared, euclidean, got 'l1'"),
 ])
 def test_option_errors(change: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         LiveOptions(**change)  # type: ignore[arg-type]
+
+
+def test_space_scales_like_the_offline_query(causal_db: Database) -> None:
+    """Live frames and segments land in the offline query's space (`tools.query`)."""
+    from tests.unit.nodes.motion_matcher.conftest import features_message
+    from tools.query import Retrieval
+
+    spec = parse_feature_spec("T10:log*0.5+P15")
+    space, offline = FeatureSpace(causal_db, spec), Retrieval(causal_db, spec)
+    motion = causal_db.motions[3]
+    np.testing.assert_array_equal(space.segment(3, 0, motion.frames),
+                                  offline.motion_features(3))
+    np.testing.assert_array_equal(space.segment(3, 5, 9), offline.motion_features(3)[5:9])
+    frame = space.scale(space.raw(features_message(causal_db, 3, 7)))
+    assert frame.shape == (spec.dim,)
+    np.testing.assert_allclose(frame, offline.motion_features(3)[7], rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match=r"frames 5\.\.200 outside motion"):
+        space.segment(3, 5, 200)
