@@ -39,6 +39,10 @@ launch:
     name: body
     default: canonical
     description: canonical (the same body for every actor) or actor (the clip's bone lengths)
+- arg:
+    name: viewer
+    default: "false"
+    description: also serve the graph to Foxglove on ws://127.0.0.1:8765 (viewer.launch.yaml)
 - include:
     file: replay.launch.yaml
     arg:
@@ -53,3 +57,4 @@ launch:
     - {name: body, value: $(var body)}
     - {name: respawn, value: "true"}
     - {name: skeleton_period_s, value: "0.25"}
+    - {name: viewer, value: $(var viewer)}

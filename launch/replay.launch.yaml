@@ -97,3 +97,17 @@ launch:
     - {name: exclude_subjects, value: $(var exclude_subjects)}
     - {name: mass_kg, value: $(var mass_kg)}
     - {name: body, value: $(var body)}
+- arg:
+    name: viewer
+    default: "false"
+    description: also serve the graph to Foxglove on ws://127.0.0.1:viewer_port (viewer.launch.yaml)
+- arg:
+    name: viewer_port
+    default: "8765"
+    description: the viewer's WebSocket port (0 picks a free one, logged)
+- include:
+    file: viewer.launch.yaml
+    if: $(var viewer)
+    arg:
+    - {name: db, value: $(var db)}
+    - {name: viewer_port, value: $(var viewer_port)}

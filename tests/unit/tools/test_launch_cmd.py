@@ -50,7 +50,7 @@ def test_check_reports_every_problem_and_exits_2(capsys: pytest.CaptureFixture[s
     assert err == [
         f"error: {REPLAY}: command line: 'clp' is not an argument of {REPLAY}; it declares: "
         "clip, db, source, rate, speed, loop, exit_at_end, respawn, skeleton_period_s, index, "
-        "index_mode, features, top, exclude_subjects, mass_kg, body",
+        "index_mode, features, top, exclude_subjects, mass_kg, body, viewer, viewer_port",
         f"error: {REPLAY}:{clip}: arg 'clip': is required and has no default; give clip:=VALUE "
         "on the command line; it is the clip to replay, a .bvh or .amc file (.gz too) or an "
         ".mcap bag (source:=bag)",
