@@ -1,8 +1,9 @@
-"""The viewer in a replay graph (streamer, torque estimator, Foxglove bridge as real
-processes on a private bus), seen by a plain WebSocket client speaking Foxglove's
-subprotocol: the stick figure is the pose's forward kinematics to 1 mm, the match figure
-appears once matches flow, the plots carry finite values; and a client that connects and
-never reads leaves the stream's rate unchanged and the bridge's memory bounded."""
+"""The viewer in a replay graph (``launch/replay.launch.yaml viewer:=true``: streamer, torque
+estimator, index server, motion matcher and Foxglove bridge as real processes on a private
+bus), seen by a plain WebSocket client speaking Foxglove's subprotocol: the stick figure is
+the pose's forward kinematics to 1 mm, the match figure appears once matches flow, the plots
+carry finite values; and a client that connects and never reads leaves the stream's rate
+unchanged and the bridge's memory bounded."""
 
 from __future__ import annotations
 
@@ -37,43 +38,21 @@ CLIP = "cmu_asfamc/01/01_01.amc"
 DB_CLIPS = ("01_01", "02_01", "HDM_bk_hopBothLegs1hops_013_120", "HDM_bk_squat1Reps_013_120")
 
 
-def _graph(tmp_path: Path, *, viewer: dict[str, str], db: Path | None = None) -> Path:
-    """A replay graph with the estimator and the viewer fragment, its arguments given; with
-    ``db``, also an index server and the motion matcher on it."""
+def _light_graph(tmp_path: Path, *, viewer: dict[str, str]) -> Path:
+    """Streamer and estimator (no matcher) with the viewer fragment, its arguments given."""
     items = "".join(f"\n    - {{name: {k}, value: \"{v}\"}}" for k, v in viewer.items())
-    matcher = "" if db is None else textwrap.dedent(f"""\
-        - node:
-            exec: index_server
-            name: index
-            param:
-            - {{name: db, value: "{db}"}}
-            - {{name: endpoint, value: "tcp://127.0.0.1:{free_port()}"}}
-            - {{name: sets, value: "T10,P15"}}
-        """)
-    if db is not None:
-        endpoint = re.search(r"tcp://127\.0\.0\.1:\d+", matcher)
-        assert endpoint is not None
-        matcher += textwrap.dedent(f"""\
-            - node:
-                exec: motion_matcher
-                name: matcher
-                param:
-                - {{name: db, value: "{db}"}}
-                - {{name: index, value: "{endpoint.group(0)}"}}
-            """)
-    waited = "/estimator" if db is None else "/estimator,/matcher,/index"
     path = tmp_path / "viewer_graph.launch.yaml"
     path.write_text(textwrap.dedent(f"""\
         launch:
         - arg: {{name: clip}}
-        - include:
-            file: {ROOT / 'launch' / 'replay.launch.yaml'}
-            arg:
+        - node:
+            exec: mocap_streamer
+            name: streamer
+            param:
             - {{name: clip, value: $(var clip)}}
             - {{name: loop, value: "true"}}
-            - {{name: wait_for, value: "{waited}"}}
+            - {{name: wait_for, value: /estimator}}
         - node: {{exec: torque_estimator, name: estimator}}
-        """) + matcher + textwrap.dedent(f"""\
         - include:
             file: {ROOT / 'launch' / 'viewer.launch.yaml'}
             arg:""") + items + "\n")
@@ -107,9 +86,20 @@ def bus() -> str:
 
 
 @contextlib.contextmanager
-def _started(tmp_path: Path, bus: str, data_dir: Path, *, matcher_db: Path | None = None,
-             **viewer: str) -> Iterator[Command]:
-    graph = _graph(tmp_path, viewer={"viewer_port": "0", **viewer}, db=matcher_db)
+def _replay_with_viewer(bus: str, data_dir: Path, db: Path) -> Iterator[Command]:
+    """``launch/replay.launch.yaml viewer:=true``: the whole graph and the viewer."""
+    with Command("launch", str(ROOT / "launch" / "replay.launch.yaml"),
+                 f"clip:={data_dir / CLIP}", f"db:={db}", "loop:=true", "viewer:=true",
+                 "viewer_port:=0", f"index:=tcp://127.0.0.1:{free_port()}",
+                 env={"TORQUEMATCH_BUS": bus, "TORQUEMATCH_DATA": str(data_dir)},
+                 cwd=ROOT) as command:
+        yield command
+
+
+@contextlib.contextmanager
+def _light_with_viewer(tmp_path: Path, bus: str, data_dir: Path, **viewer: str
+                       ) -> Iterator[Command]:
+    graph = _light_graph(tmp_path, viewer={"viewer_port": "0", **viewer})
     with Command("launch", str(graph), f"clip:={data_dir / CLIP}",
                  env={"TORQUEMATCH_BUS": bus, "TORQUEMATCH_DATA": str(data_dir)},
                  cwd=ROOT) as command:
@@ -129,9 +119,9 @@ def _done(seen: dict[str, list], checked_scenes: int) -> bool:
 
 
 def test_the_viewer_shows_the_performer_its_match_and_the_plots(
-        tmp_path: Path, bus: str, data_dir: Path, causal_db: Path, node_errors) -> None:
+        bus: str, data_dir: Path, causal_db: Path, node_errors) -> None:
     node_errors(bus)
-    with _started(tmp_path, bus, data_dir, matcher_db=causal_db, db=str(causal_db)) as launch:
+    with _replay_with_viewer(bus, data_dir, causal_db) as launch:
         url = _url(launch)
         poses: dict[int, Pose] = {}
         skeletons: list[Skeleton] = []
@@ -274,7 +264,7 @@ def _masked_text_frame(payload: bytes) -> bytes:
 
 def test_a_client_that_never_reads_changes_no_rate_and_the_bridge_stays_bounded(
         tmp_path: Path, bus: str, data_dir: Path) -> None:
-    with _started(tmp_path, bus, data_dir, viewer_rate_hz="0") as launch:
+    with _light_with_viewer(tmp_path, bus, data_dir, viewer_rate_hz="0") as launch:
         url = _url(launch)
         with Subscriber(BusEndpoints.parse(bus), ["/mocap/pose"]) as poses:
             assert poses.receive(timeout_s=60) is not None, launch.stderr

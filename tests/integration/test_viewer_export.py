@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +27,19 @@ CLIP = "cmu_asfamc/01/01_01.amc"
 def _record(tmp_path: Path, data_dir: Path) -> Path:
     bus = free_bus()
     bag = tmp_path / "live.mcap"
-    with Command("launch", str(ROOT / "launch" / "demo.launch.yaml"),
-                 f"clip:={data_dir / CLIP}", "loop:=true", env={"TORQUEMATCH_BUS": bus},
-                 cwd=ROOT) as launch:
+    graph = tmp_path / "record.launch.yaml"
+    graph.write_text(textwrap.dedent(f"""\
+        launch:
+        - node:
+            exec: mocap_streamer
+            name: streamer
+            param:
+            - {{name: clip, value: "{data_dir / CLIP}"}}
+            - {{name: loop, value: "true"}}
+            - {{name: wait_for, value: /estimator}}
+        - node: {{exec: torque_estimator, name: estimator}}
+        """))
+    with Command("launch", str(graph), env={"TORQUEMATCH_BUS": bus}, cwd=ROOT) as launch:
         launch.wait_for_line(r"launched \d+ node", timeout=60)
         with Subscriber(BusEndpoints.parse(bus), ["/features"]) as stream:
             assert stream.receive(timeout_s=90) is not None, launch.stderr  # the graph runs
