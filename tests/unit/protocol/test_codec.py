@@ -96,7 +96,8 @@ def segment_reply(rows: int = 30) -> SegmentReply:
 
 def match(count: int = 3) -> Match:
     return Match(clip="live", frame=480, time_ns=4_000_000_000,
-                 pose_stamp_ns=1_765_000_000_000_000_000, features_stamp_ns=1_765_000_000_001_000_000,
+                 pose_stamp_ns=1_765_000_000_000_000_000,
+                 features_stamp_ns=1_765_000_000_001_000_000,
                  motions=tuple(f"motion{i}" for i in range(count)),
                  labels=tuple("walking" for _ in range(count)),
                  subjects=tuple(f"subject{i % 3}" for i in range(count)),
