@@ -84,7 +84,7 @@ launch:
     - {name: speed, value: $(var speed)}
     - {name: loop, value: $(var loop)}
     - {name: exit_at_end, value: $(var exit_at_end)}
-    - {name: wait_for, value: "/estimator,/matcher"}
+    - {name: wait_for, value: "/estimator,/index,/matcher"}
     - {name: skeleton_period_s, value: $(var skeleton_period_s)}
 - include:
     file: matching.launch.yaml

@@ -136,8 +136,18 @@ class IndexCore:
                          self.db.scales[feature_set], self.scaling)
 
     def build_all(self, feature_sets: tuple[str, ...] = tuple(FEATURE_SETS)) -> None:
+        """Build the indexes of ``feature_sets`` and answer one query on each, with and
+        without an exclusion, so that their compiled kernels are loaded (or compiled, on a
+        fresh checkout: seconds) before the first request, not during it."""
         for name in feature_sets:
-            self.index(name)
+            index = self.index(name)
+            if not self.rows.size:
+                continue
+            first = self.rows[:1]
+            probe = self.scale(name, np.asarray(self.db.features[name][first]))
+            index.query(probe, 1)
+            index.query(probe, 1, exclude_subjects=[
+                int(self.db.motion_subject[self.db.row_motion[first[0]]])])
 
     def scale(self, feature_set: str, features: np.ndarray) -> np.ndarray:
         """Raw features ``(N, D)`` in this index's space (float32)."""

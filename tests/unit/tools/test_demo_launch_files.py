@@ -58,7 +58,7 @@ def test_demo_and_replay_are_the_whole_graph_with_the_matcher_on_the_index() -> 
         assert nodes["/index"]["params"]["endpoint"] == "tcp://127.0.0.1:6000"
         assert nodes["/matcher"]["params"]["index"] == "tcp://127.0.0.1:6000"
         assert nodes["/matcher"]["params"]["db"] == nodes["/index"]["params"]["db"] == "/db"
-        assert nodes["/streamer"]["params"]["wait_for"] == "/estimator,/matcher"
+        assert nodes["/streamer"]["params"]["wait_for"] == "/estimator,/index,/matcher"
         assert all(nodes[n]["respawn"] for n in ("/estimator", "/index", "/matcher"))
     demo = _graph("demo", db="/db", clip="/c.amc", exclude_subjects="cmu02")
     assert demo["/streamer"]["respawn"] is True

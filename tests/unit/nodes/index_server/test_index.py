@@ -172,3 +172,20 @@ def test_fast_mode_is_exact_where_it_uses_a_kd_tree(synthetic_db: Database) -> N
         want = reference(exact, name, raw, 16, subjects=("s1",))
         reply = fast.knn(request(name, raw, 16, subjects=("s1",)))
         assert_same_answer((reply.distances, reply.rows), want)
+
+
+def test_build_all_answers_a_query_on_each_index_before_the_first_request(
+        synthetic_db: Database, monkeypatch: pytest.MonkeyPatch) -> None:
+    from nodes.index_server.index import FeatureIndex
+
+    asked: list[tuple[int, bool]] = []
+    query = FeatureIndex.query
+
+    def counting(self, queries, k, **exclusions):  # type: ignore[no-untyped-def]
+        asked.append((self.dim, bool(exclusions.get("exclude_subjects"))))
+        return query(self, queries, k, **exclusions)
+
+    monkeypatch.setattr(FeatureIndex, "query", counting)
+    core = IndexCore(synthetic_db, mode="fast")
+    core.build_all(("C3", "T30"))
+    assert sorted(asked) == [(3, False), (3, True), (30, False), (30, True)]
