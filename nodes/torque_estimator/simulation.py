@@ -1,0 +1,312 @@
+"""Simulated ground truth: the estimator's own body simulated in MuJoCo with known joint
+torques and contact forces, recorded as a pose sequence, which is all the estimator gets.
+
+Scenarios (`Scenario`), each on one body, PD-tracking a target pose with joint damping:
+
+- ``fall``: no floor, free fall for 3 s while tracking a reference motion (e.g. a walk) plus
+  smooth random torques; only inertia and gravity, so every joint torque is observable.
+- ``balance``: standing on the right foot on a floor, the left leg lifted, the upper body
+  tracking a reference (e.g. punches) while the stance leg squats, kept balanced by an ankle
+  strategy (the stance ankle's target tilts the body back over the foot).
+- ``drop``: the same one-leg stance, released ``drop_m`` above the floor: the foot lands
+  and the body rebounds on the stiff leg (an impact with a known single support, so the
+  ground reaction is determined by the motion).
+- ``hop``: the one-leg stance with a squat-and-extend push that leaves the floor, then
+  lands: a take-off and a landing.
+
+The simulated feet are spheres at the estimator's heel, ball and toe points and 4 cm either
+side, levelled on the floor in the starting pose, so the centre of pressure moves under the
+foot as a real one does. The truth is the torque applied at each recorded instant (PD plus
+random plus joint damping, which the implicit integrator needs for the stiff small bodies);
+the ground reaction is MuJoCo's contact force. `record` samples at `RATE`; `subsample`
+gives the same recording at a lower rate (e.g. 30 Hz).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .dynamics import EstimatorConfig, Smoother
+from .model import GRAVITY, BodyModel
+
+RATE = 120.0
+"""Recording rate, Hz."""
+
+TIMESTEP = 1.0 / 2400.0
+"""Simulation step, s."""
+
+SCENARIOS: tuple[str, ...] = ("fall", "balance", "drop", "hop")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Recording:
+    """A simulated motion sampled at ``rate_hz``: kinematics and the truth behind them."""
+
+    body: BodyModel
+    rate_hz: float
+    qpos: np.ndarray            # (T, nq) the poses, all the estimator gets
+    torques: np.ndarray         # (T, K, 3) N·m, applied ball joint torques (joint frames)
+    grf: np.ndarray             # (T, 3) N, total contact force on the body, world frame
+    touching: np.ndarray        # (T,) bool, some part of the body touches the floor
+    left_contact: np.ndarray    # (T,) bool, the lifted (left) foot touched the floor
+    com_offset: np.ndarray      # (T,) m, horizontal CoM distance from the stance foot
+
+    def subsample(self, step: int) -> Recording:
+        """Every ``step``-th frame, at ``rate_hz / step``."""
+        return dataclasses.replace(
+            self, rate_hz=self.rate_hz / step, qpos=self.qpos[::step],
+            torques=self.torques[::step], grf=self.grf[::step], touching=self.touching[::step],
+            left_contact=self.left_contact[::step], com_offset=self.com_offset[::step],
+        )
+
+
+def smooth_reference(body: BodyModel, qpos: np.ndarray, rate_hz: float) -> np.ndarray:
+    """A reference motion ``(T, nq)`` low-passed at 4 Hz, so that PD tracking is smooth."""
+    return Smoother(body, rate_hz, EstimatorConfig(cutoff_hz=4.0)).segment(qpos)
+
+
+def interpolate(body: BodyModel, frames: np.ndarray, t: float, rate_hz: float) -> np.ndarray:
+    """``frames (T, nq)`` at time ``t`` s, linear with renormalised quaternions."""
+    i = min(int(t * rate_hz), len(frames) - 2)
+    f = min(t * rate_hz - i, 1.0)
+    q = (1.0 - f) * frames[i] + f * frames[i + 1]
+    for adr in np.concatenate([[3], body.ball_qpos]):
+        q[adr:adr + 4] /= np.linalg.norm(q[adr:adr + 4])
+    return np.asarray(q)
+
+
+def turn(q: np.ndarray, adr: int, axis: np.ndarray, angle: float) -> None:
+    """Rotate the ball joint at ``q[adr:adr+4]`` by ``angle`` about its local ``axis``."""
+    step = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(step, axis, angle)
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, q[adr:adr + 4].copy(), step)
+    q[adr:adr + 4] = out
+
+
+def leg_joints(body: BodyModel) -> np.ndarray:
+    """``(K,)`` bool: the ball joint moves a thigh, shank or foot (or the pelvis bones)."""
+    return np.array([body.anatomy.segment[j][2:] in ("thigh", "shank", "foot")
+                     or body.anatomy.segment[j] == "lower_trunk" for j in body.ball_joints])
+
+
+class Simulation:
+    """The estimator's body as a simulated system (contact optional), with joint PD."""
+
+    def __init__(self, body: BodyModel, start: np.ndarray, *, floor: bool, w0_hz: float,
+                 support: float, drop_m: float = 0.0) -> None:
+        self.body = body
+        spec = mujoco.MjSpec.from_string(body.xml)
+        self.stance_sites: list[int] = []
+        if floor:
+            spec.option.disableflags = 0
+            self._feet(spec, start)
+        self.model = spec.compile()
+        self.model.opt.timestep = TIMESTEP
+        self.model.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        self.data = mujoco.MjData(self.model)
+        self.dofs = (body.ball_dof[:, None] + np.arange(3)).ravel()
+        self.data.qpos[:] = start
+        self.data.qpos[2] += drop_m
+        mujoco.mj_forward(self.model, self.data)
+        mass = np.zeros((self.model.nv, self.model.nv))
+        mujoco.mj_fullM(self.model, self.data, mass)
+        inertia = np.diag(mass)[self.dofs].reshape(-1, 3).mean(axis=1) + support * leg_joints(
+            body)
+        w0 = 2 * np.pi * w0_hz
+        self.kp = np.repeat(w0**2 * inertia, 3)
+        self.damping = np.repeat(2 * w0 * inertia, 3)
+        self.model.dof_damping[self.dofs] = self.damping
+        self._error = np.zeros(self.model.nv)
+
+    def _feet(self, spec: mujoco.MjSpec, start: np.ndarray) -> None:
+        body = self.body
+        names = body.skeleton.joint_names
+        data = mujoco.MjData(body.model)
+        data.qpos[:] = start
+        mujoco.mj_kinematics(body.model, data)
+        points = {c.name: (c, s) for c, s in zip(body.contacts, body.contact_site, strict=True)}
+        right = [points[f"r_{part}"] for part in ("heel", "ball", "toe")]
+        self.stance_sites = [s for _, s in right]
+        sole = min(data.site_xpos[s][2] for _, s in right) - 0.02
+        for side in "lr":
+            feet = [points[f"{side}_{part}"] for part in ("heel", "ball", "toe")]
+            along = data.site_xpos[feet[2][1]] - data.site_xpos[feet[0][1]]
+            along[2] = 0.0
+            across = np.cross([0.0, 0.0, 1.0], along / np.linalg.norm(along))
+            level = min(data.site_xpos[s][2] for _, s in feet) - 0.02
+            for contact, site in feet:
+                carrier = body.model.body(names[contact.joint]).id
+                frame = data.xmat[carrier].reshape(3, 3)
+                for offset in (-0.04, 0.04):
+                    where = data.site_xpos[site] + offset * across
+                    where[2] = level + 0.015
+                    geom = spec.body(names[contact.joint]).add_geom()
+                    geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+                    geom.size = [0.015, 0.0, 0.0]
+                    geom.pos = frame.T @ (where - data.xpos[carrier])
+        plane = spec.worldbody.add_geom()
+        plane.type = mujoco.mjtGeom.mjGEOM_PLANE
+        plane.size = [50.0, 50.0, 0.1]
+        plane.pos = [0.0, 0.0, sole]
+
+    def torque(self, target: np.ndarray) -> np.ndarray:
+        mujoco.mj_differentiatePos(self.model, self._error, 1.0, self.data.qpos, target)
+        return np.asarray(self.kp * self._error[self.dofs])
+
+    def record(self, seconds: float, target: Callable[[float], np.ndarray],
+               noise: Callable[[float], np.ndarray] | None = None) -> Recording:
+        """Run ``seconds`` tracking ``target(t) -> qpos``, sampled at `RATE`."""
+        model, data = self.model, self.data
+        frames = int(seconds * RATE)
+        sub = round(1.0 / (RATE * TIMESTEP))
+        qpos = np.zeros((frames, model.nq))
+        torques = np.zeros((frames, len(self.dofs)))
+        grf = np.zeros((frames, 3))
+        touching = np.zeros(frames, dtype=bool)
+        left = np.zeros(frames, dtype=bool)
+        offset = np.zeros(frames)
+        force = np.zeros(6)
+        left_bodies = {model.body(self.body.skeleton.joint_names[c.joint]).id
+                       for c in self.body.contacts if c.name[:2] == "l_" and c.prior == 1.0}
+
+        def applied() -> np.ndarray:
+            tau = self.torque(target(data.time))
+            return tau if noise is None else tau + noise(data.time)
+
+        for k in range(frames):
+            mujoco.mj_forward(model, data)
+            qpos[k] = data.qpos
+            torques[k] = applied() - self.damping * data.qvel[self.dofs]
+            touching[k] = data.ncon > 0
+            for i in range(data.ncon):
+                mujoco.mj_contactForce(model, data, i, force)
+                grf[k] += data.contact[i].frame.reshape(3, 3).T @ force[:3]
+                geoms = (data.contact[i].geom1, data.contact[i].geom2)
+                left[k] |= any(int(model.geom_bodyid[g]) in left_bodies for g in geoms)
+            if self.stance_sites:
+                foot = np.mean([data.site_xpos[s] for s in self.stance_sites], axis=0)
+                offset[k] = float(np.linalg.norm(data.subtree_com[1][:2] - foot[:2]))
+            for _ in range(sub):
+                data.qfrc_applied[self.dofs] = applied()
+                mujoco.mj_step(model, data)
+        return Recording(body=self.body, rate_hz=RATE, qpos=qpos,
+                         torques=torques.reshape(frames, -1, 3), grf=grf, touching=touching,
+                         left_contact=left, com_offset=offset)
+
+
+def single_leg_start(body: BodyModel, standing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lift the left foot of ``standing (nq,)`` and lean the body so its CoM is over the
+    right foot; returns the pose and the body's lateral (left) axis, world frame."""
+    model, data = body.model, mujoco.MjData(body.model)
+    q = standing.copy()
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    heading = data.xmat[1].reshape(3, 3) @ body.heading_axes
+    lateral = heading[:, 1].copy()
+    lateral[2] = 0.0
+    lateral /= np.linalg.norm(lateral)
+    ball = {j: k for k, j in enumerate(body.ball_joints.tolist())}
+
+    def local(joint: int, axis: np.ndarray) -> np.ndarray:
+        return np.asarray(data.xmat[body.ball_body[ball[joint]]].reshape(3, 3).T @ axis)
+
+    turn(q, body.ball_qpos[ball[body.anatomy.hip[0]]], local(body.anatomy.hip[0], lateral), -0.5)
+    turn(q, body.ball_qpos[ball[body.anatomy.knee[0]]], local(body.anatomy.knee[0], lateral), 1.0)
+    names = [c.name for c in body.contacts]
+    sites = [body.contact_site[names.index(f"r_{part}")] for part in ("heel", "ball", "toe")]
+    for _ in range(30):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        foot = np.mean([data.site_xpos[s] for s in sites], axis=0)
+        miss = data.subtree_com[1][:2] - foot[:2]
+        if np.linalg.norm(miss) < 1e-5:
+            break
+        axis = np.cross([0.0, 0.0, 1.0], [-miss[0], -miss[1], 0.0])
+        angle = np.linalg.norm(axis) / (data.subtree_com[1][2] - foot[2])
+        lean = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(lean, axis / np.linalg.norm(axis), angle)
+        rotated = np.zeros(3)
+        mujoco.mju_rotVecQuat(rotated, q[0:3] - foot, lean)
+        q[0:3] = foot + rotated
+        root = np.zeros(4)
+        mujoco.mju_mulQuat(root, lean, q[3:7].copy())
+        q[3:7] = root
+    return q, lateral
+
+
+def fall(body: BodyModel, reference: np.ndarray, *, seconds: float = 3.0,
+         seed: int = 0) -> Recording:
+    """No floor: free fall tracking ``reference (T, nq)`` (at `RATE`) plus random torques."""
+    simulation = Simulation(body, reference[0], floor=False, w0_hz=3.0, support=0.0)
+    rng = np.random.default_rng(seed)
+    count = len(simulation.dofs)
+    frequency = rng.uniform(0.3, 2.0, size=(count, 3))
+    phase = rng.uniform(0.0, 2 * np.pi, size=(count, 3))
+    weight = rng.normal(size=(count, 3)) * 0.04 * simulation.kp[:, None] / np.sqrt(3)
+
+    def noise(t: float) -> np.ndarray:
+        return np.asarray((weight * np.sin(2 * np.pi * frequency * t + phase)).sum(axis=1))
+
+    return simulation.record(seconds, lambda t: interpolate(body, reference, t, RATE), noise)
+
+
+def one_leg(body: BodyModel, reference: np.ndarray, *, seconds: float = 3.0,
+            squat: float = 0.3, drop_m: float = 0.0, hop: float = 0.0,
+            stiffness_hz: float = 8.0) -> Recording:
+    """On the right foot: the upper body tracks ``reference (T, nq)`` (at `RATE`), the
+    stance leg squats by ``squat`` rad at 0.7 Hz, the body starts ``drop_m`` above the
+    floor, ``hop`` > 0 adds a push (a fast extension of that many rad at 1 s) that
+    leaves the floor, and ``stiffness_hz`` is the joints' PD natural frequency."""
+    start, lateral = single_leg_start(body, reference[0])
+    simulation = Simulation(body, start, floor=True, w0_hz=stiffness_hz, support=5.0,
+                            drop_m=drop_m)
+    data = simulation.data
+    ball = {j: k for k, j in enumerate(body.ball_joints.tolist())}
+    reference_data = mujoco.MjData(body.model)
+    reference_data.qpos[:] = start
+    mujoco.mj_kinematics(body.model, reference_data)
+
+    def joint(j: int) -> tuple[int, np.ndarray]:
+        k = ball[j]
+        return int(body.ball_qpos[k]), reference_data.xmat[body.ball_body[k]].reshape(3, 3)
+
+    legs = leg_joints(body)
+    upper = np.concatenate([body.ball_qpos[k] + np.arange(4) for k in np.flatnonzero(~legs)])
+    bend = [(joint(body.anatomy.hip[1]), -0.5), (joint(body.anatomy.knee[1]), 1.0),
+            (joint(body.anatomy.ankle[1]), -0.5)]
+    ankle, ankle_frame = joint(body.anatomy.ankle[1])
+
+    def depth(t: float) -> float:
+        value = squat * 0.5 * (1.0 - np.cos(2 * np.pi * 0.7 * t))
+        if hop > 0.0:
+            # crouch over 0.4 s before 1 s, extend fast over 0.1 s, hold extended, re-bend
+            value += hop * float(np.interp(t, [0.0, 0.6, 1.0, 1.1, 1.25, 1.6],
+                                           [0.0, 0.0, 1.0, -0.3, 0.3, 0.3]))
+        return value
+
+    def target(t: float) -> np.ndarray:
+        q = start.copy()
+        q[upper] = interpolate(body, reference, t, RATE)[upper]
+        for (adr, frame), gain in bend:
+            turn(q, adr, frame.T @ lateral, gain * depth(t))
+        foot = np.mean([data.site_xpos[s] for s in simulation.stance_sites], axis=0)
+        miss = data.subtree_com[1][:2] - foot[:2] + 0.3 * data.subtree_linvel[1][:2]
+        tilt = 6.0 * np.cross([0.0, 0.0, 1.0], [miss[0], miss[1], 0.0])
+        size = float(np.linalg.norm(tilt))
+        if size > 1e-9:
+            turn(q, ankle, ankle_frame.T @ (tilt / size), size)
+        return q
+
+    return simulation.record(seconds, target)
+
+
+def body_weight(body: BodyModel) -> float:
+    """Body weight, N."""
+    return body.mass_kg * GRAVITY
