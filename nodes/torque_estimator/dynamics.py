@@ -71,7 +71,9 @@ class Stopwatch:
 class EstimatorConfig:
     """Filtering, segmentation and contact settings of the inverse dynamics."""
 
-    cutoff_hz: float = 6.0        # low-pass cut-off
+    cutoff_hz: float = 6.0        # low-pass cut-off, Hz
+    impact_cutoff_hz: float = 30.0  # cut-off around touch-downs (zero-phase only), Hz
+    impact_speed: float = 0.5     # m/s, a foot arriving faster is a touch-down (0: never)
     order: int = 2                # Butterworth order (doubled by the zero-phase filter)
     causal: bool = False          # causal filter (live) instead of zero-phase (offline)
     max_root_speed: float = 12.0  # m/s, faster root steps start a new segment
@@ -80,10 +82,12 @@ class EstimatorConfig:
     contact: ContactRule = field(default_factory=ContactRule)
 
     def __post_init__(self) -> None:
-        for name in ("cutoff_hz", "max_root_speed", "max_joint_speed"):
+        for name in ("cutoff_hz", "impact_cutoff_hz", "max_root_speed", "max_joint_speed"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"`{name}` must be > 0, got {value}")
+        if not (math.isfinite(self.impact_speed) and self.impact_speed >= 0):
+            raise ValueError(f"`impact_speed` must be >= 0, got {self.impact_speed}")
         if not 1 <= self.order <= 8:
             raise ValueError(f"`order` must be in [1, 8], got {self.order}")
 
@@ -180,47 +184,92 @@ def _extrapolate(tail: np.ndarray, count: int) -> np.ndarray:
     return np.asarray(ahead @ coefficients)
 
 
+IMPACT_PLATEAU_S = 0.1
+"""Seconds either side of a touch-down kept at the impact cut-off (`Smoother`)."""
+
+IMPACT_LOOK_S = 0.02
+"""Seconds before and after a frame over which a foot's arrival and stop are measured."""
+
+FLIGHT_S = 0.05
+"""Seconds without a planted foot before a touch-down that make it a landing from flight."""
+
+IMPACT_RAMP_S = 0.05
+"""Seconds of the raised-cosine ramp from the impact cut-off back to the normal one."""
+
+
+def _filtfilt(sos: np.ndarray | None, signal_: np.ndarray) -> np.ndarray:
+    """Zero-phase filtering along frames (unfiltered without sections)."""
+    if sos is None:
+        return signal_.copy()
+    return np.asarray(signal.sosfiltfilt(sos, signal_, axis=0, padlen=0))
+
+
 class Smoother:
     """The low-pass filter of one rate (see the module docstring)."""
 
     def __init__(self, body: BodyModel, rate_hz: float, config: EstimatorConfig) -> None:
+        self.body = body
         self.columns = quaternion_columns(body)
         self.causal = config.causal
+        self.rate_hz = float(rate_hz)
+        self.config = config
         nyquist = 0.5 * rate_hz
         self.sos: np.ndarray | None = None
+        self.impact_sos: np.ndarray | None = None
         self.pad = max(round(PAD_S * rate_hz), 3 * (2 * config.order + 1))
         self.fit = max(3, round(FIT_S * rate_hz))
         if config.cutoff_hz < 0.95 * nyquist:
             self.sos = signal.butter(config.order, config.cutoff_hz, fs=rate_hz, output="sos")
             self.steady = signal.sosfilt_zi(self.sos)
+        if config.impact_cutoff_hz < 0.95 * nyquist:
+            self.impact_sos = signal.butter(config.order, config.impact_cutoff_hz, fs=rate_hz,
+                                            output="sos")
+        self.impacts = config.impact_speed > 0.0 and not config.causal and (
+            config.impact_cutoff_hz > config.cutoff_hz)
 
-    def _normalise(self, qpos: np.ndarray) -> np.ndarray:
+    def normalise(self, qpos: np.ndarray) -> np.ndarray:
+        """Quaternions of ``qpos (n, nq)`` made unit, in place."""
         quats = qpos[:, self.columns]
         quats /= np.linalg.norm(quats, axis=2, keepdims=True)
         qpos[:, self.columns] = quats
         return qpos
 
-    def segment(self, qpos: np.ndarray) -> np.ndarray:
-        """A whole segment ``(n, nq)`` filtered (zero-phase or causal, as configured)."""
+    def segment(self, qpos: np.ndarray, *, margin: int = 0, impact: bool = False
+                ) -> np.ndarray:
+        """A whole segment ``(n, nq)`` filtered (zero-phase or causal, as configured).
+
+        ``margin`` > 0 (zero-phase only) adds that many frames of the filtered extrapolation
+        before and after: ``(n + 2 margin, nq)``, so that the edge frames get central
+        differences like every other frame instead of inventing a stop there. ``impact``
+        (zero-phase only) filters at `EstimatorConfig.impact_cutoff_hz` instead.
+        """
         qpos = np.array(qpos, dtype=np.float64)
         qpos[:, self.columns] = continuous_signs(qpos[:, self.columns])
-        if self.sos is None or len(qpos) < 2:
-            return self._normalise(qpos)
+        if margin:
+            if self.causal:
+                raise ValueError("`margin` needs the zero-phase filter")
+            if not 0 < margin <= self.pad:
+                raise ValueError(f"`margin` must be in [0, {self.pad}], got {margin}")
+            before = _extrapolate(qpos[: self.fit][::-1], self.pad)[::-1]
+            after = _extrapolate(qpos[-self.fit :], self.pad)
+            extended = np.concatenate([before, qpos, after])
+            filtered = _filtfilt(self.impact_sos if impact else self.sos, extended)
+            return self.normalise(filtered[self.pad - margin : self.pad + len(qpos) + margin])
+        if impact and self.causal:
+            raise ValueError("`impact` needs the zero-phase filter")
+        if (self.impact_sos if impact else self.sos) is None or len(qpos) < 2:
+            return self.normalise(qpos)
         if self.causal:
             state = self.steady[:, :, None] * qpos[0][None, None, :]
             filtered = signal.sosfilt(self.sos, qpos, axis=0, zi=state)[0]
-            return self._normalise(filtered)
-        before = _extrapolate(qpos[: self.fit][::-1], self.pad)[::-1]
-        after = _extrapolate(qpos[-self.fit :], self.pad)
-        extended = np.concatenate([before, qpos, after])
-        filtered = signal.sosfiltfilt(self.sos, extended, axis=0, padlen=0)
-        return self._normalise(filtered[self.pad : self.pad + len(qpos)])
+            return self.normalise(filtered)
+        return self.segment(qpos, margin=1, impact=impact)[1:-1]
 
     def start(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Causal filter: the first frame ``(nq,)`` of a segment and the filter state."""
         qpos = np.array(qpos, dtype=np.float64)
         state = None if self.sos is None else self.steady[:, :, None] * qpos[None, None, :]
-        return self._normalise(qpos[None])[0], state
+        return self.normalise(qpos[None])[0], state
 
     def step(self, qpos: np.ndarray, raw_previous: np.ndarray, state: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -230,9 +279,96 @@ class Smoother:
         qpos[self.columns] = continuous_signs(qpos[self.columns][None], previous)[0]
         raw = qpos.copy()
         if state is None or self.sos is None:
-            return self._normalise(qpos[None])[0], raw, state
+            return self.normalise(qpos[None])[0], raw, state
         filtered, state = signal.sosfilt(self.sos, qpos[None], axis=0, zi=state)
-        return self._normalise(filtered)[0], raw, state
+        return self.normalise(filtered)[0], raw, state
+
+
+def foot_points(body: BodyModel, qpos: np.ndarray) -> np.ndarray:
+    """``(n, 2, P, 3)`` skin positions (the points minus their surface offsets below them) of
+    the foot contact points (heel, ball, ring, toe), left and right, of ``qpos (n, nq)``."""
+    data = mujoco.MjData(body.model)
+    feet = np.array([np.flatnonzero([c.name.startswith(side) and c.prior == 1.0
+                                     for c in body.contacts]) for side in ("l_", "r_")])
+    sites = body.contact_site[feet]
+    points = np.empty((len(qpos), *sites.shape, 3))
+    for t in range(len(qpos)):
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(body.model, data)
+        points[t] = data.site_xpos[sites]
+    points[..., 2] -= body.contact_surface[feet]
+    return points
+
+
+def touch_down_window(body: BodyModel, qpos: np.ndarray, rate_hz: float,
+                      config: EstimatorConfig) -> np.ndarray:
+    """``(n,)`` weight in [0, 1] of the impact-filtered signal: 1 within `IMPACT_PLATEAU_S`
+    of a touch-down, a raised cosine over `IMPACT_RAMP_S` down to 0 elsewhere.
+
+    A touch-down is a landing from flight: a foot's lowest point (of ``qpos (n, nq)``,
+    filtered at the impact cut-off) comes down faster than `EstimatorConfig.impact_speed`
+    over the `IMPACT_LOOK_S` before the frame and stops (above ``-impact_speed / 2``) over
+    those after it, and over the `FLIGHT_S` before that arrival no foot was planted (every
+    point of both feet moving faster than `ContactRule.still_speed`). Walking and standing
+    always have a planted foot, so their heel strikes keep the normal filter.
+    """
+    frames = len(qpos)
+    weight = np.zeros(frames)
+    look = max(1, round(IMPACT_LOOK_S * rate_hz))
+    flight = max(1, round(FLIGHT_S * rate_hz))
+    if frames < 2 * look + flight + 1:
+        return weight
+    points = foot_points(body, qpos)
+    heights = points[..., 2].min(axis=2)                                # (n, 2)
+    speed = (heights[look:] - heights[:-look]) * (rate_hz / look)       # (n - look, 2)
+    touch = np.zeros(frames, dtype=bool)
+    touch[look : frames - look] = (
+        (speed[:-look] < -config.impact_speed) & (speed[look:] > -0.5 * config.impact_speed)
+    ).any(axis=1)
+    moving = np.linalg.norm(points[look:] - points[:-look], axis=3) * (rate_hz / look)
+    planted = (moving < config.contact.still_speed).any(axis=(1, 2))    # (n - look,)
+    # planted[k]: some point still over frames k..k+look; flight before frame t's arrival
+    # (which starts at t - look): no planted window starting in [t - 2 look - flight, t - 2 look]
+    runs = np.convolve(planted.astype(np.float64), np.ones(flight + 1), mode="valid") == 0
+    airborne = np.zeros(frames, dtype=bool)
+    airborne[2 * look + flight :] = runs[: frames - 2 * look - flight]
+    events = np.flatnonzero(touch & airborne)
+    if not events.size:
+        return weight
+    times = np.arange(frames) / rate_hz
+    gap = np.abs(times[:, None] - times[events][None, :]).min(axis=1) - IMPACT_PLATEAU_S
+    ramp = np.clip(gap / IMPACT_RAMP_S, 0.0, 1.0)
+    weight[:] = 0.5 * (1.0 + np.cos(np.pi * ramp))
+    return weight
+
+
+def segment_kinematics(smoother: Smoother, qpos: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Filtered ``qpos``, velocities and accelerations of one segment ``(n, nq)``.
+
+    Zero-phase: central differences at every frame, the edges included (the filter's
+    extrapolation supplies their neighbours), and around touch-downs (`touch_down_window`)
+    the three blended towards those of the signal filtered at the impact cut-off, so that
+    impacts keep their peaks and are not smeared into the flight before them. Blending the
+    derivatives, not the positions, adds no acceleration of its own. Causal: the live
+    node's one-sided edges (`differences`).
+    """
+    model, rate_hz = smoother.body.model, smoother.rate_hz
+    if smoother.causal:
+        filtered = smoother.segment(qpos)
+        return (filtered, *differences(model, filtered, rate_hz))
+    extended = smoother.segment(qpos, margin=1)
+    qvel, qacc = differences(model, extended, rate_hz)
+    out = [extended[1:-1], qvel[1:-1], qacc[1:-1]]
+    if smoother.impacts:
+        sharp = smoother.segment(qpos, margin=1, impact=True)
+        keep = touch_down_window(smoother.body, sharp, rate_hz, smoother.config)[1:-1]
+        if keep.any():
+            sharp_vel, sharp_acc = differences(model, sharp, rate_hz)
+            for k, values in enumerate((sharp[1:-1], sharp_vel[1:-1], sharp_acc[1:-1])):
+                out[k] = out[k] + keep[:, None] * (values - out[k])
+            out[0] = smoother.normalise(out[0])
+    return out[0], out[1], out[2]
 
 
 def differences(model: mujoco.MjModel, qpos: np.ndarray, rate_hz: float
@@ -282,9 +418,10 @@ class FrameDynamics:
 class InverseDynamics:
     """`mj_inverse` plus ground contact for a body, frame by frame (module docstring, 4)."""
 
-    def __init__(self, body: BodyModel, config: EstimatorConfig) -> None:
+    def __init__(self, body: BodyModel, config: EstimatorConfig, *, rate_hz: float) -> None:
         self.body = body
         self.config = config
+        self.half_step = 0.5 / rate_hz
         self.model = body.model
         self.data = mujoco.MjData(body.model)
         self.weight = body.mass_kg * GRAVITY
@@ -307,6 +444,7 @@ class InverseDynamics:
         xmat = np.empty((frames, model.nbody, 9))
         sites = np.empty((frames, model.nsite, 3))
         cvel = np.empty((frames, model.nbody, 6))
+        cacc = np.empty((frames, model.nbody, 6))
         com = np.empty((frames, 3))
         for t in range(frames):
             data.qpos[:] = qpos[t]
@@ -319,20 +457,32 @@ class InverseDynamics:
             sites[t] = data.site_xpos
             cvel[t] = data.cvel
             com[t] = data.subtree_com[1]
+            data.qvel[:] = qacc[t]          # cvel is linear in qvel: this gives J q̈
+            mujoco.mj_comVel(model, data)
+            cacc[t] = data.cvel
         if timer is not None:
             timer.lap("mj_inverse")
         root_position = xpos[:, 1]
         root_rotation = xmat[:, 1].reshape(frames, 3, 3)
         points = sites[:, body.contact_site]
+        arm = points - com[:, None, :]
         spin = cvel[:, body.contact_body]
-        velocity = spin[:, :, 3:] + np.cross(spin[:, :, :3], points - com[:, None, :])
+        velocity = spin[:, :, 3:] + np.cross(spin[:, :, :3], arm)
+        change = cacc[:, body.contact_body]
+        change = self.half_step * (change[:, :, 3:] + np.cross(change[:, :, :3], arm))
         count = len(body.contacts)
         if self.config.ground and count:
             lead = self.leaders
+            # still in either half step: a touch-down stops the point during the next half
+            # frame, a lift-off starts it in the last; both frames are in contact. Coming
+            # down is not leaving: only the upward part of the vertical velocity counts
+            halves = velocity[:, lead, None, :] + change[:, lead, None, :] * np.array(
+                [-1.0, 1.0])[None, None, :, None]
+            halves[..., 2] = np.maximum(halves[..., 2], 0.0)
+            speeds = np.linalg.norm(halves, axis=3).min(axis=2)
             weights = contact_weights(
-                points[:, lead, 2] - body.contact_surface[lead],
-                np.linalg.norm(velocity[:, lead], axis=2), points[:, lead, :2], com[:, 2],
-                self.config.contact,
+                points[:, lead, 2] - body.contact_surface[lead], speeds, points[:, lead, :2],
+                com[:, 2], self.config.contact,
             )[:, self.follow]
         else:
             weights = np.zeros((frames, count))

@@ -33,10 +33,10 @@ from .dynamics import (
     InverseDynamics,
     Smoother,
     Stopwatch,
-    differences,
     jump_starts,
     quaternion_columns,
     segment_bounds,
+    segment_kinematics,
 )
 from .features import FrameFeatures, feature_matrix, frame_features, output_selection
 from .model import BodyModel, qpos_from_poses
@@ -156,16 +156,13 @@ def estimate(
     if timer is not None:
         timer.lap("qpos_segments")
     for begin, end in bounds:
-        filtered[begin:end] = smoother.segment(qpos[begin:end])
+        filtered[begin:end], qvel[begin:end], qacc[begin:end] = segment_kinematics(
+            smoother, qpos[begin:end])
     if timer is not None:
-        timer.lap("filter")
-    for begin, end in bounds:
-        qvel[begin:end], qacc[begin:end] = differences(body.model, filtered[begin:end], rate_hz)
+        timer.lap("filter_differences")
     selected, ticks = output_selection(times, output_rate_hz, rate_hz)
     rows = np.flatnonzero(selected)
-    dynamics = InverseDynamics(body, config)
-    if timer is not None:
-        timer.lap("differences")
+    dynamics = InverseDynamics(body, config, rate_hz=rate_hz)
     parts = []
     for first in range(0, len(rows), CHUNK):
         chunk = rows[first : first + CHUNK]
@@ -223,7 +220,7 @@ class StreamEstimator:
         self.rate_hz = float(rate_hz)
         self.output_rate_hz = float(output_rate_hz)
         self.smoother = Smoother(body, rate_hz, config)
-        self.dynamics = InverseDynamics(body, config)
+        self.dynamics = InverseDynamics(body, config, rate_hz=rate_hz)
         self.columns = quaternion_columns(body)
         self.skipped = 0
         self.segments = 0

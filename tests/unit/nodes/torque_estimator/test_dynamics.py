@@ -138,7 +138,7 @@ def standing(body) -> np.ndarray:
 def test_standing_still_is_held_by_the_feet(body) -> None:
     qpos = standing(body)
     zeros = np.zeros((1, body.model.nv))
-    dyn = InverseDynamics(body, EstimatorConfig()).run(qpos, zeros, zeros)
+    dyn = InverseDynamics(body, EstimatorConfig(), rate_hz=120.0).run(qpos, zeros, zeros)
     names = [c.name for c in body.contacts]
     feet = [i for i, n in enumerate(names) if n[2:].split("_")[0] in ("heel", "ball", "toe")]
     assert (dyn.weights[0, feet] > 0).all()
@@ -152,7 +152,8 @@ def test_standing_still_is_held_by_the_feet(body) -> None:
 def test_without_ground_the_whole_wrench_is_residual(body) -> None:
     qpos = standing(body)
     zeros = np.zeros((1, body.model.nv))
-    dyn = InverseDynamics(body, EstimatorConfig(ground=False)).run(qpos, zeros, zeros)
+    dynamics = InverseDynamics(body, EstimatorConfig(ground=False), rate_hz=120.0)
+    dyn = dynamics.run(qpos, zeros, zeros)
     assert (dyn.forces == 0).all()
     np.testing.assert_allclose(dyn.residual[0, :3], dyn.qfrc[0, :3])
     assert dyn.residual[0, 2] == pytest.approx(70.0 * GRAVITY, rel=1e-9)
@@ -163,7 +164,7 @@ def test_torques_match_the_mj_jac_reference(body, motion) -> None:
     qvel, qacc = differences(body.model, Smoother(body, 120.0, EstimatorConfig()).segment(
         motion), 120.0)
     frames = [10, 50, 200]
-    dyn = InverseDynamics(body, EstimatorConfig()).run(motion[frames], qvel[frames],
+    dyn = InverseDynamics(body, EstimatorConfig(), rate_hz=120.0).run(motion[frames], qvel[frames],
                                                       qacc[frames])
     data = mujoco.MjData(body.model)
     jac = np.zeros((3, body.model.nv))
@@ -184,7 +185,7 @@ def test_torques_match_the_mj_jac_reference(body, motion) -> None:
 
 def test_inverse_dynamics_batched_equals_one_frame_at_a_time(body, motion) -> None:
     qvel, qacc = differences(body.model, motion, 120.0)
-    dynamics = InverseDynamics(body, EstimatorConfig())
+    dynamics = InverseDynamics(body, EstimatorConfig(), rate_hz=120.0)
     batch = dynamics.run(motion[:6], qvel[:6], qacc[:6])
     for t in range(6):
         single = dynamics.run(motion[t:t + 1], qvel[t:t + 1], qacc[t:t + 1])

@@ -177,7 +177,7 @@ def estimated(recording: Recording, *, ground: bool):
     config = EstimatorConfig(ground=ground, max_root_speed=100.0)
     qpos = Smoother(body, RATE, config).segment(qpos_from_poses(body, root, rotations))
     qvel, qacc = differences(body.model, qpos, RATE)
-    return InverseDynamics(body, config).run(qpos, qvel, qacc)
+    return InverseDynamics(body, config, rate_hz=RATE).run(qpos, qvel, qacc)
 
 
 def relative_rms(estimate: np.ndarray, truth: np.ndarray) -> float:
