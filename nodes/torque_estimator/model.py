@@ -22,7 +22,10 @@ Two bodies (`BodyConfig.body`):
 - ``"canonical"``: the same lengths, masses and inertias for every actor (as the method
   prescribes): every bone is scaled so that each segment has de Leva's mean length (the
   thigh, shank, upper arm, forearm and mid-hip-to-cervicale trunk are measured; bones of the
-  foot, hand and neck/head scale with the shank, forearm and trunk), and root positions are
+  hand and neck/head scale with the forearm and trunk), the foot has de Leva's length with
+  the ball `FOOT_BALL` and the toe tip `FOOT_REACH` of it ahead of the heel on every source
+  (some end the foot at the ball: their tip is placed on the ankle-ball line), and root
+  positions are
   scaled by the ratio of canonical to actor leg length (thigh + shank), so that a stance foot
   stays still.
 
@@ -80,6 +83,12 @@ FOOT_HALF_WIDTH = 0.16
 
 FOOT_REACH = 0.78
 """Fraction of the heel-to-toe length in front of the ankle (anthropometric proportion)."""
+
+FOOT_BALL = 0.51
+"""Fraction of the heel-to-toe length from the ankle to the ball (metatarsal heads)."""
+
+MIN_TOE = 0.2
+"""Shortest toe bone (ball to tip) that counts as a toe, fraction of ankle to ball."""
 
 _MIN_RADIUS = 0.01
 """Isotropic inertia floor, metres of radius of gyration, so that no moving body is singular."""
@@ -272,20 +281,42 @@ class _Geometry:
         on_path = [j for j in self.skeleton.ancestors(tip) if j in below and self.children[j]]
         return tip, (on_path[-1] if on_path else tip)
 
+    def has_toe(self, side: int) -> bool:
+        """The foot has a toe bone (ball to tip at least `MIN_TOE` of ankle to ball); some
+        sources end the foot at the ball (CMU BVH ``lFoot_end``, Bandai ``Toes_L``)."""
+        ankle = self.anatomy.ankle[side]
+        tip, ball = self.foot(side)
+        return ball != tip and self.length(ball, tip) >= MIN_TOE * self.length(ankle, ball)
+
     def foot_line(self, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The foot along its first bone, in the ankle's frame: unit axis, heel point, ball
-        point, and heel-to-toe length (the ankle-to-toe-tip bones are `FOOT_REACH` of it)."""
+        point, and heel-to-toe length (the ankle-to-toe-tip bones are `FOOT_REACH` of it,
+        the ankle-to-ball bones `FOOT_BALL` when the foot ends at the ball)."""
         ankle = self.anatomy.ankle[side]
         tip, ball = self.foot(side)
         path = self.path(ankle, tip) if tip != ankle else [ankle]
         first = path[1] if len(path) > 1 else tip
         axis = _unit(self.offsets[first], self.incoming(ankle))
-        reach = max(self.length(ankle, tip), 0.05)
-        length = reach / FOOT_REACH
-        ball_point = (
-            0.7 * reach * axis if ball == tip else self.local(ankle, self.positions[ball])
-        )
+        if self.has_toe(side):
+            length = max(self.length(ankle, tip), 0.05) / FOOT_REACH
+            ball_point = self.local(ankle, self.positions[ball])
+        else:
+            length = max(self.length(ankle, tip), 0.05 * FOOT_BALL / FOOT_REACH) / FOOT_BALL
+            ball_point = (FOOT_BALL * length * axis if tip == ankle
+                          else self.local(ankle, self.positions[tip]))
         return axis, -(1.0 - FOOT_REACH) * length * axis, ball_point, length
+
+    def toe_tip(self, side: int) -> tuple[int, np.ndarray]:
+        """The toe tip: its body joint and position in that body's frame; on a foot that ends
+        at the ball, a point `FOOT_REACH` of the foot length ahead of the ankle, through the
+        ball, on the ankle's body."""
+        ankle = self.anatomy.ankle[side]
+        tip, _ = self.foot(side)
+        if self.has_toe(side):
+            body = self.carrier(tip)
+            return body, self.local(body, self.positions[tip])
+        axis, _, ball, length = self.foot_line(side)
+        return ankle, FOOT_REACH * length * _unit(ball, axis)
 
 
 def _check_bones(skeleton: Skeleton) -> None:
@@ -339,15 +370,33 @@ def _canonical_offsets(geo: _Geometry, sex: str) -> tuple[np.ndarray, float]:
         measured = {kind: max(geo.length(a, b), 1e-3) for kind, (a, b) in limbs.items()}
         for kind, length in measured.items():
             scale_of[f"{prefix}_{kind}"] = table[kind].length_m / length
-        scale_of[f"{prefix}_foot"] = scale_of[f"{prefix}_shank"]
         scale_of[f"{prefix}_hand"] = scale_of[f"{prefix}_forearm"]
         legs.append(measured["thigh"] + measured["shank"])
     offsets = np.array(skeleton.offsets, dtype=np.float64)
     for j, parent in enumerate(skeleton.parents.tolist()):
-        if parent >= 0:
+        if parent >= 0 and not anatomy.segment[parent].endswith("_foot"):
             offsets[j] *= scale_of[anatomy.segment[parent]]
+    for side in range(2):
+        for j, factor in _foot_scales(geo, side, table["foot"].length_m).items():
+            offsets[j] *= factor
     root_scale = (table["thigh"].length_m + table["shank"].length_m) / float(np.mean(legs))
     return offsets, root_scale
+
+
+def _foot_scales(geo: _Geometry, side: int, length_m: float) -> dict[int, float]:
+    """Scale of the bone into each joint below the ankle, so that every source's foot has
+    the canonical proportions: ankle to ball `FOOT_BALL`, ankle to toe tip `FOOT_REACH` of
+    ``length_m`` (on a foot without toes, its bones end at the ball)."""
+    ankle = geo.anatomy.ankle[side]
+    tip, ball = geo.foot(side)
+    below = geo.skeleton.descendants(ankle)[1:]
+    if not geo.has_toe(side):
+        factor = FOOT_BALL * length_m / max(geo.length(ankle, tip), 1e-3)
+        return dict.fromkeys(below, factor)
+    toes = set(geo.skeleton.descendants(ball)[1:])
+    to_ball = FOOT_BALL * length_m / max(geo.length(ankle, ball), 1e-3)
+    to_tip = (FOOT_REACH - FOOT_BALL) * length_m / max(geo.length(ball, tip), 1e-3)
+    return {j: to_tip if j in toes else to_ball for j in below}
 
 
 def _mass_sum(sex: str) -> float:
@@ -552,7 +601,6 @@ def _contact_points(
     result: list[tuple[str, int, np.ndarray, str, str]] = []
     for side, prefix in enumerate("lr"):
         ankle = anatomy.ankle[side]
-        tip, _ = geo.foot(side)
         axis, heel, ball, length = geo.foot_line(side)
         result += [
             (f"{prefix}_heel", ankle, heel, "heel", ""),
@@ -563,11 +611,8 @@ def _contact_points(
                 where = ball + sign * FOOT_HALF_WIDTH * length * direction
                 result.append((f"{prefix}_ball_{'ab'[k]}{'+-'[sign < 0]}", ankle, where, "ball",
                                f"{prefix}_ball"))
-        if tip != ankle:
-            tip_body = geo.carrier(tip)
-            result.append(
-                (f"{prefix}_toe", tip_body, geo.local(tip_body, geo.positions[tip]), "toe", "")
-            )
+        tip_body, tip = geo.toe_tip(side)
+        result.append((f"{prefix}_toe", tip_body, tip, "toe", ""))
         wrist = geo.carrier(anatomy.wrist[side])
         result += [
             (f"{prefix}_palm", wrist, points[f"{prefix}_palm"], "palm", ""),

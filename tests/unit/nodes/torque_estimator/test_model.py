@@ -12,6 +12,8 @@ from scipy.spatial.transform import Rotation
 from nodes.mocap_streamer import forward_kinematics, load_clip
 from nodes.torque_estimator.anthropometry import DE_LEVA, trunk_length
 from nodes.torque_estimator.model import (
+    FOOT_BALL,
+    FOOT_REACH,
     MAX_BONE_M,
     MIN_SEGMENT_M,
     BodyConfig,
@@ -223,6 +225,38 @@ def test_a_body_for_every_skeleton_of_the_data(data_skeletons: list[Skeleton]) -
             assert body.model.body_mass.sum() == pytest.approx(70.0, rel=1e-9), skeleton.name
             assert (body.semantic_ball >= 0).all(), skeleton.name
             assert (body.model.body_mass[1:] > 0).all(), skeleton.name
+
+
+def test_the_canonical_foot_is_the_same_on_every_source(
+        data_skeletons: list[Skeleton]) -> None:
+    """Ankle to heel, to ball and, along the bones, to toe tip (the contact points) at de
+    Leva's foot length times ``1 - FOOT_REACH``, FOOT_BALL and FOOT_REACH, whether the
+    source's foot ends at the toe tip (ASF, MHAD, ACCAD) or at the ball (CMU BVH, Bandai,
+    whose tip is placed on that line). In a straight line the tip is 0.191-0.201 m: the toe
+    bones' rest bend differs between skeletons (up to 5% shorter on HDM05 mm's)."""
+    length = DE_LEVA["male"]["foot"].length_m
+    for skeleton in data_skeletons:
+        body = build_body(skeleton)
+        data = mujoco.MjData(body.model)
+        mujoco.mj_kinematics(body.model, data)
+        names = [c.name for c in body.contacts]
+        for side, prefix in enumerate("lr"):
+            ankle_body = body.joint_body[body.anatomy.ankle[side]]
+            ankle = data.xpos[ankle_body]
+
+            def site(point: str, prefix=prefix) -> np.ndarray:
+                return data.site_xpos[body.contact_site[names.index(f"{prefix}_{point}")]]
+
+            toe = body.contacts[names.index(f"{prefix}_toe")]
+            toe_body = body.joint_body[toe.joint]
+            along = (float(np.linalg.norm(site("toe") - ankle)) if toe_body == ankle_body else
+                     float(np.linalg.norm(data.xpos[toe_body] - ankle)
+                           + np.linalg.norm(site("toe") - data.xpos[toe_body])))
+            assert along == pytest.approx(FOOT_REACH * length, rel=1e-6), skeleton.name
+            assert float(np.linalg.norm(site("ball") - ankle)) == pytest.approx(
+                FOOT_BALL * length, rel=1e-6), skeleton.name
+            assert float(np.linalg.norm(site("heel") - ankle)) == pytest.approx(
+                (1 - FOOT_REACH) * length, rel=1e-6), skeleton.name
 
 
 def test_the_data_passes_every_limit_with_a_wide_margin(data_skeletons: list[Skeleton]) -> None:
