@@ -27,7 +27,16 @@ non-negative least squares::
 
 ``rho`` keeps the split between simultaneous contacts well defined (least force), makes
 points that are about to lift off or land take load smoothly, and the prior (`model`)
-makes non-foot points carry load only when the feet cannot explain the motion. The kernel
+makes non-foot points carry load only when the feet cannot explain the motion.
+
+**Two feet** (double support): the wrench fixes the total force and moment, not how they
+divide between the feet. The estimator's choice is this least-force split, weighted by
+the contact weights: a foot slowing to a stop gains load as its weight rises, one about to
+lift off sheds it as its weight falls, and between two planted feet the split follows the
+geometry of the moment, not a gait model. It is not the smooth transition ratio gait
+studies impose over double support (Ren et al. 2008, Karatsidis et al. 2017), which needs
+the phase's start and end, so a whole clip; the knees' share in double support is therefore
+uncertain by tens of per cent. The kernel
 (compiled with numba) solves the problem through its dual, which has only the 6 dimensions of
 the wrench: with the residual ``r = b - A x`` the optimality conditions give
 ``x_i = max(0, a_iᵀ r) / rho_i``, and ``r`` minimises the strictly convex, piecewise

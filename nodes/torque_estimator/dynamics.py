@@ -16,16 +16,28 @@ runs them one frame at a time and gets the same numbers):
    segment extended at both ends by `PAD_S` of the quadratic fitted to its first and last
    `FIT_S` (mirror padding would flip the acceleration there); live causal, started at the
    segment's first frame in steady state (no transient).
-3. **Differences** (`differences`): ``d_i = mj_differentiatePos(q_i, q_{i+1}) / dt``;
-   velocity ``(d_{i-1} + d_i) / 2`` and acceleration ``(d_i - d_{i-1}) / dt`` (central
-   differences, so the live node lags one input frame); a segment's first and last frames
-   use the one-sided difference and zero acceleration, a one-frame segment is at rest.
+   **Impacts** (offline only, `touch_down_window`): a landing from flight is an impulse the
+   low-pass filter smears into the flight before it and flattens. Around each touch-down
+   the positions, velocities and accelerations are blended towards those of the signal
+   filtered at `EstimatorConfig.impact_cutoff_hz`. Walking never flies, so its heel strikes
+   keep the normal filter. (A higher cut-off everywhere, and the unfiltered signal at
+   landings, were measured and rejected: marker noise then makes force and torque peaks
+   that no human produces; the README has the figures.)
+3. **Differences** (`differences`, `segment_kinematics`): ``d_i = mj_differentiatePos(q_i,
+   q_{i+1}) / dt``; velocity ``(d_{i-1} + d_i) / 2`` and acceleration ``(d_i - d_{i-1}) /
+   dt`` (central differences, so the live node lags one input frame). Offline, a segment's
+   first and last frames take their missing neighbour from the filter's extrapolation; live,
+   they use the one-sided difference and zero acceleration; a one-frame segment is at rest.
 4. **Inverse dynamics** (`InverseDynamics`): `mujoco.mj_inverse` with MuJoCo's contacts
    disabled gives ``qfrc_inverse``; its 6 root components are the wrench the environment
    must supply. Ground reaction forces at the contact points (`contact`) explain it as well
-   as the friction cone allows; the rest is the *residual*. Joint torques are
-   ``qfrc_inverse - J_cᵀ f_c`` on the ball joints' DOFs: 3D torques in each joint's own
-   (child body) frame, the torque the parent segment applies to the joint's subtree.
+   as the friction cone allows; the rest is the *residual*. A point's speed for the contact
+   rule is the smaller of its two half-step speeds (``v ∓ J q̈ dt/2``), counting only the
+   upward part of the vertical velocity: a foot that touches down stops during the next
+   half frame and one that lifts off started in the last, and both are in contact. Joint
+   torques are ``qfrc_inverse - J_cᵀ f_c`` on the ball joints' DOFs: 3D torques in each
+   joint's own (child body) frame, the torque the parent segment applies to the joint's
+   subtree.
 """
 
 from __future__ import annotations
@@ -72,7 +84,7 @@ class EstimatorConfig:
     """Filtering, segmentation and contact settings of the inverse dynamics."""
 
     cutoff_hz: float = 6.0        # low-pass cut-off, Hz
-    impact_cutoff_hz: float = 30.0  # cut-off around touch-downs (zero-phase only), Hz
+    impact_cutoff_hz: float = 20.0  # cut-off around touch-downs (zero-phase only), Hz
     impact_speed: float = 0.5     # m/s, a foot arriving faster is a touch-down (0: never)
     order: int = 2                # Butterworth order (doubled by the zero-phase filter)
     causal: bool = False          # causal filter (live) instead of zero-phase (offline)

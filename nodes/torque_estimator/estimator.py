@@ -10,6 +10,8 @@ would give, at a fraction of the cost; ask for the input rate to get every frame
 
 Input frames with non-finite or huge numbers or zero quaternions (`valid_frames`) are skipped
 (counted); the next valid frame restarts the segment (see `dynamics`), as does any other gap.
+Output frames whose motion no ground contact can explain (`IMPLAUSIBLE_BW`) are counted
+(`FeatureTrack.implausible`): a glitch the segmentation did not catch.
 
 Live lag: a frame's features are computed when the next frame arrives (central
 differences), so `StreamEstimator.push` returns the features of the *previous* input frame:
@@ -39,13 +41,18 @@ from .dynamics import (
     segment_kinematics,
 )
 from .features import FrameFeatures, feature_matrix, frame_features, output_selection
-from .model import BodyModel, qpos_from_poses
+from .model import GRAVITY, BodyModel, qpos_from_poses
 
 CHUNK = 4096
 """Frames per inverse-dynamics batch (bounds memory on long clips)."""
 
 MAX_ROOT_M = 1e4
 """Largest root coordinate of a valid frame, metres."""
+
+IMPLAUSIBLE_BW = 1.0
+"""Residual root force, body weights, above which a frame's motion is not physical: the
+ground at the body's points cannot supply it (a mocap glitch such as HDM05 dg
+lieDownFloor 014's knee flip, which the data README names)."""
 
 QUATERNION_NORMS = (1e-6, 1e6)
 """Exclusive bounds on the norm of a valid frame's quaternions (they are normalised on use)."""
@@ -62,6 +69,13 @@ class FeatureTrack:
     input_frames: int           # input frames given
     skipped: int                # input frames skipped as non-finite
     segments: int               # segments the input was split into (1 without glitches)
+    implausible: int            # output frames no ground can explain (`IMPLAUSIBLE_BW`)
+
+
+def implausible_frames(features: FrameFeatures) -> int:
+    """Frames whose residual root force exceeds `IMPLAUSIBLE_BW`."""
+    residual = np.linalg.norm(features.residual[:, 0:3], axis=1) / GRAVITY
+    return int((residual > IMPLAUSIBLE_BW).sum())
 
 
 def valid_frames(body: BodyModel, root_positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
@@ -170,14 +184,16 @@ def estimate(
         parts.append(frame_features(body, filtered[chunk], dyn))
         if timer is not None:
             timer.lap("features")
+    features = concatenate(parts, len(body.contacts))
     return FeatureTrack(
         frame=ticks[rows],
         time_ns=times[rows],
         input_frame=keep[rows],
-        features=concatenate(parts, len(body.contacts)),
+        features=features,
         input_frames=total,
         skipped=total - len(keep),
         segments=len(bounds),
+        implausible=implausible_frames(features),
     )
 
 

@@ -8,9 +8,10 @@ Scenarios (`Scenario`), each on one body, PD-tracking a target pose with joint d
 - ``balance``: standing on the right foot on a floor, the left leg lifted, the upper body
   tracking a reference (e.g. punches) while the stance leg squats, kept balanced by an ankle
   strategy (the stance ankle's target tilts the body back over the foot).
-- ``drop``: the same one-leg stance, released ``drop_m`` above the floor: the foot lands
-  and the body rebounds on the stiff leg (an impact with a known single support, so the
-  ground reaction is determined by the motion).
+- ``drop``: the same one-leg stance on a platform ``drop_m`` above the floor, which drops
+  away at `DROP_AT_S`: the body falls, the foot lands and the body rebounds on the stiff
+  leg (an impact with a known single support, so the ground reaction is determined by the
+  motion).
 - ``hop``: the one-leg stance with a squat-and-extend push that leaves the floor, then
   lands: a take-off and a landing.
 
@@ -25,6 +26,7 @@ gives the same recording at a lower rate (e.g. 30 Hz).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -32,7 +34,8 @@ import mujoco
 import numpy as np
 
 from .dynamics import EstimatorConfig, Smoother
-from .model import GRAVITY, BodyModel
+from .estimator import estimate
+from .model import GRAVITY, BodyModel, poses_from_qpos
 
 RATE = 120.0
 """Recording rate, Hz."""
@@ -40,7 +43,9 @@ RATE = 120.0
 TIMESTEP = 1.0 / 2400.0
 """Simulation step, s."""
 
-SCENARIOS: tuple[str, ...] = ("fall", "balance", "drop", "hop")
+DROP_AT_S = 0.3
+"""When the platform of a drop falls away, s after the start."""
+
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -99,14 +104,19 @@ class Simulation:
     """The estimator's body as a simulated system (contact optional), with joint PD."""
 
     def __init__(self, body: BodyModel, start: np.ndarray, *, floor: bool, w0_hz: float,
-                 support: float, drop_m: float = 0.0) -> None:
+                 support: float, drop_m: float = 0.0, release_s: float = 0.0) -> None:
         self.body = body
         spec = mujoco.MjSpec.from_string(body.xml)
         self.stance_sites: list[int] = []
+        self.release_s = release_s
+        self.platform = -1
         if floor:
             spec.option.disableflags = 0
-            self._feet(spec, start)
+            self._feet(spec, start, drop_m)
         self.model = spec.compile()
+        if drop_m > 0.0 and floor:
+            self.platform = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM,
+                                                  "platform"))
         self.model.opt.timestep = TIMESTEP
         self.model.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
         self.data = mujoco.MjData(self.model)
@@ -124,7 +134,7 @@ class Simulation:
         self.model.dof_damping[self.dofs] = self.damping
         self._error = np.zeros(self.model.nv)
 
-    def _feet(self, spec: mujoco.MjSpec, start: np.ndarray) -> None:
+    def _feet(self, spec: mujoco.MjSpec, start: np.ndarray, drop_m: float) -> None:
         body = self.body
         names = body.skeleton.joint_names
         data = mujoco.MjData(body.model)
@@ -154,6 +164,12 @@ class Simulation:
         plane.type = mujoco.mjtGeom.mjGEOM_PLANE
         plane.size = [50.0, 50.0, 0.1]
         plane.pos = [0.0, 0.0, sole]
+        if drop_m > 0.0:                   # a platform the body stands on until released
+            platform = spec.worldbody.add_geom()
+            platform.name = "platform"
+            platform.type = mujoco.mjtGeom.mjGEOM_PLANE
+            platform.size = [50.0, 50.0, 0.1]
+            platform.pos = [0.0, 0.0, sole + drop_m]
 
     def torque(self, target: np.ndarray) -> np.ndarray:
         mujoco.mj_differentiatePos(self.model, self._error, 1.0, self.data.qpos, target)
@@ -193,6 +209,9 @@ class Simulation:
                 foot = np.mean([data.site_xpos[s] for s in self.stance_sites], axis=0)
                 offset[k] = float(np.linalg.norm(data.subtree_com[1][:2] - foot[:2]))
             for _ in range(sub):
+                if self.platform >= 0 and data.time >= self.release_s:
+                    model.geom_pos[self.platform, 2] -= 100.0   # the platform drops away
+                    self.platform = -1
                 data.qfrc_applied[self.dofs] = applied()
                 mujoco.mj_step(model, data)
         return Recording(body=self.body, rate_hz=RATE, qpos=qpos,
@@ -261,12 +280,13 @@ def one_leg(body: BodyModel, reference: np.ndarray, *, seconds: float = 3.0,
             squat: float = 0.3, drop_m: float = 0.0, hop: float = 0.0,
             stiffness_hz: float = 8.0) -> Recording:
     """On the right foot: the upper body tracks ``reference (T, nq)`` (at `RATE`), the
-    stance leg squats by ``squat`` rad at 0.7 Hz, the body starts ``drop_m`` above the
-    floor, ``hop`` > 0 adds a push (a fast extension of that many rad at 1 s) that
-    leaves the floor, and ``stiffness_hz`` is the joints' PD natural frequency."""
+    stance leg squats by ``squat`` rad at 0.7 Hz, the body stands on a platform ``drop_m``
+    above the floor that drops away at `DROP_AT_S`, ``hop`` > 0 adds a push (a fast
+    extension of that many rad at 1 s) that leaves the floor, and ``stiffness_hz`` is the
+    joints' PD natural frequency."""
     start, lateral = single_leg_start(body, reference[0])
     simulation = Simulation(body, start, floor=True, w0_hz=stiffness_hz, support=5.0,
-                            drop_m=drop_m)
+                            drop_m=drop_m, release_s=DROP_AT_S)
     data = simulation.data
     ball = {j: k for k, j in enumerate(body.ball_joints.tolist())}
     reference_data = mujoco.MjData(body.model)
@@ -307,6 +327,91 @@ def one_leg(body: BodyModel, reference: np.ndarray, *, seconds: float = 3.0,
     return simulation.record(seconds, target)
 
 
-def body_weight(body: BodyModel) -> float:
-    """Body weight, N."""
-    return body.mass_kg * GRAVITY
+def relative_rms(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """RMS of ``estimate - truth`` over the RMS of ``truth`` (NaN for a zero truth)."""
+    size = float(np.sqrt(np.mean(truth**2)))
+    error = float(np.sqrt(np.mean((estimate - truth) ** 2)))
+    return error / size if size > 0.0 else math.nan
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Figures:
+    """The estimator against a recording's truth, over frames ``[start, end)``."""
+
+    rate_hz: float
+    torque_error: float         # relative RMS error of the semantic joints' 3D torques
+    grf_error: float            # relative RMS error of the vertical ground reaction force
+                                # (NaN without one: no floor)
+    peak_grf: float             # largest estimated vertical GRF, body weights
+    peak_grf_truth: float       # largest true vertical GRF, body weights
+    grf_std: float              # standard deviation of the estimated vertical GRF, BW
+    grf_std_truth: float        # of the true one
+    in_flight: float            # largest estimated vertical GRF while nothing touches, BW
+    max_residual: float         # largest residual root force, body weights
+
+    def as_dict(self) -> dict[str, float | None]:
+        """The figures, rounded to 4 significant digits (None for NaN, so JSON can hold it)."""
+        values = {name: float(getattr(self, name)) for name in self.__slots__}
+        return {name: None if math.isnan(v) else float(f"{v:.4g}") for name, v in values.items()}
+
+
+def figures(recording: Recording, *, config: EstimatorConfig | None = None,
+            start_s: float = 0.0, end_s: float = 0.0) -> Figures:
+    """Run the estimator (`estimate`, every input frame) on the recording's poses and compare
+    with the truth, skipping ``start_s`` at the start and ``end_s`` at the end (the first
+    and last two frames always: a clip's edge has no neighbours to difference with)."""
+    body = recording.body
+    config = EstimatorConfig(max_root_speed=100.0) if config is None else config
+    root, rotations = poses_from_qpos(body, recording.qpos)
+    track = estimate(body, root, rotations, recording.rate_hz, config=config,
+                     output_rate_hz=recording.rate_hz)
+    features = track.features
+    weight = body.mass_kg * GRAVITY
+    frames = len(recording.qpos)
+    window = slice(max(2, round(start_s * recording.rate_hz)),
+                   frames - max(2, round(end_s * recording.rate_hz)))
+    estimated = features.contact_force[:, 2] / GRAVITY
+    truth = recording.grf[:, 2] / weight
+    has = body.semantic_ball >= 0
+    torques = features.torques[:, has] * body.mass_kg
+    true_torques = recording.torques[:, body.semantic_ball[has]]
+    touching = recording.touching
+    flight = ~touching
+    flight[1:] &= ~touching[:-1]            # neither neighbour touches: the estimate's frame
+    flight[:-1] &= ~touching[1:]            # (central differences) is all flight
+    return Figures(
+        rate_hz=recording.rate_hz,
+        torque_error=relative_rms(torques[window], true_torques[window]),
+        grf_error=relative_rms(estimated[window], truth[window]),
+        peak_grf=float(estimated[window].max()),
+        peak_grf_truth=float(truth[window].max()),
+        grf_std=float(np.std(estimated[window])),
+        grf_std_truth=float(np.std(truth[window])),
+        in_flight=float(estimated[window][flight[window]].max(initial=0.0)),
+        max_residual=float(np.abs(features.residual[window, 2]).max() / GRAVITY),
+    )
+
+
+def report(body: BodyModel, reference: np.ndarray, *, config: EstimatorConfig | None = None
+           ) -> dict[str, dict[str, dict[str, float | None]]]:
+    """The ground-truth figures of every scenario, at 120 Hz and at 30 Hz (every 4th frame):
+    ``{scenario: {"120 Hz": figures, "30 Hz": figures}}``.
+
+    ``reference (T, nq)`` at `RATE` (`smooth_reference`) is the motion the simulated body
+    tracks: its upper body in the one-leg scenarios, all of it in ``fall``.
+    """
+    recordings = {
+        "fall": (fall(body, reference), 0.05),
+        "balance": (one_leg(body, reference), 0.2),
+        "drop_4cm": (one_leg(body, reference, drop_m=0.04, squat=0.0, seconds=1.3), 0.1),
+        "drop_10cm": (one_leg(body, reference, drop_m=0.10, squat=0.0, seconds=1.3), 0.1),
+        "hop": (one_leg(body, reference, squat=0.0, hop=0.5, seconds=2.0), 0.0),
+    }
+    return {
+        name: {
+            f"{rate:g} Hz": figures(recording.subsample(step), config=config,
+                                    start_s=start_s).as_dict()
+            for rate, step in ((RATE, 1), (RATE / 4, 4))
+        }
+        for name, (recording, start_s) in recordings.items()
+    }

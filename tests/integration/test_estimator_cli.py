@@ -7,6 +7,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+import pytest
 
 from protocol.messages import FEATURE_SETS
 from tools.launch_engine.testing import Command
@@ -48,13 +49,33 @@ def test_bad_clip_and_nothing_to_do(tmp_path: Path, data_dir: Path) -> None:
         assert "nothing to do" in c.stderr
 
 
+@pytest.mark.slow
+def test_report_prints_the_ground_truth_figures(data_dir: Path) -> None:
+    """``--report`` on CMU 02_05's body: every scenario at both rates, the drops' peaks
+    within 25% of the simulated truth at 120 Hz, the free fall's torques within 5%."""
+    clip = data_dir / "cmu_asfamc/02/02_05.amc"
+    with Command("features", str(clip), "--report") as command:
+        assert command.wait(600) == 0, command.stderr
+        report = json.loads(command.stdout)
+    scenarios = report["scenarios"]
+    assert set(scenarios) == {"fall", "balance", "drop_4cm", "drop_10cm", "hop"}
+    for figures in scenarios.values():
+        assert set(figures) == {"120 Hz", "30 Hz"}
+    for drop in ("drop_4cm", "drop_10cm"):
+        found = scenarios[drop]["120 Hz"]
+        assert found["peak_grf_truth"] > 4.0
+        assert abs(found["peak_grf"] - found["peak_grf_truth"]) < 0.25 * found["peak_grf_truth"]
+    assert scenarios["fall"]["120 Hz"]["torque_error"] < 0.05
+    assert scenarios["fall"]["120 Hz"]["grf_error"] is None      # no floor, no GRF
+
+
 def test_bench_prints_json_figures(data_dir: Path) -> None:
     with Command("bench", "features", "--data", str(data_dir), "--limit", "3") as command:
         assert command.wait(180) == 0, command.stderr
         report = json.loads(command.stdout)
     assert report["clips"] == 3 and report["cores"] == 1
     assert report["input_frames"] > 0 and report["input_frames_per_s"] > 0
-    for stage in ("load", "model", "filter", "differences", "mj_inverse", "contact_solve",
+    for stage in ("load", "model", "filter_differences", "mj_inverse", "contact_solve",
                   "features"):
         assert stage in report["seconds"]
     assert report["target_input_frames_per_s"] == 5000.0

@@ -150,3 +150,32 @@ def test_arrays_of_a_track(body, motion) -> None:
         assert arrays[name].shape == (60, size)
     assert arrays["contact_points"].dtype.kind == "U"
     assert arrays["point_forces"].shape == (60, len(body.contacts), 3)
+
+
+def test_free_fall_is_free_to_the_clip_edges(body, humanoid) -> None:
+    """A still body falling from 5 m: no frame, the first and last included, asks for support
+    (one-sided edges with zero acceleration used to ask for 1 body weight there)."""
+    frames = 60
+    t = np.arange(frames) / 120.0
+    root = np.zeros((frames, 3))
+    root[:, 2] = 5.0 - 0.5 * 9.81 * (t + 0.2) ** 2
+    rotations = np.tile([1.0, 0.0, 0.0, 0.0], (frames, len(humanoid.joint_names), 1))
+    track = estimate(body, root, rotations, 120.0, output_rate_hz=120.0)
+    assert len(track.frame) == frames
+    assert np.abs(track.features.contact_force).max() < 0.02 * 9.81
+    assert np.abs(track.features.residual[:, 2]).max() < 0.02 * 9.81
+
+
+def test_motion_no_ground_explains_is_counted(body, humanoid) -> None:
+    """Standing still on both feet, then a 0.1 s, 25 cm jolt of the root (4 m/s, under the
+    segment rule's 12 m/s) that needs about 13 g with the feet moving along: counted as
+    implausible; standing is not."""
+    frames = 240
+    root = np.tile([0.0, 0.0, 0.97], (frames, 1))
+    rotations = np.tile([1.0, 0.0, 0.0, 0.0], (frames, len(humanoid.joint_names), 1))
+    assert estimate(body, root, rotations, 120.0).implausible == 0
+    t = np.arange(frames) / 120.0 - 1.0
+    root[:, 2] += 0.25 * np.exp(-0.5 * (t / 0.025) ** 2)
+    track = estimate(body, root, rotations, 120.0, output_rate_hz=120.0)
+    assert track.segments == 1
+    assert track.implausible >= 3

@@ -244,18 +244,17 @@ def test_the_canonical_foot_is_the_same_on_every_source(
             ankle_body = body.joint_body[body.anatomy.ankle[side]]
             ankle = data.xpos[ankle_body]
 
-            def site(point: str, prefix=prefix) -> np.ndarray:
-                return data.site_xpos[body.contact_site[names.index(f"{prefix}_{point}")]]
-
+            site = {point: data.site_xpos[body.contact_site[names.index(f"{prefix}_{point}")]]
+                    for point in ("heel", "ball", "toe")}
             toe = body.contacts[names.index(f"{prefix}_toe")]
             toe_body = body.joint_body[toe.joint]
-            along = (float(np.linalg.norm(site("toe") - ankle)) if toe_body == ankle_body else
+            along = (float(np.linalg.norm(site["toe"] - ankle)) if toe_body == ankle_body else
                      float(np.linalg.norm(data.xpos[toe_body] - ankle)
-                           + np.linalg.norm(site("toe") - data.xpos[toe_body])))
+                           + np.linalg.norm(site["toe"] - data.xpos[toe_body])))
             assert along == pytest.approx(FOOT_REACH * length, rel=1e-6), skeleton.name
-            assert float(np.linalg.norm(site("ball") - ankle)) == pytest.approx(
+            assert float(np.linalg.norm(site["ball"] - ankle)) == pytest.approx(
                 FOOT_BALL * length, rel=1e-6), skeleton.name
-            assert float(np.linalg.norm(site("heel") - ankle)) == pytest.approx(
+            assert float(np.linalg.norm(site["heel"] - ankle)) == pytest.approx(
                 (1 - FOOT_REACH) * length, rel=1e-6), skeleton.name
 
 
