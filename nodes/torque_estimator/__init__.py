@@ -18,8 +18,10 @@ The pure core (no ZeroMQ), used by the node and by ``torquematch features``::
 Modules: `anthropometry` (de Leva tables, segments of a skeleton), `model` (the MJCF body,
 pose <-> qpos, what a skeleton must satisfy), `mujoco_log` (MuJoCo's warnings to logging,
 never to a file), `contact` (contact rule, friction-cone least squares), `dynamics`
-(segments, filter, differences, `mj_inverse`, torques), `features` (feature sets, heading,
-output frames), `estimator` (offline and streaming pipelines), `node` (the process).
+(segments, filter, impacts, differences, `mj_inverse`, torques), `features` (feature sets,
+heading, output frames), `estimator` (offline and streaming pipelines), `simulation`
+(simulated ground truth: the body in MuJoCo with known torques and forces, and the
+estimator's errors against it), `node` (the process).
 """
 
 from .contact import ContactRule
