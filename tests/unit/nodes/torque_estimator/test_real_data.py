@@ -13,7 +13,9 @@
   and scipy's filter, without the estimator), and bounded.
 - Over every walking frame, subject 03's uneven terrain included, the median residual root
   force is under 10% of body weight, and no frame (broken ones of 03_02 included) has a
-  joint torque spike.
+  joint torque spike; over the level walks the median ankle peak is within 1.2-1.8 N·m/kg.
+- Sitting down and the cartwheel: the median residual root force of each class under
+  10% BW.
 """
 
 from __future__ import annotations
@@ -114,6 +116,34 @@ def test_level_walking_matches_gait_laboratories(walks) -> None:
         assert 1.0 <= grf <= 1.6, f"{clip}: peak vertical GRF {grf:.2f} BW"
         assert 0.8 <= ankle <= 2.5, f"{clip}: peak ankle plantarflexion {ankle:.2f} N·m/kg"
     assert checked >= 9
+
+
+def test_median_ankle_peak_over_level_walks(walks) -> None:
+    """Over the level walks (as above), the median of the per-walk median sagittal ankle
+    peaks is within 1.2-1.8 N·m/kg, the range of gait laboratories."""
+    medians = [np.median(result["ankle"]) for clip, result in walks.items()
+               if result["subject"] != "cmu03" and clip not in STYLISED and result["ankle"]]
+    assert len(medians) >= 9
+    assert 1.2 <= np.median(medians) <= 1.8, sorted(medians)
+
+
+def test_seats_and_cartwheels_leave_little_residual(labelled_clips, data_dir) -> None:
+    """Sitting down and the cartwheel (hands on the floor): over every frame of each class,
+    the median residual root force is under 10% BW. (Per clip, MHAD s01's and s07's
+    sit-downs stay above it, at 11-12%: the pelvis point is a contact candidate only when it
+    is as low as a still point near it, so a chair's share is left as residual.)"""
+    residuals: dict[str, list[np.ndarray]] = {"sitting_down": [], "cartwheel": []}
+    for row in labelled_clips:
+        if row["class"] not in residuals:
+            continue
+        motion = load_clip(data_dir / row["file"])
+        body = build_body(motion.skeleton, BodyConfig())
+        track = estimate(body, motion.root_positions, motion.rotations, motion.rate_hz)
+        residuals[row["class"]].append(
+            np.linalg.norm(track.features.residual[:, :3], axis=1) / GRAVITY)
+    assert len(residuals["sitting_down"]) >= 7 and residuals["cartwheel"]
+    for kind, values in residuals.items():
+        assert np.median(np.concatenate(values)) < 0.10, kind
 
 
 def test_stylised_walks_get_the_force_their_bounce_demands(walks) -> None:
