@@ -29,12 +29,20 @@ body) at the weighted points that best explains the root wrench, by regularised
 non-negative least squares::
 
     minimise |A x - b|^2 + sum_i rho_i x_i^2  subject to  x >= 0,
-    rho_i = regularisation * prior_i / weight_i^2
+    rho_i = prior_i * (regularisation + fade_regularisation * (1 / weight_i^2 - 1))
 
 ``rho`` keeps the split between simultaneous contacts well defined (least force), makes
 points that are about to lift off or land take load smoothly, and the prior (`model`)
 makes non-foot points carry load only when the feet cannot explain the motion (but for
 planted palms beside planted feet, which the inverse dynamics prices like the feet).
+Its two sizes have two jobs. At full weight it is small (`ContactRule.regularisation`,
+1e-4), because it pulls each foot's centre of pressure towards the middle of its points,
+and the moment it leaves unexplained is missing from the ankle torque (at 1e-3 the
+centre of pressure moved by up to 1.9 mm, one-leg balance's torques were 10.5% off, 9.2%
+now). As a point's weight falls it grows as before (`ContactRule.fade_regularisation`,
+1e-3 over ``w²``), so that a point about to lift off still cannot carry what the others
+do not explain (a single small `regularisation` let a heel at weight 0.03 take 3.1 body
+weights in CMU BVH 10_01's kick, its knee torque 9.3 → 11.7 N·m/kg).
 
 **Two feet** (double support): the wrench fixes the total force and moment, not how they
 divide between the feet. Offline, over a *handover* (`transition_shares`: a double
@@ -84,12 +92,13 @@ class ContactRule:
     fade_height: float = 0.08   # m, no weight at or above
     near_radius: float = 0.5    # m, horizontal radius of "nearby"
     friction: float = 0.8       # friction coefficient of the pyramid
-    regularisation: float = 1e-3  # rho of a foot point at full weight, body-weight units
+    regularisation: float = 1e-4  # rho of a foot point at full weight, body-weight units
+    fade_regularisation: float = 1e-3  # rho added as a point's weight w falls: (1/w² - 1)
     seat_fraction: float = 0.7  # a seat holds a still pelvis this many leg lengths up or lower
 
     def __post_init__(self) -> None:
         for name in ("still_speed", "low_height", "near_radius", "friction", "regularisation",
-                     "seat_fraction"):
+                     "fade_regularisation", "seat_fraction"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"`{name}` must be > 0, got {value}")
@@ -102,6 +111,12 @@ class ContactRule:
             raise ValueError(
                 f"`fade_height` must be > `low_height` ({self.low_height}), got {self.fade_height}"
             )
+
+    def rho(self, weights: np.ndarray) -> np.ndarray:
+        """Regularisation of a point of prior 1 at contact weights ``(...)`` in (0, 1]:
+        ``regularisation + fade_regularisation * (1 / w² - 1)`` (module docstring)."""
+        return np.asarray(self.regularisation
+                          + self.fade_regularisation * (1.0 / np.square(weights) - 1.0))
 
 
 TRANSITION_MAX_S = 0.5

@@ -711,8 +711,8 @@ class InverseDynamics:
         with np.errstate(divide="ignore"):
             rho = np.where(
                 loading[:, used] > 0.0,
-                self.config.contact.regularisation * self.priors(loading, on_floor)[:, used]
-                / np.square(loading[:, used]),
+                self.priors(loading, on_floor)[:, used]
+                * self.config.contact.rho(loading[:, used]),
                 np.inf,
             )
         if timer is not None:

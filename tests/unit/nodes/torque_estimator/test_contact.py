@@ -123,6 +123,24 @@ def test_a_standing_body_is_held_by_its_feet() -> None:
     assert (forces[:, 2] > 0).all()
 
 
+@pytest.mark.parametrize("cop", [(0.16, 0.0), (0.12, 0.01), (0.05, -0.01), (0.0, 0.0)])
+def test_one_foot_keeps_a_centre_of_pressure_inside_its_points(cop) -> None:
+    """One foot 0.9 m under the root (heel, ball and 4 cm either side of it, toe) carrying
+    the body weight with its centre of pressure anywhere inside those points: the default
+    regularisation's pull towards the points' middle moves it by under 0.5 mm (at 1e-3 it
+    was 0.9-1.9 mm, a moment residual the ankle torque then missed)."""
+    foot = [(-0.05, 0.0), (0.10, 0.0), (0.10, 0.04), (0.10, -0.04), (0.18, 0.0)]
+    points = np.array([[(x, y, -0.9) for x, y in foot]])
+    columns = wrench_columns(points, np.zeros((1, 3)), np.eye(3)[None],
+                             friction_edges(RULE.friction)[None])
+    where = np.array([*cop, -0.9])
+    target = np.concatenate([[0.0, 0.0, 1.0], np.cross(where, [0.0, 0.0, 1.0])])[None]
+    edges = solve_contacts(columns, target, np.full((1, 20), RULE.regularisation))
+    wrench = columns[0] @ edges[0]
+    found = np.array([-wrench[4], wrench[3]]) / wrench[2]
+    np.testing.assert_allclose(found, cop, atol=5e-4)
+
+
 def test_pyramid_turns_with_the_heading() -> None:
     edges = friction_edges(0.8, np.array([np.pi / 2]))[0]
     expected = [[0.0, 0.8, 1.0], [0.0, -0.8, 1.0], [-0.8, 0.0, 1.0], [0.8, 0.0, 1.0]]
