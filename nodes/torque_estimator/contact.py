@@ -29,7 +29,7 @@ body) at the weighted points that best explains the root wrench, by regularised
 non-negative least squares::
 
     minimise |A x - b|^2 + sum_i rho_i x_i^2  subject to  x >= 0,
-    rho_i = prior_i * (regularisation + fade_regularisation * (1 / weight_i^2 - 1))
+    rho_i = prior_i * (regularisation + shared_i * fade_regularisation * (1 / weight_i^2 - 1))
 
 ``rho`` keeps the split between simultaneous contacts well defined (least force), makes
 points that are about to lift off or land take load smoothly, and the prior (`model`)
@@ -42,7 +42,10 @@ centre of pressure moved by up to 1.9 mm, one-leg balance's torques were 10.5% o
 now). As a point's weight falls it grows as before (`ContactRule.fade_regularisation`,
 1e-3 over ``w²``), so that a point about to lift off still cannot carry what the others
 do not explain (a single small `regularisation` let a heel at weight 0.03 take 3.1 body
-weights in CMU BVH 10_01's kick, its knee torque 9.3 → 11.7 N·m/kg).
+weights in CMU BVH 10_01's kick, its knee torque 9.3 → 11.7 N·m/kg). ``shared_i`` is the
+number of loaded points that share point i's weight (4 for a ring around a heel or a
+ball, else 1), so that a ring fades as one point: priced one by one, the heel's ring gave
+that kick's knee 11.2 N·m/kg.
 
 **Two feet** (double support): the wrench fixes the total force and moment, not how they
 divide between the feet. Offline, over a *handover* (`transition_shares`: a double
@@ -112,11 +115,13 @@ class ContactRule:
                 f"`fade_height` must be > `low_height` ({self.low_height}), got {self.fade_height}"
             )
 
-    def rho(self, weights: np.ndarray) -> np.ndarray:
+    def rho(self, weights: np.ndarray, shared: np.ndarray | float = 1.0) -> np.ndarray:
         """Regularisation of a point of prior 1 at contact weights ``(...)`` in (0, 1]:
-        ``regularisation + fade_regularisation * (1 / w² - 1)`` (module docstring)."""
-        return np.asarray(self.regularisation
-                          + self.fade_regularisation * (1.0 / np.square(weights) - 1.0))
+        ``regularisation + shared * fade_regularisation * (1 / w² - 1)``, where ``shared``
+        (broadcast against ``weights``) is how many loaded points share the weight (a ring
+        around a heel or a ball: the ring fades as one point, module docstring)."""
+        return np.asarray(self.regularisation + np.asarray(shared) * self.fade_regularisation
+                          * (1.0 / np.square(weights) - 1.0))
 
 
 TRANSITION_MAX_S = 0.5

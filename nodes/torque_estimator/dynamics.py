@@ -615,6 +615,10 @@ class InverseDynamics:
         # a point whose weight others share (the ball, its ring around it) carries no force
         # of its own: the ring represents any force at its centre
         self.loaded = ~np.isin(np.arange(len(body.contacts)), body.contact_leader[led])
+        # how many loaded points share each point's weight: a ring fades as one point
+        self.shared = np.maximum(np.bincount(body.contact_leader[self.loaded],
+                                             minlength=len(body.contacts)), 1
+                                 )[body.contact_leader].astype(np.float64)
 
     def priors(self, loading: np.ndarray, on_floor: np.ndarray) -> np.ndarray:
         """``(T, C)`` prior of every point per frame, from the contact weights ``(T, C)``
@@ -712,7 +716,7 @@ class InverseDynamics:
             rho = np.where(
                 loading[:, used] > 0.0,
                 self.priors(loading, on_floor)[:, used]
-                * self.config.contact.rho(loading[:, used]),
+                * self.config.contact.rho(loading[:, used], self.shared[used]),
                 np.inf,
             )
         if timer is not None:

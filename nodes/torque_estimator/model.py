@@ -31,12 +31,13 @@ Two bodies (`BodyConfig.body`):
 
 Contact points are sites: per foot the heel (behind the ankle on the line of the foot's
 first bone, at anthropometric proportions: the ankle sits `FOOT_REACH` of the foot length
-from the toe tip), the ball (the toe joint) with a ring of 4 points `FOOT_HALF_WIDTH` of the
-foot length around it across the foot's axis, and the toe tip; per side the palm, knee,
+from the toe tip) and the ball (the toe joint), each with a ring of 4 points around it
+across the foot's axis (`HEEL_HALF_WIDTH` and `FOOT_HALF_WIDTH` of the foot length), and
+the toe tip; per side the palm, knee,
 elbow and shoulder; the pelvis (mid-hip), the chest and the head. They lie on the bones,
 because no source's rest pose says how a foot sits flat on the floor (nor which way its
 width points, hence a ring: whatever the foot's roll, two of its points lie across the foot
-and let the centre of pressure move sideways; the ring takes the ball's contact weight).
+and let the centre of pressure move sideways; a ring takes its centre's contact weight).
 Each point has a surface offset (how far the skin facing the ground is below it, e.g. 7 cm
 under the heel point) and a prior weight (feet are the usual support; other points carry
 load only when the feet cannot explain the motion).
@@ -80,6 +81,10 @@ GRAVITY = 9.81
 
 FOOT_HALF_WIDTH = 0.16
 """Radius of the ball of the foot's contact patch, fraction of the foot length."""
+
+HEEL_HALF_WIDTH = 0.13
+"""Radius of the heel's contact patch, fraction of the foot length (a heel is about a
+quarter of the foot's length wide)."""
 
 FOOT_REACH = 0.78
 """Fraction of the heel-to-toe length in front of the ankle (anthropometric proportion)."""
@@ -602,15 +607,14 @@ def _contact_points(
     for side, prefix in enumerate("lr"):
         ankle = anatomy.ankle[side]
         axis, heel, ball, length = geo.foot_line(side)
-        result += [
-            (f"{prefix}_heel", ankle, heel, "heel", ""),
-            (f"{prefix}_ball", ankle, ball, "ball", ""),
-        ]
-        for k, direction in enumerate(_perpendicular(axis)):
-            for sign in (1.0, -1.0):
-                where = ball + sign * FOOT_HALF_WIDTH * length * direction
-                result.append((f"{prefix}_ball_{'ab'[k]}{'+-'[sign < 0]}", ankle, where, "ball",
-                               f"{prefix}_ball"))
+        for part, centre, half_width in (("heel", heel, HEEL_HALF_WIDTH),
+                                         ("ball", ball, FOOT_HALF_WIDTH)):
+            result.append((f"{prefix}_{part}", ankle, centre, part, ""))
+            for k, direction in enumerate(_perpendicular(axis)):
+                for sign in (1.0, -1.0):
+                    result.append((f"{prefix}_{part}_{'ab'[k]}{'+-'[sign < 0]}", ankle,
+                                   centre + sign * half_width * length * direction, part,
+                                   f"{prefix}_{part}"))
         tip_body, tip = geo.toe_tip(side)
         result.append((f"{prefix}_toe", tip_body, tip, "toe", ""))
         wrist = geo.carrier(anatomy.wrist[side])

@@ -141,6 +141,27 @@ def test_one_foot_keeps_a_centre_of_pressure_inside_its_points(cop) -> None:
     np.testing.assert_allclose(found, cop, atol=5e-4)
 
 
+@pytest.mark.parametrize("weight", [0.03, 0.1, 0.3])
+def test_a_ring_fades_as_one_point(weight: float) -> None:
+    """A ring of 4 points sharing one contact weight (around a heel or a ball), each priced
+    with ``shared=4``, carries what its centre alone would at that weight: a point about to
+    lift off is not made stronger by being drawn as four (priced one by one, the ring
+    carried 0.94 BW where one point carries 0.78 at weight 0.03)."""
+    edges = friction_edges(RULE.friction)[None]
+    target = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+
+    def carried(points: list[tuple[float, float]], shared: float) -> float:
+        where = np.array([[(x, y, -0.9) for x, y in points]])
+        columns = wrench_columns(where, np.zeros((1, 3)), np.eye(3)[None], edges)
+        rho = np.full((1, columns.shape[2]), float(RULE.rho(np.array(weight), shared)))
+        return float((columns[0] @ solve_contacts(columns, target, rho)[0])[2])
+
+    ring = [(0.03, 0.0), (-0.03, 0.0), (0.0, 0.03), (0.0, -0.03)]
+    alone = carried([(0.0, 0.0)], 1.0)
+    assert carried(ring, 4.0) == pytest.approx(alone, abs=1e-3)
+    assert carried(ring, 1.0) > alone + (0.1 if weight < 0.05 else 0.001)
+
+
 def test_pyramid_turns_with_the_heading() -> None:
     edges = friction_edges(0.8, np.array([np.pi / 2]))[0]
     expected = [[0.0, 0.8, 1.0], [0.0, -0.8, 1.0], [-0.8, 0.0, 1.0], [0.8, 0.0, 1.0]]

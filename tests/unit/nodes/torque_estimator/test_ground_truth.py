@@ -122,9 +122,10 @@ def test_single_support_torques_and_ground_reaction(subject02, balance) -> None:
     assert torque_error < 0.10, f"joint torques: {torque_error:.2%} relative RMS error"
     assert grf_error < 0.10, f"vertical GRF: {grf_error:.2%} relative RMS error"
     # the measure, the 10 semantic joints through the whole estimator: 10.5% while
-    # the force solve's regularisation pulled the centre of pressure to the foot's middle
+    # the force solve's regularisation pulled the centre of pressure to the foot's middle,
+    # 9.2% while the heel was one point (no room for the centre of pressure across it)
     found = figures(recording, start_s=0.2)
-    assert found.torque_error < 0.10, found
+    assert found.torque_error < 0.085, found
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,9 @@ from nodes.mocap_streamer import forward_kinematics, load_clip
 from nodes.torque_estimator.anthropometry import DE_LEVA, trunk_length
 from nodes.torque_estimator.model import (
     FOOT_BALL,
+    FOOT_HALF_WIDTH,
     FOOT_REACH,
+    HEEL_HALF_WIDTH,
     MAX_BONE_M,
     MIN_SEGMENT_M,
     BodyConfig,
@@ -157,13 +159,25 @@ def test_heading_axes_are_a_right_handed_frame(actor) -> None:
 
 def test_contact_points_and_their_leaders(actor) -> None:
     names = [c.name for c in actor.contacts]
-    for prefix in "lr":
+    data = mujoco.MjData(actor.model)
+    mujoco.mj_kinematics(actor.model, data)
+    for side, prefix in enumerate("lr"):
         for part in ("heel", "ball", "toe", "palm", "knee", "elbow", "shoulder"):
             assert f"{prefix}_{part}" in names
-        ring = [n for n in names if n.startswith(f"{prefix}_ball_")]
-        assert len(ring) == 4
-        assert {names[i] for i in actor.contact_leader[[names.index(n) for n in ring]]} == {
-            f"{prefix}_ball"}
+        for centre, half_width in (("heel", HEEL_HALF_WIDTH), ("ball", FOOT_HALF_WIDTH)):
+            ring = [names.index(n) for n in names if n.startswith(f"{prefix}_{centre}_")]
+            assert len(ring) == 4
+            assert {names[i] for i in actor.contact_leader[ring]} == {f"{prefix}_{centre}"}
+            # around the centre, across the foot's axis (the ankle-heel line), at the ring's
+            # radius in foot lengths (the ankle is `1 - FOOT_REACH` of one from the heel)
+            ankle = data.xpos[actor.joint_body[actor.anatomy.ankle[side]]]
+            heel, middle = (data.site_xpos[actor.contact_site[names.index(f"{prefix}_{n}")]]
+                            for n in ("heel", centre))
+            length = float(np.linalg.norm(heel - ankle)) / (1.0 - FOOT_REACH)
+            for k in ring:
+                offset = data.site_xpos[actor.contact_site[k]] - middle
+                assert abs(np.dot(offset, heel - ankle)) < 1e-9
+                assert np.linalg.norm(offset) == pytest.approx(half_width * length, rel=1e-6)
     for name in ("pelvis", "chest", "head"):
         assert name in names
     priors = dict(zip(names, actor.contact_prior, strict=True))
