@@ -514,21 +514,29 @@ def explained_impacts(
     core), and the rest are checked again without them, until every accepted window is
     explained. Judged per window, not per overlapping run of windows, so one noisy landing
     of a series does not cost the others theirs, and a landing whose aftermath the ground
-    does not explain keeps its core.
+    does not explain keeps its core. The verdict is per frame and depends on that frame's
+    blend alone, so after the first round only the frames of the windows that fell, where
+    the blend changed, are judged again.
     """
     inside = [windows.inside(w) for w in range(len(windows))]
     accepted = np.array([frames.size > 0 for frames in inside], dtype=bool)
-    while accepted.any():
-        checked = np.unique(np.concatenate([inside[w] for w in np.flatnonzero(accepted)]))
+
+    def frames_of(chosen: np.ndarray) -> np.ndarray:
+        return np.unique(np.concatenate([inside[w] for w in np.flatnonzero(chosen)]
+                                        or [np.zeros(0, dtype=np.int64)]))
+
+    fine = np.ones(windows.frames, dtype=bool)
+    judged = frames_of(accepted)
+    while judged.size:
         blended = blend(accepted)
-        fine = np.ones(windows.frames, dtype=bool)
-        fine[checked] = explained(*(values[checked] for values in blended))
+        fine[judged] = explained(*(values[judged] for values in blended))
         failed = np.array([accepted[w] and not fine[inside[w]].all()
                            for w in range(len(windows))], dtype=bool)
         failed |= accepted & (windows.core >= 0) & failed[np.maximum(windows.core, 0)]
         if not failed.any():
             break
         accepted &= ~failed
+        judged = np.intersect1d(frames_of(failed), frames_of(accepted))
     return accepted
 
 

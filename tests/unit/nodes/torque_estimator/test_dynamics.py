@@ -296,7 +296,8 @@ def test_impact_windows_are_short_on_the_flight_side_and_long_on_the_support_sid
 def test_impact_windows_are_judged_one_by_one() -> None:
     """`explained_impacts`: a window with an unexplained frame falls back (its extension with
     it), the others keep their sharpening even where they overlap it, and a frame the
-    fallen window alone sharpened no longer counts against them."""
+    fallen window alone sharpened no longer counts against them; after the first round only
+    the frames whose blend the fallen windows changed are judged again."""
     frames = 40
     weights = np.zeros((4, 13))
     weights[0, :10] = 1.0                 # a core, frames 5-14
@@ -321,7 +322,9 @@ def test_impact_windows_are_judged_one_by_one() -> None:
     assert accepted.tolist() == [True, False, False, True]          # 22: the extension and C
     accepted = explained_impacts(windows, blend, explained_unless([17]))
     assert accepted.tolist() == [True, False, True, True]           # the extension alone
-    assert calls[-1] == sorted({*range(5, 15), *range(20, 30), *range(33, 38)})
+    # judged again: only where the fallen extension changed the blend of windows still kept
+    assert calls[-2:] == [sorted({*range(5, 30), *range(33, 38)}),
+                          [12, 13, 14, 20, 21, 22, 23, 24]]
     accepted = explained_impacts(windows, blend, explained_unless([7]))
     assert accepted.tolist() == [False, False, True, True]          # the core takes its tail
     accepted = explained_impacts(windows, blend, explained_unless([]))
