@@ -21,7 +21,11 @@ convention), in body weight times metres.
   out over the next `ContactRule.fade_height` - `ContactRule.low_height`): a body at rest
   that low (`ContactRule.seat_fraction` of the leg length; standing puts the pelvis a leg
   length up) sits on something at the pelvis's height, a chair or a box, whose share the
-  feet cannot explain.
+  feet cannot explain. Where the seat rule alone holds it (not also the floor's), its
+  pyramid is that of `ContactRule.seat_friction` (0: flat): a seat carries weight, not
+  shear, so the moment is balanced by where the weight rests between the seat and the
+  feet, not by a shear couple between them that no motion shows (like the feet's push on
+  each other, below).
 
 **Forces** (`solve_contacts`): the non-negative combination ``x`` of friction-pyramid edges
 ``n ± mu t`` (tangents along and across the body's heading, so the pyramid turns with the
@@ -98,6 +102,7 @@ class ContactRule:
     regularisation: float = 1e-4  # rho of a foot point at full weight, body-weight units
     fade_regularisation: float = 1e-3  # rho added as a point's weight w falls: (1/w² - 1)
     seat_fraction: float = 0.7  # a seat holds a still pelvis this many leg lengths up or lower
+    seat_friction: float = 0.0  # friction coefficient of a seat: it carries weight, not shear
 
     def __post_init__(self) -> None:
         for name in ("still_speed", "low_height", "near_radius", "friction", "regularisation",
@@ -110,6 +115,8 @@ class ContactRule:
                 f"`moving_speed` must be > `still_speed` ({self.still_speed}), "
                 f"got {self.moving_speed}"
             )
+        if not (math.isfinite(self.seat_friction) and self.seat_friction >= 0):
+            raise ValueError(f"`seat_friction` must be >= 0, got {self.seat_friction}")
         if not self.fade_height > self.low_height:
             raise ValueError(
                 f"`fade_height` must be > `low_height` ({self.low_height}), got {self.fade_height}"

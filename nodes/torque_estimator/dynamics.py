@@ -620,6 +620,20 @@ class InverseDynamics:
                                              minlength=len(body.contacts)), 1
                                  )[body.contact_leader].astype(np.float64)
 
+    def _seat_without_shear(self, columns: np.ndarray, points: np.ndarray,
+                            root_position: np.ndarray, root_rotation: np.ndarray,
+                            yaw: np.ndarray, seated: np.ndarray, seats: np.ndarray) -> None:
+        """Give a point held by the seat rule alone (``seated (T, U)``: its weight beyond
+        the floor's; ``seats (U,)``: the seat candidates among the used points) the
+        friction pyramid of `ContactRule.seat_friction` in ``columns (T, 6, U * EDGES)``,
+        in place: a seat carries the body's weight, and a shear couple between the seat and
+        the feet, which no motion shows, would balance the moment in its place."""
+        for k in np.flatnonzero(seats & seated.any(axis=0)):
+            block = slice(k * EDGES, (k + 1) * EDGES)
+            flat = wrench_columns(points[:, k:k + 1], root_position, root_rotation,
+                                  friction_edges(self.config.contact.seat_friction, yaw))
+            columns[:, :, block] = np.where(seated[:, k, None, None], flat, columns[:, :, block])
+
     def priors(self, loading: np.ndarray, on_floor: np.ndarray) -> np.ndarray:
         """``(T, C)`` prior of every point per frame, from the contact weights ``(T, C)``
         of the points that carry load and of every point without the seat rule.
@@ -709,9 +723,11 @@ class InverseDynamics:
         # only points in contact in some frame take part (the others' unknowns are left out
         # anyway), so the work follows the contacts, not the body's candidate points
         used = np.flatnonzero((loading > 0.0).any(axis=0))
-        edges_of = friction_edges(self.config.contact.friction,
-                                  heading_yaw(root_rotation, body.heading_axes))
+        yaw = heading_yaw(root_rotation, body.heading_axes)
+        edges_of = friction_edges(self.config.contact.friction, yaw)
         columns = wrench_columns(points[:, used], root_position, root_rotation, edges_of)
+        self._seat_without_shear(columns, points[:, used], root_position, root_rotation, yaw,
+                                 (weights > on_floor)[:, used], self.seat_height[used] > 0.0)
         with np.errstate(divide="ignore"):
             rho = np.where(
                 loading[:, used] > 0.0,

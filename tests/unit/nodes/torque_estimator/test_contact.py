@@ -52,6 +52,8 @@ def test_contact_rule(heights, speeds, xy, expected) -> None:
     ({"moving_speed": 0.1}, r"`moving_speed` must be > `still_speed` \(0.25\), got 0.1"),
     ({"fade_height": 0.01}, r"`fade_height` must be > `low_height` \(0.04\), got 0.01"),
     ({"friction": float("nan")}, "`friction` must be > 0, got nan"),
+    ({"seat_friction": -0.1}, "`seat_friction` must be >= 0, got -0.1"),
+    ({"fade_regularisation": 0.0}, "`fade_regularisation` must be > 0, got 0.0"),
 ])
 def test_rule_validation(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

@@ -46,6 +46,7 @@ from nodes.torque_estimator import (
     estimate,
     poses_from_qpos,
 )
+from nodes.torque_estimator.contact import ContactRule
 from nodes.torque_estimator.dynamics import (
     IMPACT_LEAD_S,
     IMPACT_RAMP_S,
@@ -181,17 +182,23 @@ def test_two_feet_weight_shift_split(subject02, arms) -> None:
 def test_seated_on_a_box_the_seat_carries_its_share(subject02, arms) -> None:
     """Sitting on a box, the feet on the floor, leaning: the still, low pelvis sits on a seat
     (without the seat rule it carries nothing and 6% BW is left as residual), so the motion
-    is explained (residual under 1% BW) and the seat carries a share of the weight (over
-    0.3 BW; the truth's is about 0.8 BW, the least-force split gives it 0.4: see the
-    README)."""
+    is explained (residual under 1% BW), and the seat carries weight but no shear, so the
+    moment is balanced by where the weight rests, not by a shear couple between the seat
+    and the feet that no motion shows: the seat's share is within 15% of the truth's (about
+    0.8 BW; 0.4 with a seat that takes shear like the floor, the torques then 480% off,
+    about 100% now)."""
     recording = seated(subject02, arms, standing=arms[0])
     weight = subject02.mass_kg * 9.81
     truth = recording.seat_grf[24:, 2] / weight
     assert truth.min() > 0.5 and abs(recording.grf[24:, 2].mean() / weight - 1.0) < 0.05
     found = figures(recording, start_s=0.2)
     assert found.max_residual < 0.01, found
-    assert found.seat_force > 0.3, found
+    assert abs(found.seat_force - found.seat_force_truth) < 0.15 * found.seat_force_truth, found
     assert found.grf_error < 0.05, found
+    assert found.torque_error < 1.5, found
+    sheared = figures(recording, start_s=0.2, config=EstimatorConfig(
+        max_root_speed=100.0, contact=ContactRule(seat_friction=ContactRule().friction)))
+    assert sheared.seat_force < 0.6 * found.seat_force_truth, sheared
 
 
 def test_hands_on_the_floor_carry_load(subject02, arms) -> None:
