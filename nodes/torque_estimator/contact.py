@@ -42,11 +42,12 @@ planted palms beside planted feet, which the inverse dynamics prices like the fe
 Its two sizes have two jobs. At full weight it is small (`ContactRule.regularisation`,
 1e-4), because it pulls each foot's centre of pressure towards the middle of its points,
 and the moment it leaves unexplained is missing from the ankle torque (at 1e-3 the
-centre of pressure moved by up to 1.9 mm, one-leg balance's torques were 10.5% off, 9.2%
-now). As a point's weight falls it grows as before (`ContactRule.fade_regularisation`,
-1e-3 over ``w²``), so that a point about to lift off still cannot carry what the others
-do not explain (a single small `regularisation` let a heel at weight 0.03 take 3.1 body
-weights in CMU BVH 10_01's kick, its knee torque 9.3 → 11.7 N·m/kg). ``shared_i`` is the
+centre of pressure moved by up to 1.9 mm: one-leg balance's torques were 10.5% off the
+simulated truth, 9.2% at 1e-4, 7.2% with the heel's ring). As a point's weight falls it
+grows as before (`ContactRule.fade_regularisation`, 1e-3 over ``w²``), so that a point
+about to lift off still cannot carry what the others do not explain (a single small
+`regularisation` let a heel at weight 0.03 take 3.1 body weights in CMU BVH 10_01's kick,
+its knee torque 9.3 → 11.7 N·m/kg). ``shared_i`` is the
 number of loaded points that share point i's weight (4 for a ring around a heel or a
 ball, else 1), so that a ring fades as one point: priced one by one, the heel's ring gave
 that kick's knee 11.2 N·m/kg.

@@ -33,11 +33,11 @@ Contact points are sites: per foot the heel (behind the ankle on the line of the
 first bone, at anthropometric proportions: the ankle sits `FOOT_REACH` of the foot length
 from the toe tip) and the ball (the toe joint), each with a ring of 4 points around it
 across the foot's axis (`HEEL_HALF_WIDTH` and `FOOT_HALF_WIDTH` of the foot length), and
-the toe tip; per side the palm, knee,
-elbow and shoulder; the pelvis (mid-hip), the chest and the head. They lie on the bones,
-because no source's rest pose says how a foot sits flat on the floor (nor which way its
-width points, hence a ring: whatever the foot's roll, two of its points lie across the foot
-and let the centre of pressure move sideways; a ring takes its centre's contact weight).
+the toe tip; per side the palm, knee, elbow and shoulder; the pelvis (mid-hip), the chest
+and the head. They lie on the bones, because no source's rest pose says how a foot sits
+flat on the floor (nor which way its width points, hence a ring: whatever the foot's roll,
+two of its points lie across the foot and let the centre of pressure move sideways; a
+ring takes its centre's contact weight).
 Each point has a surface offset (how far the skin facing the ground is below it, e.g. 7 cm
 under the heel point) and a prior weight (feet are the usual support; other points carry
 load only when the feet cannot explain the motion).
