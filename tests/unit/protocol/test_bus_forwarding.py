@@ -5,10 +5,14 @@ publish side."""
 
 from __future__ import annotations
 
+import json
 import mmap
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -358,18 +362,40 @@ def test_the_loop_stops_promptly_under_a_flood(loop: Loop) -> None:
 
 
 GUARD_BYTES = 8 * 2**20
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture(params=LOOPS)
-def guarded(request: pytest.FixtureRequest,
-            monkeypatch: pytest.MonkeyPatch) -> Iterator[Loop]:
-    """A `Loop` on a TCP publish side with a memory guard of `GUARD_BYTES`."""
+def guarded(request: pytest.FixtureRequest) -> str:
+    """The name of a loop to run a guard scenario on (`in_own_process`)."""
     if not MemoryGuard.available():
         pytest.skip("no /proc/self/statm")
-    use_loop(request.param, monkeypatch)
-    running = Loop(request.param, guard_bytes=GUARD_BYTES)
+    if request.param == "c" and not forwarding.ACCELERATED:
+        pytest.skip(f"the C loop is not in use: {forwarding.LOOP_DETAIL}")
+    return str(request.param)
+
+
+def in_own_process(scenario: str, loop_name: str) -> Any:
+    """What ``scenario`` (in `SCENARIOS`) reports on a `Loop` with a memory guard of
+    `GUARD_BYTES`, run in a fresh Python process. The guard watches the whole process's
+    resident memory, which in a test run's process other tests' threads and heap move too:
+    once in a full run a second reset came from memory no scenario held."""
+    script = ("import json, sys\n"
+              "from tests.unit.protocol.test_bus_forwarding import run_guarded\n"
+              "print(json.dumps(run_guarded(sys.argv[1], sys.argv[2])))")
+    done = subprocess.run([sys.executable, "-c", script, scenario, loop_name], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 0, done.stderr[-4000:]
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def run_guarded(scenario: str, loop_name: str) -> Any:
+    """Run ``scenario`` on a guarded `Loop` of ``loop_name`` in this process."""
+    if loop_name == "python":
+        forwarding._LOOP = None
+    running = Loop(loop_name, guard_bytes=GUARD_BYTES)
     try:
-        yield running
+        return SCENARIOS[scenario](running)
     finally:
         running.close()
 
@@ -381,26 +407,39 @@ def wait_for_resets(loop: Loop, resets: int, timeout_s: float = 5.0) -> Statisti
     return counts
 
 
-def test_a_message_that_never_ends_is_dropped_with_its_publishers(guarded: Loop) -> None:
-    """Up to 200 MB of frames flagged MORE from a raw ZMTP peer: one reset, counted with
-    what the process held; the peer is cut off; the publisher connected before reconnects and gets
-    the subscription again."""
-    peer = zmtp_publisher(guarded.frontend_address)
+def never_ending_message(loop: Loop) -> dict[str, Any]:
+    """Up to 200 MB of frames flagged MORE from a raw ZMTP peer, then the publisher that was
+    connected before: whether the peer was cut off, the resets and the bytes they counted,
+    what the publisher got through and the resets after it."""
+    peer = zmtp_publisher(loop.frontend_address)
     frame = bytes([0x03]) + (1_000_000).to_bytes(8, "big") + bytes(1_000_000)
+    cut_off = False
     try:
-        with pytest.raises((BrokenPipeError, ConnectionResetError)):
+        try:
             for _ in range(200):
                 peer.sendall(frame)
-        counts = wait_for_resets(guarded, 1)
+        except (BrokenPipeError, ConnectionResetError):
+            cut_off = True
+        counts = wait_for_resets(loop, 1)
     finally:
         peer.close()
-    assert counts.resets == 1 and counts.reset_bytes > GUARD_BYTES, counts
     for _ in range(500):
-        guarded.publisher.send(b"/t after the reset")
-        if guarded.subscriber.poll(10):
+        loop.publisher.send(b"/t after the reset")
+        if loop.subscriber.poll(10):
             break
-    assert guarded.subscriber.recv() == b"/t after the reset"
-    assert guarded.counts().resets == 1
+    received = loop.subscriber.recv().decode() if loop.subscriber.poll(1000) else None
+    return {"cut_off": cut_off, "resets": counts.resets, "reset_bytes": counts.reset_bytes,
+            "received": received, "resets_after": loop.counts().resets}
+
+
+def test_a_message_that_never_ends_is_dropped_with_its_publishers(guarded: str) -> None:
+    """One reset, counted with what the process held; the peer is cut off; the publisher
+    connected before reconnects and gets the subscription again."""
+    seen = in_own_process("never_ending_message", guarded)
+    assert seen["cut_off"], seen
+    assert seen["resets"] == 1 and seen["reset_bytes"] > GUARD_BYTES, seen
+    assert seen["received"] == "/t after the reset", seen
+    assert seen["resets_after"] == 1, seen
 
 
 def resident_block(size: int) -> mmap.mmap:
@@ -411,21 +450,34 @@ def resident_block(size: int) -> mmap.mmap:
     return block
 
 
-def test_memory_held_elsewhere_costs_one_reset_per_budget(guarded: Loop) -> None:
-    """Memory the loop cannot free (here the test's own) trips the guard once, moves its
-    ceiling to that memory plus the budget, and trips it again only past that."""
+def memory_held_elsewhere(loop: Loop) -> list[int]:
+    """The resets after each step: 1.5 budgets held by the process, a while later, 1.5
+    more, and 1.5 again once the first three are released."""
+    seen = []
     first = resident_block(3 * GUARD_BYTES // 2)
-    assert wait_for_resets(guarded, 1).resets == 1
-    time.sleep(0.3)                                          # many looks, no new reset
-    assert guarded.statistics().resets == 1
+    seen.append(wait_for_resets(loop, 1).resets)
+    time.sleep(0.3)                                          # many looks
+    seen.append(loop.statistics().resets)
     second = resident_block(3 * GUARD_BYTES // 2)
-    assert wait_for_resets(guarded, 2).resets == 2
+    seen.append(wait_for_resets(loop, 2).resets)
     first.close()
     second.close()
     time.sleep(0.3)                                          # the ceiling falls back
     third = resident_block(3 * GUARD_BYTES // 2)
-    assert wait_for_resets(guarded, 3).resets == 3
+    seen.append(wait_for_resets(loop, 3).resets)
     third.close()
+    return seen
+
+
+SCENARIOS = {"never_ending_message": never_ending_message,
+             "memory_held_elsewhere": memory_held_elsewhere}
+
+
+def test_memory_held_elsewhere_costs_one_reset_per_budget(guarded: str) -> None:
+    """Memory the loop cannot free (the process's own) trips the guard once, moves its
+    ceiling to that memory plus the budget (no reset over many looks), and trips it again
+    only past that; released, the ceiling falls back."""
+    assert in_own_process("memory_held_elsewhere", guarded) == [1, 1, 2, 3]
 
 
 def test_the_guard_checks_itself() -> None:
