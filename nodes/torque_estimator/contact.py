@@ -14,7 +14,11 @@ convention), in body weight times metres.
   horizontally (the lowest supporting point nearby; on level ground, the floor), fading out
   by `ContactRule.fade_height`. Judging height against nearby *still* points, not a global
   floor, keeps a still foot on a step in contact (CMU subject 03's uneven terrain) and a
-  swinging foot below it from stealing its support;
+  swinging foot below it from stealing its support. The points further down a point's own
+  limb count whether still or not (``below``): a knee is not on the ground while its own
+  foot is half a metre lower, even in the frames where every foot point moves and the
+  knee, still, would otherwise be its own lowest point (CMU BVH 10_01's kick, frames
+  600-601, where the knee took the body's weight);
 - *below the centre of mass*: a still hand held up in the air is not a support;
 - *a seat*: a seat candidate (the pelvis) that is still counts as low, whatever lies near
   it, while its skin is at most ``seat_height`` above the lowest still point nearby (fading
@@ -243,6 +247,7 @@ def friction_edges(friction: float, yaw: np.ndarray | None = None) -> np.ndarray
 def contact_weights(
     heights: np.ndarray, speeds: np.ndarray, horizontal: np.ndarray, com_height: np.ndarray,
     rule: ContactRule, *, seat_height: np.ndarray | None = None,
+    below: np.ndarray | None = None,
 ) -> np.ndarray:
     """Contact weight of every point in every frame (the rule of the module docstring).
 
@@ -259,6 +264,9 @@ def contact_weights(
     seat_height : (C,) array_like, optional
         Per point, the highest skin above the support at which a still point rests on a
         seat, m (0 for points that never sit; none by default).
+    below : (C, C) array_like of bool, optional
+        ``below[i, j]``: point j lies further down point i's limb (`BodyModel.contact_below`),
+        so that it counts in i's support whether still or not (none by default).
 
     Returns
     -------
@@ -272,7 +280,10 @@ def contact_weights(
     )
     gap = horizontal[:, :, None, :] - horizontal[:, None, :, :]
     near = gap[..., 0] ** 2 + gap[..., 1] ** 2 <= rule.near_radius**2
-    support = np.where(near & (still > 0.0)[:, None, :], heights[:, None, :], np.inf)
+    supports = (still > 0.0)[:, None, :]
+    if below is not None:
+        supports = supports | np.asarray(below, dtype=bool)[None]
+    support = np.where(near & supports, heights[:, None, :], np.inf)
     lowest = np.minimum(support.min(axis=2), heights)
     above = heights - lowest
     fade = rule.fade_height - rule.low_height

@@ -614,6 +614,7 @@ class InverseDynamics:
         self.ball_columns = body.ball_dof[:, None] + np.arange(3)
         self.leaders = np.unique(body.contact_leader)
         self.follow = np.searchsorted(self.leaders, body.contact_leader)
+        self.below = body.contact_below[np.ix_(self.leaders, self.leaders)]
         self.seat_height = np.array([config.contact.seat_fraction * leg_length(body)
                                      if c.name == "pelvis" else 0.0 for c in body.contacts])
         self.foot = np.array([("l_", "r_").index(c.name[:2]) if c.prior == 1.0 else -1
@@ -723,8 +724,9 @@ class InverseDynamics:
             speeds = np.linalg.norm(halves, axis=3).min(axis=2)
             rule = (points[:, lead, 2] - body.contact_surface[lead], speeds,
                     points[:, lead, :2], com[:, 2], self.config.contact)
-            weights = contact_weights(*rule, seat_height=self.seat_height[lead])[:, self.follow]
-            on_floor = contact_weights(*rule)[:, self.follow]
+            weights = contact_weights(*rule, seat_height=self.seat_height[lead],
+                                      below=self.below)[:, self.follow]
+            on_floor = contact_weights(*rule, below=self.below)[:, self.follow]
         else:
             weights = on_floor = np.zeros((frames, count))
         loading = weights * self.loaded

@@ -40,7 +40,9 @@ two of its points lie across the foot and let the centre of pressure move sidewa
 ring takes its centre's contact weight).
 Each point has a surface offset (how far the skin facing the ground is below it, e.g. 7 cm
 under the heel point) and a prior weight (feet are the usual support; other points carry
-load only when the feet cannot explain the motion).
+load only when the feet cannot explain the motion). A knee, an elbow or a shoulder knows the
+points further down its limb (`BodyModel.contact_below`), which the contact rule counts in
+its support whether they move or not.
 """
 
 from __future__ import annotations
@@ -163,6 +165,7 @@ class BodyModel:
     contact_prior: np.ndarray   # (C,) float64
     contact_leader: np.ndarray  # (C,) int64, point whose contact weight each point takes
     contact_in_subtree: np.ndarray  # (K, C) bool, contact point is on ball joint k's subtree
+    contact_below: np.ndarray   # (C, C) bool, [i, j]: point j lies further down point i's limb
     heading_axes: np.ndarray    # (3, 3) float64, columns: forward, left, up in the root frame
     segment_mass: dict[str, float]  # kg per segment instance ("l_thigh", "upper_trunk", ...)
 
@@ -633,6 +636,25 @@ def _contact_points(
     return result
 
 
+def _limb_below(skeleton: Skeleton, anatomy: Anatomy,
+                contacts: list[ContactPoint]) -> np.ndarray:
+    """(C, C) bool: ``[i, j]`` where point i is on a limb above its end (a knee, an elbow, a
+    shoulder) and point j's joint descends from i's (the knee's foot points, the elbow's
+    palm). Neither the trunk (the joints above both ankles or both wrists) nor the points
+    of a foot or a hand among themselves: whether the toe tip has a joint of its own
+    depends on the source's skeleton."""
+    limb: set[int] = set()
+    trunk: set[int] = set()
+    for left, right in (anatomy.ankle, anatomy.wrist):
+        limb |= set(skeleton.ancestors(left)[1:]) | set(skeleton.ancestors(right)[1:])
+        trunk |= set(skeleton.ancestors(left)) & set(skeleton.ancestors(right))
+    above = limb - trunk
+    chains = [set(skeleton.ancestors(c.joint)) for c in contacts]
+    return np.array([[a.joint in above and a.joint != b.joint and a.joint in chain
+                      for b, chain in zip(contacts, chains, strict=True)] for a in contacts],
+                    dtype=bool)
+
+
 def _combine(items: list[_Item]) -> _Item:
     total = sum(m for m, _, _ in items)
     com = np.sum([m * x for m, x, _ in items], axis=0) / total
@@ -807,6 +829,7 @@ def build_body(skeleton: Skeleton, config: BodyConfig | None = None) -> BodyMode
             [names_of_contacts.index(c.leader or c.name) for c in contacts], dtype=np.int64
         ),
         contact_in_subtree=in_subtree,
+        contact_below=_limb_below(skeleton, anatomy, contacts),
         heading_axes=root_rotation.T @ np.column_stack([geo.forward, geo.left, geo.up]),
         segment_mass=masses,
     )

@@ -245,6 +245,26 @@ def test_split_rows_set_the_share_the_moment_leaves_free() -> None:
     assert (transition_rows(edges, foot, np.array([-1]), np.array([np.nan])) == 0).all()
 
 
+@pytest.mark.parametrize(("knee", "foot", "foot_speed", "expected"), [
+    (0.45, 0.0, 1.0, 0.0),  # a still knee above its moving foot (a kick's pivot): no support
+    (0.45, 0.0, 0.0, 0.0),  # ... nor above its still foot (the plain rule alone)
+    (0.0, 0.0, 1.0, 1.0),   # kneeling: the knee on the floor beside its moving foot
+    (0.0, 0.3, 1.0, 1.0),   # ... and with the foot lifted behind it
+])
+def test_a_limb_is_not_its_own_support_above_its_end(knee: float, foot: float,
+                                                     foot_speed: float, expected: float) -> None:
+    """A knee's support counts its own foot's points whether still or not; other moving
+    points stay out (the plain rule, which makes the lone still knee its own support)."""
+    heights = np.array([[foot, knee]])
+    speeds = np.array([[foot_speed, 0.0]])
+    xy = np.array([[[0.1, 0.0], [0.0, 0.0]]])
+    below = np.array([[False, False], [True, False]])          # the foot is below the knee
+    found = contact_weights(heights, speeds, xy, np.array([1.0]), RULE, below=below)[0]
+    assert found[1] == pytest.approx(expected)
+    plain = contact_weights(heights, speeds, xy, np.array([1.0]), RULE)[0]
+    assert plain[1] == pytest.approx(1.0 if foot_speed else expected)
+
+
 @pytest.mark.parametrize(("pelvis", "speed", "expected"), [
     (0.45, 0.0, 1.0),      # seated: a still pelvis 45 cm above the still feet
     (0.62, 0.0, 0.5),      # half way through the fade above the seat height (0.6 m)

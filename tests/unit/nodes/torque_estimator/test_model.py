@@ -241,6 +241,25 @@ def test_a_body_for_every_skeleton_of_the_data(data_skeletons: list[Skeleton]) -
             assert (body.model.body_mass[1:] > 0).all(), skeleton.name
 
 
+def test_the_points_down_each_limb_are_the_same_on_every_source(
+        data_skeletons: list[Skeleton]) -> None:
+    """`BodyModel.contact_below`: a knee over its own foot's points, an elbow over its palm,
+    a shoulder over both; none for the trunk or within a foot, whatever the skeleton."""
+    for skeleton in data_skeletons:
+        body = build_body(skeleton)
+        names = [c.name for c in body.contacts]
+        found = {names[i]: {names[j] for j in np.flatnonzero(row)}
+                 for i, row in enumerate(body.contact_below) if row.any()}
+        expected = {}
+        for p in "lr":
+            expected[f"{p}_knee"] = {n for n in names
+                                     if n.startswith((f"{p}_heel", f"{p}_ball", f"{p}_toe"))}
+            expected[f"{p}_elbow"] = {f"{p}_palm"}
+            expected[f"{p}_shoulder"] = {f"{p}_palm", f"{p}_elbow"}
+        assert found == expected, skeleton.name
+        assert len(expected["l_knee"]) == 11
+
+
 def test_the_canonical_foot_is_the_same_on_every_source(
         data_skeletons: list[Skeleton]) -> None:
     """Ankle to heel, to ball and, along the bones, to toe tip (the contact points) at de

@@ -18,6 +18,9 @@
   joint torque spike; over the level walks the median ankle peak is within 1.2-1.8 N·m/kg.
 - Sitting down and the cartwheel: the median residual root force of each class under
   10% BW.
+- Kicks, jumps and runs: no knee is ever a support (a still knee above its moving foot
+  took the body's weight in 14 of these 103 clips, CMU BVH 10_01's kick peaking at 9.3
+  N·m/kg).
 """
 
 from __future__ import annotations
@@ -37,11 +40,13 @@ pytestmark = pytest.mark.slow
 
 STYLISED = ("dataset-1_walk_happy_001", "dataset-2_walk_active_001")
 GLITCH = "hdm05_asfamc/dg/HDM_dg_lieDownFloor_014_120.amc"   # the data README's knee flip
+NO_KNEELING = {"kicking", "jumping_jacks", "jumping_in_place", "forward_jumping", "running"}
 FIELDS = ("com", "torques", "positions", "rotations", "contact_force", "residual")
 
 
 def test_every_clip_gives_finite_features(labelled_clips, data_dir) -> None:
     bodies = {}
+    kneeless = 0
     for row in labelled_clips:
         motion = load_clip(data_dir / row["file"])
         key = motion.skeleton.fingerprint()
@@ -56,6 +61,12 @@ def test_every_clip_gives_finite_features(labelled_clips, data_dir) -> None:
             assert track.implausible > 0                        # reported, not hidden
         else:
             assert peak <= 10.0, (row["file"], peak)
+        if row["class"] in NO_KNEELING:
+            knees = [i for i, c in enumerate(bodies[key].contacts)
+                     if c.name in ("l_knee", "r_knee")]
+            assert not track.features.weights[:, knees].any(), row["file"]
+            kneeless += 1
+    assert kneeless >= 100
 
 
 def strides(weights_force: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
