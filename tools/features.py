@@ -6,11 +6,10 @@ filter by default, ``--causal`` for the live node's numbers). ``OUT.npz`` holds 
 feature set plus contact forces, residuals and frame times (`estimator.track_arrays` lists
 them), and the settings used (``skeleton``, ``clip``, ``rate_hz``, ``input_rate_hz``,
 ``mass_kg``, ``body``, ``sex``, ``filter``, ``cutoff_hz``, ``impact_cutoff_hz``,
-``segments``, ``skipped``, ``implausible``: frames no ground explains, also a warning on
-stderr); load it
-with ``np.load(OUT, allow_pickle=False)``. ``--dump-model M.xml`` writes the MJCF of the body.
-A one-line summary goes to stderr; an unreadable clip or a bad option is one line there
-too, with exit status 2.
+``sharp_cutoff_hz``, ``segments``, ``skipped``, ``implausible``: frames no ground explains,
+also a warning on stderr); load it with ``np.load(OUT, allow_pickle=False)``.
+``--dump-model M.xml`` writes the MJCF of the body. A one-line summary goes to stderr; an
+unreadable clip or a bad option is one line there too, with exit status 2.
 
 ``--report`` checks the estimator against simulated truth instead (`simulation.report`): the
 actor body of CLIP's skeleton is simulated in MuJoCo tracking the clip (free fall, one-leg
@@ -55,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--impact-cutoff", type=positive_float, default=20.0,
                         help="cut-off in Hz around landings and take-offs (default 20; at or "
                              "below --cutoff: no impact filtering)")
+    parser.add_argument("--sharp-cutoff", type=positive_float, default=35.0,
+                        help="cut-off in Hz tried next around the landings and take-offs the "
+                             "ground explains at --impact-cutoff, kept where it explains it "
+                             "closely (default 35; at or below --impact-cutoff: not tried)")
     parser.add_argument("--causal", action="store_true",
                         help="causal filter, as the live node (default zero-phase)")
     parser.add_argument("--no-ground", action="store_true",
@@ -111,7 +114,8 @@ def main(args: argparse.Namespace) -> int:
         body = build_body(motion.skeleton, BodyConfig(mass_kg=args.mass, sex=args.sex,
                                                       body=args.body))
         config = EstimatorConfig(cutoff_hz=args.cutoff, impact_cutoff_hz=args.impact_cutoff,
-                                 causal=args.causal, ground=not args.no_ground)
+                                 sharp_cutoff_hz=args.sharp_cutoff, causal=args.causal,
+                                 ground=not args.no_ground)
         track = (None if args.output is None else
                  estimate(body, motion.root_positions, motion.rotations, motion.rate_hz,
                           config=config, output_rate_hz=args.rate))
@@ -130,6 +134,7 @@ def main(args: argparse.Namespace) -> int:
         mass_kg=np.array(args.mass), body=np.array(args.body), sex=np.array(args.sex),
         filter=np.array("causal" if args.causal else "zero-phase"),
         cutoff_hz=np.array(args.cutoff), impact_cutoff_hz=np.array(config.impact_cutoff_hz),
+        sharp_cutoff_hz=np.array(config.sharp_cutoff_hz),
         segments=np.array(track.segments), skipped=np.array(track.skipped),
         implausible=np.array(track.implausible),
     )

@@ -22,11 +22,14 @@ runs them one frame at a time and gets the same numbers):
    the positions, velocities and accelerations are blended towards those of the signal
    filtered at `EstimatorConfig.impact_cutoff_hz`, over a short window either side and,
    after a landing, a longer one over the support (the foot's bounce and rocking), each
-   window kept only where the ground explains it. Walking never flies, so its heel strikes
-   keep the normal filter. (A higher cut-off everywhere, the unfiltered signal at landings,
-   and a higher cut-off for the whole-body wrench alone, hence the ground forces, were
-   measured and rejected: marker noise then makes force and torque peaks that no human
-   produces; the README has the figures.)
+   window kept only where the ground explains it; a window kept is tried again at
+   `EstimatorConfig.sharp_cutoff_hz`, which it keeps where the ground explains that closely
+   (`estimator.SHARP_EXPLAINED_BW`: a clean landing keeps the impact's band above 20 Hz, a
+   noisy one the 20 Hz it had). Walking never flies, so its heel strikes keep the normal
+   filter. (A higher cut-off everywhere, the unfiltered signal at landings, and a higher
+   cut-off for the whole-body wrench alone, hence the ground forces, were measured and
+   rejected: marker noise then makes force and torque peaks that no human produces; the
+   README has the figures.)
 3. **Differences** (`differences`, `segment_kinematics`): ``d_i = mj_differentiatePos(q_i,
    q_{i+1}) / dt``; velocity ``(d_{i-1} + d_i) / 2`` and acceleration ``(d_i - d_{i-1}) /
    dt`` (central differences, so the live node lags one input frame). Offline, a segment's
@@ -94,6 +97,8 @@ class EstimatorConfig:
 
     cutoff_hz: float = 6.0        # low-pass cut-off, Hz
     impact_cutoff_hz: float = 20.0  # cut-off around touch-downs (zero-phase only), Hz
+    sharp_cutoff_hz: float = 35.0  # tried next where the ground explains the impact cut-off
+                                   # (not above impact_cutoff_hz: never), Hz
     impact_speed: float = 0.5     # m/s, a foot arriving faster is a touch-down (0: never)
     order: int = 2                # Butterworth order (doubled by the zero-phase filter)
     causal: bool = False          # causal filter (live) instead of zero-phase (offline)
@@ -106,7 +111,8 @@ class EstimatorConfig:
     contact: ContactRule = field(default_factory=ContactRule)
 
     def __post_init__(self) -> None:
-        for name in ("cutoff_hz", "impact_cutoff_hz", "max_root_speed", "max_joint_speed"):
+        for name in ("cutoff_hz", "impact_cutoff_hz", "sharp_cutoff_hz", "max_root_speed",
+                     "max_joint_speed"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"`{name}` must be > 0, got {value}")
@@ -228,6 +234,11 @@ landing from flight (a take-off into flight)."""
 IMPACT_RAMP_S = 0.05
 """Seconds of the raised-cosine ramp from the impact cut-off back to the normal one."""
 
+SHARP_EDGE_S = 0.1
+"""Seconds at either end of a segment where no window takes the sharp cut-off: there one
+side of the impact is the filter's extrapolation, and the sharper band amplifies that guess
+(HDM05's hops, cut mid-landing: one edge peak 6.1 → 8.0 N·m/kg at 35 Hz, 0.7 inside)."""
+
 
 def _filtfilt(sos: np.ndarray | None, signal_: np.ndarray) -> np.ndarray:
     """Zero-phase filtering along frames (unfiltered without sections)."""
@@ -248,6 +259,7 @@ class Smoother:
         nyquist = 0.5 * rate_hz
         self.sos: np.ndarray | None = None
         self.impact_sos: np.ndarray | None = None
+        self.sharp_sos: np.ndarray | None = None
         self.pad = max(round(PAD_S * rate_hz), 3 * (2 * config.order + 1))
         self.fit = max(3, round(FIT_S * rate_hz))
         if config.cutoff_hz < 0.95 * nyquist:
@@ -256,6 +268,12 @@ class Smoother:
         if config.impact_cutoff_hz < 0.95 * nyquist:
             self.impact_sos = signal.butter(config.order, config.impact_cutoff_hz, fs=rate_hz,
                                             output="sos")
+            if config.sharp_cutoff_hz > config.impact_cutoff_hz:
+                self.sharp_sos = (signal.butter(config.order, config.sharp_cutoff_hz,
+                                                fs=rate_hz, output="sos")
+                                  if config.sharp_cutoff_hz < 0.95 * nyquist else None)
+        self.sharpens = self.impact_sos is not None and (
+            config.sharp_cutoff_hz > config.impact_cutoff_hz)
         self.impacts = config.impact_speed > 0.0 and not config.causal and (
             config.impact_cutoff_hz > config.cutoff_hz)
 
@@ -266,15 +284,19 @@ class Smoother:
         qpos[:, self.columns] = quats
         return qpos
 
-    def segment(self, qpos: np.ndarray, *, margin: int = 0, impact: bool = False
-                ) -> np.ndarray:
+    def segment(self, qpos: np.ndarray, *, margin: int = 0, impact: bool = False,
+                sharp: bool = False) -> np.ndarray:
         """A whole segment ``(n, nq)`` filtered (zero-phase or causal, as configured).
 
         ``margin`` > 0 (zero-phase only) adds that many frames of the filtered extrapolation
         before and after: ``(n + 2 margin, nq)``, so that the edge frames get central
         differences like every other frame instead of inventing a stop there. ``impact``
-        (zero-phase only) filters at `EstimatorConfig.impact_cutoff_hz` instead.
+        (zero-phase only) filters at `EstimatorConfig.impact_cutoff_hz` instead, and with
+        ``sharp`` at `EstimatorConfig.sharp_cutoff_hz` (`sharpens` must hold).
         """
+        if sharp and not (impact and self.sharpens):
+            raise ValueError("`sharp` needs `impact` and a sharp cut-off above the impact one")
+        sos = self.sharp_sos if sharp else self.impact_sos if impact else self.sos
         qpos = np.array(qpos, dtype=np.float64)
         qpos[:, self.columns] = continuous_signs(qpos[:, self.columns])
         if margin:
@@ -285,17 +307,17 @@ class Smoother:
             before = _extrapolate(qpos[: self.fit][::-1], self.pad)[::-1]
             after = _extrapolate(qpos[-self.fit :], self.pad)
             extended = np.concatenate([before, qpos, after])
-            filtered = _filtfilt(self.impact_sos if impact else self.sos, extended)
+            filtered = _filtfilt(sos, extended)
             return self.normalise(filtered[self.pad - margin : self.pad + len(qpos) + margin])
         if impact and self.causal:
             raise ValueError("`impact` needs the zero-phase filter")
-        if (self.impact_sos if impact else self.sos) is None or len(qpos) < 2:
+        if sos is None or len(qpos) < 2:
             return self.normalise(qpos)
         if self.causal:
             state = self.steady[:, :, None] * qpos[0][None, None, :]
             filtered = signal.sosfilt(self.sos, qpos, axis=0, zi=state)[0]
             return self.normalise(filtered)
-        return self.segment(qpos, margin=1, impact=impact)[1:-1]
+        return self.segment(qpos, margin=1, impact=impact, sharp=sharp)[1:-1]
 
     def start(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Causal filter: the first frame ``(nq,)`` of a segment and the filter state."""
@@ -458,6 +480,7 @@ def impact_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float,
 def segment_kinematics(
     smoother: Smoother, qpos: np.ndarray, *,
     explained: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    explained_sharp: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Filtered ``qpos``, velocities and accelerations of one segment ``(n, nq)``.
 
@@ -470,7 +493,10 @@ def segment_kinematics(
     ground can explain: a window keeps its sharpened kinematics only if every frame of it is
     explained (`explained_impacts`), and otherwise the normal filter (a clean landing is
     sharpened; one whose sharpening brings out marker noise, e.g. the 480 Hz MHAD jumps, is
-    not). Causal: the live node's one-sided edges (`differences`).
+    not); a window kept, but for those within `SHARP_EDGE_S` of an end, is then blended on
+    towards the signal filtered at the sharp cut-off, which it keeps where
+    ``explained_sharp`` (by default ``explained``), a stricter verdict, holds at every frame
+    of it. Causal: the live node's one-sided edges (`differences`).
     """
     model, rate_hz = smoother.body.model, smoother.rate_hz
     if smoother.causal:
@@ -485,33 +511,52 @@ def segment_kinematics(
     windows = impact_windows(smoother.body, sharp, rate_hz, smoother.config).trimmed(1)
     if not any(windows.inside(w).size for w in range(len(windows))):
         return out[0], out[1], out[2]
-    sharp_vel, sharp_acc = differences(model, sharp, rate_hz)
-    targets = (sharp[1:-1], sharp_vel[1:-1], sharp_acc[1:-1])
+    blend = _blending(smoother, windows, out, sharp)
+    accepted = (np.ones(len(windows), dtype=bool) if explained is None else
+                explained_impacts(windows, blend, explained))
+    blended = blend(accepted)
+    edge = round(SHARP_EDGE_S * rate_hz)
+    inner = np.array([frames.size > 0 and frames[0] >= edge and frames[-1] < len(qpos) - edge
+                      for frames in map(windows.inside, range(len(windows)))], dtype=bool)
+    if explained is not None and smoother.sharpens and (accepted & inner).any():
+        sharper = _blending(smoother, windows, blended,
+                            smoother.segment(qpos, margin=1, impact=True, sharp=True))
+        blended = sharper(explained_impacts(windows, sharper, explained_sharp or explained,
+                                            among=accepted & inner))
+    return blended[0], blended[1], blended[2]
+
+
+def _blending(smoother: Smoother, windows: ImpactWindows, base: list[np.ndarray],
+              extended: np.ndarray) -> Callable[[np.ndarray], list[np.ndarray]]:
+    """``blend(chosen (W,) bool)``: ``base``'s ``[qpos, qvel, qacc]`` of a segment blended over
+    the chosen windows towards those of ``extended`` (the segment filtered otherwise, with a
+    frame of margin at each end)."""
+    velocity, acceleration = differences(smoother.body.model, extended, smoother.rate_hz)
+    targets = (extended[1:-1], velocity[1:-1], acceleration[1:-1])
 
     def blend(chosen: np.ndarray) -> list[np.ndarray]:
         keep = windows.keep(chosen)
         blended = [values + keep[:, None] * (target - values)
-                   for values, target in zip(out, targets, strict=True)]
+                   for values, target in zip(base, targets, strict=True)]
         blended[0] = smoother.normalise(blended[0])
         return blended
 
-    accepted = (np.ones(len(windows), dtype=bool) if explained is None else
-                explained_impacts(windows, blend, explained))
-    blended = blend(accepted)
-    return blended[0], blended[1], blended[2]
+    return blend
 
 
 def explained_impacts(
     windows: ImpactWindows, blend: Callable[[np.ndarray], list[np.ndarray]],
-    explained: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    explained: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *,
+    among: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(W,)`` bool: the impact windows that keep their sharpened kinematics.
 
     ``windows`` are the segment's (`impact_windows`), ``blend(chosen (W,) bool)`` the
     segment's ``[qpos, qvel, qacc]`` blended over the chosen windows, and ``explained`` the
-    ground's verdict per frame (`segment_kinematics`). Every window starts accepted; each
-    one with a frame unexplained falls back to the normal filter (an extension with its
-    core), and the rest are checked again without them, until every accepted window is
+    ground's verdict per frame (`segment_kinematics`). Every window (of ``among (W,) bool``,
+    if given) starts accepted; each one with a frame unexplained falls back (to the normal
+    filter, or the level below: an extension with its core), and the rest are checked again
+    without them, until every accepted window is
     explained. Judged per window, not per overlapping run of windows, so one noisy landing
     of a series does not cost the others theirs, and a landing whose aftermath the ground
     does not explain keeps its core. The verdict is per frame and depends on that frame's
@@ -520,6 +565,8 @@ def explained_impacts(
     """
     inside = [windows.inside(w) for w in range(len(windows))]
     accepted = np.array([frames.size > 0 for frames in inside], dtype=bool)
+    if among is not None:
+        accepted &= among
 
     def frames_of(chosen: np.ndarray) -> np.ndarray:
         return np.unique(np.concatenate([inside[w] for w in np.flatnonzero(chosen)]

@@ -23,6 +23,7 @@ the default 2nd order (37 ms, 4.5 frames at 120 Hz, at 6 Hz).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -48,6 +49,13 @@ CHUNK = 4096
 
 MAX_ROOT_M = 1e4
 """Largest root coordinate of a valid frame, metres."""
+
+SHARP_EXPLAINED_BW = 0.5
+"""Largest residual root force, body weights, at which an impact window keeps the sharp
+cut-off: where the sharper band is the impact's own, the ground explains it closely (the
+simulated drops' largest residual is 0.25 BW, the hop's 0.48); where it is marker noise,
+not (MHAD s02's jumping jacks at 480 Hz: their knee went from 8.0 to 9.9 N·m/kg when the
+sharp cut-off was judged by `IMPLAUSIBLE_BW`)."""
 
 IMPLAUSIBLE_BW = 1.0
 """Residual root force, body weights, above which a frame's motion is not physical: the
@@ -171,13 +179,17 @@ def estimate(
         timer.lap("qpos_segments")
     dynamics = InverseDynamics(body, config, rate_hz=rate_hz)
 
-    def explained(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-        force = np.linalg.norm(dynamics.run(q, v, a).residual[:, 0:3], axis=1)
-        return np.asarray(force <= IMPLAUSIBLE_BW * body.mass_kg * GRAVITY)
+    def residual_under(limit_bw: float) -> Callable[[np.ndarray, np.ndarray, np.ndarray],
+                                                    np.ndarray]:
+        def explained(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+            force = np.linalg.norm(dynamics.run(q, v, a).residual[:, 0:3], axis=1)
+            return np.asarray(force <= limit_bw * body.mass_kg * GRAVITY)
+        return explained
 
     for begin, end in bounds:
         filtered[begin:end], qvel[begin:end], qacc[begin:end] = segment_kinematics(
-            smoother, qpos[begin:end], explained=explained)
+            smoother, qpos[begin:end], explained=residual_under(IMPLAUSIBLE_BW),
+            explained_sharp=residual_under(SHARP_EXPLAINED_BW))
     if timer is not None:
         timer.lap("filter_differences")
     selected, ticks = output_selection(times, output_rate_hz, rate_hz)

@@ -18,7 +18,8 @@ CLIP = "hdm05_asfamc/bd/HDM_bd_squat1Reps_001_120.amc"
 def test_features_of_a_clip(data_dir: Path, tmp_path: Path) -> None:
     out, model = tmp_path / "squat.npz", tmp_path / "body.xml"
     with Command("features", str(data_dir / CLIP), "-o", str(out), "--rate", "30",
-                 "--mass", "80", "--body", "actor", "--dump-model", str(model)) as command:
+                 "--mass", "80", "--body", "actor", "--sharp-cutoff", "30",
+                 "--dump-model", str(model)) as command:
         assert command.wait(120) == 0, command.stderr
         assert command.stdout == ""
         assert "output frames at 30 Hz" in command.stderr
@@ -33,6 +34,8 @@ def test_features_of_a_clip(data_dir: Path, tmp_path: Path) -> None:
         assert arrays["time_ns"].dtype == np.int64
         assert float(arrays["mass_kg"]) == 80.0 and str(arrays["body"]) == "actor"
         assert str(arrays["filter"]) == "zero-phase"
+        assert float(arrays["impact_cutoff_hz"]) == 20.0
+        assert float(arrays["sharp_cutoff_hz"]) == 30.0
         # starting and ending at rest, the feet carry the body weight on average
         assert 0.85 < np.mean(arrays["contact_force"][:, 2]) / 9.81 < 1.15
     body = mujoco.MjModel.from_xml_path(str(model))

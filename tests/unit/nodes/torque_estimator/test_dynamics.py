@@ -66,6 +66,8 @@ def test_config_validation() -> None:
         EstimatorConfig(cutoff_hz=-1)
     with pytest.raises(ValueError, match=r"`order` must be in \[1, 8\], got 0"):
         EstimatorConfig(order=0)
+    with pytest.raises(ValueError, match="`sharp_cutoff_hz` must be > 0, got nan"):
+        EstimatorConfig(sharp_cutoff_hz=float("nan"))
 
 
 def test_continuous_signs() -> None:
@@ -329,3 +331,6 @@ def test_impact_windows_are_judged_one_by_one() -> None:
     assert accepted.tolist() == [False, False, True, True]          # the core takes its tail
     accepted = explained_impacts(windows, blend, explained_unless([]))
     assert accepted.all()
+    among = np.array([True, True, False, True])                     # a second level's
+    assert explained_impacts(windows, blend, explained_unless([]), among=among).tolist() == [
+        True, True, False, True]

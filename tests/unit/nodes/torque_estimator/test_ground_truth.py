@@ -13,16 +13,19 @@ sequence at 120 Hz (and every 4th frame at 30 Hz), which is all the estimator ge
 - *Drops* from a platform 4 and 10 cm above the floor onto the stance foot (5.0 and 8.0 BW
   at touch-down): the landing's peak vertical force within 25% of the truth at 120 Hz,
   less than 0.3 BW estimated while nothing touches (the 6 Hz filter alone put 1-1.8 BW
-  there), torques within 15% (4 cm) and 25% (10 cm; the issue asks 15%): the landing's
-  window covers the foot's bounce and rocking after the touch-down (with 0.1 s of it,
-  17% and 29%).
+  there), torques within 15%, the issue's figure (9.4% and 13.9%): the landing's window
+  covers the foot's bounce and rocking after the touch-down (with 0.1 s of it, 17% and
+  29%), and the ground explains it at the sharp cut-off, 35 Hz (at the impact cut-off
+  alone, 20 Hz, 12.9% and 21.6%).
 - *A hop*: its take-offs are impacts too, so the push is sharpened and the air after it
-  mostly loses the force the 6 Hz filter smeared into it (1.5 BW without them, 0.7 with).
+  mostly loses the force the 6 Hz filter smeared into it (1.5 BW without them, 0.7 with,
+  0.12 at the sharp cut-off).
 - *Where the rest of the error is*: from the exact, unfiltered poses the dynamics are
-  within 15% on the drops and reproduce the one-leg force swing; with the default filter
-  the drops' torque error is that of the truth low-passed at 15 Hz, and the one-leg force
-  that of the truth low-passed at 6 Hz. What is missing is the band above, which the real
-  clips' noise rules out (README, `torquematch features`).
+  within 15% on the drops and reproduce the one-leg force swing; with the 20 Hz impact
+  cut-off the drops' torque error is that of the truth low-passed at 15 Hz, and the one-leg
+  force that of the truth low-passed at 6 Hz. What is missing is the band above, which the
+  real clips' noise rules out outside the windows the ground explains (README,
+  `torquematch features`).
 - *Two feet*: standing on both, the weight shifted from side to side (`two_feet`): the
   vertical split between the feet within 25%.
 - *Seated* on a box, leaning (`seated`): the seat carries most of the weight and the
@@ -51,6 +54,7 @@ from nodes.torque_estimator.dynamics import (
     IMPACT_LEAD_S,
     IMPACT_RAMP_S,
     IMPACT_TAIL_S,
+    SHARP_EDGE_S,
     InverseDynamics,
     Smoother,
     differences,
@@ -135,7 +139,7 @@ def drops(subject02, arms) -> dict[float, Recording]:
             for drop_m in (0.04, 0.10)}
 
 
-@pytest.mark.parametrize(("drop_m", "torque_limit"), [(0.04, 0.15), (0.10, 0.25)])
+@pytest.mark.parametrize(("drop_m", "torque_limit"), [(0.04, 0.15), (0.10, 0.15)])
 def test_a_drop_keeps_its_landing_peak(drops, drop_m: float, torque_limit: float) -> None:
     recording = drops[drop_m]
     assert (~recording.touching).sum() > 0.05 * RATE        # it flew
@@ -152,14 +156,21 @@ def test_a_hop_sharpens_its_take_offs(subject02, arms) -> None:
     short flights, the foot rising at up to 0.5 m/s). With its take-offs as impacts the
     force estimated while nothing touches falls from 1.5 BW (the push smeared into the air)
     to under 1 BW, the vertical force error from 48% to under 40% and the torques' from 68%
-    to under 62%; without them (``take_offs=False``) the air keeps its 1.5 BW."""
+    to under 62%; without them (``take_offs=False``) the air keeps its 1.5 BW. With the
+    sharp cut-off (35 Hz where the ground explains it) the air gets under 0.3 BW (0.12) and
+    the force error falls under 30% (27%), while the torques go from 59% to 62% (the last
+    landing's right ankle); at the impact cut-off alone they stay under 60%."""
     recording = one_leg(subject02, arms, squat=0.0, hop=0.5, seconds=2.0)
     assert (~recording.touching).sum() > 0.1 * RATE and recording.touching[-1]   # it flew
     found = figures(recording)
     assert found.peak_grf_truth > 5.0                                           # a push
-    assert found.in_flight < 1.0, found
-    assert found.grf_error < 0.40 and found.torque_error < 0.62, found
-    without = figures(recording, config=EstimatorConfig(max_root_speed=100.0, take_offs=False))
+    assert found.in_flight < 0.3, found
+    assert found.grf_error < 0.30 and found.torque_error < 0.63, found
+    blunt = figures(recording, config=EstimatorConfig(max_root_speed=100.0, sharp_cutoff_hz=20.0))
+    assert blunt.in_flight < 1.0, blunt
+    assert blunt.grf_error < 0.40 and blunt.torque_error < 0.60, blunt
+    without = figures(recording, config=EstimatorConfig(max_root_speed=100.0, take_offs=False,
+                                                        sharp_cutoff_hz=20.0))
     assert without.in_flight > 1.2, without
 
 
@@ -259,6 +270,44 @@ def test_a_landing_is_sharpened_only_if_the_ground_explains_it(subject02, drops)
     default = segment_kinematics(smoother, qpos, explained=lambda q, v, a: np.linalg.norm(
         dynamics.run(q, v, a).residual[:, :3], axis=1) <= body.mass_kg * 9.81)
     np.testing.assert_array_equal(default[2], sharp[2])             # a clean landing
+
+
+def test_a_landing_takes_the_sharp_band_only_where_the_ground_explains_it(subject02,
+                                                                           drops) -> None:
+    """The 10 cm drop's landing: kept at the impact cut-off, it is tried at the sharp one
+    and keeps it only where the ground explains that too (else exactly the impact
+    cut-off's kinematics); a landing within `SHARP_EDGE_S` of the segment's end is not
+    tried, and a sharp cut-off not above the impact one tries nothing."""
+    recording = drops[0.10]
+    root, rotations = poses_from_qpos(subject02, recording.qpos)
+    qpos = qpos_from_poses(subject02, root, rotations)
+    smoother = Smoother(subject02, RATE, EstimatorConfig(max_root_speed=100.0))
+    blunt = Smoother(subject02, RATE, EstimatorConfig(max_root_speed=100.0,
+                                                      sharp_cutoff_hz=20.0))
+    assert smoother.sharpens and not blunt.sharpens
+
+    def always(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        return np.ones(len(q), dtype=bool)
+
+    calls = []
+
+    def first_round_only(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        calls.append(len(q))
+        return np.full(len(q), len(calls) == 1)
+
+    impact = segment_kinematics(blunt, qpos, explained=always)
+    sharp = segment_kinematics(smoother, qpos, explained=always)
+    assert np.abs(sharp[2] - impact[2]).max() > 10.0                   # sharper still
+    refused = segment_kinematics(smoother, qpos, explained=first_round_only)
+    assert len(calls) == 2                                             # tried, refused
+    for values, reference in zip(refused, impact, strict=True):
+        np.testing.assert_allclose(values, reference, atol=1e-9)
+    touch_down = int(np.flatnonzero(recording.touching[1:] & ~recording.touching[:-1])[-1]) + 1
+    cut = qpos[:touch_down + round(0.5 * SHARP_EDGE_S * RATE)]        # ends mid-landing
+    for values, reference in zip(segment_kinematics(smoother, cut, explained=always),
+                                 segment_kinematics(blunt, cut, explained=always),
+                                 strict=True):
+        np.testing.assert_allclose(values, reference, atol=1e-9)
 
 
 UNFILTERED = EstimatorConfig(max_root_speed=100.0, cutoff_hz=RATE, impact_cutoff_hz=RATE)
