@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import logging
 import os
 import signal
 import socket
@@ -27,6 +26,7 @@ import zmq
 from protocol.bus import Publisher, Subscriber
 from protocol.codec import DEFAULT_LIMITS, Limits
 from protocol.endpoints import BusEndpoints, BusError
+from protocol.logs import configure_logging
 from protocol.messages import Message
 from protocol.node import Node, qualified_name
 from protocol.params import build_config, parameters_help, parse_param, parse_remap
@@ -224,9 +224,7 @@ def main(node_class: type[Node], argv: Sequence[str] | None = None) -> int:
     prog = f"torquematch run {_package_name(node_class)}"
     parser = _parser(prog, node_class.Config)
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format="%(levelname)s %(name)s: %(message)s")
+    configure_logging()
     stop = _Stop()
     previous = install_stop_handlers(stop)
     try:

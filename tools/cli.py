@@ -14,6 +14,7 @@ import logging
 import os
 import sys
 
+from protocol.logs import configure_logging
 from tools.errors import CommandError
 from tools.signals import interrupted_by_signals
 
@@ -51,11 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     verb = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(verb if verb in VERBS else None).parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    configure_logging(logging.DEBUG if args.verbose else logging.INFO)
     module = importlib.import_module(VERBS[args.verb][0])
     try:
         with interrupted_by_signals():
