@@ -2,7 +2,7 @@
 recorded bag, chunked and unchunked: reading each finishes or refuses it with ``BagError``,
 within a time and memory bound, every message read being one that was written, and the
 player's schedule never waits longer than its bound on any stamp. A few hundred cases by
-default, ``FUZZ_SLOW_CASES`` in the slow run."""
+default, ``FUZZ_SLOW_CASES`` in the slow run (split over the cores, `tests.campaign`)."""
 
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ from protocol.bagfile import (
 )
 from protocol.codec import encode
 from protocol.messages import Pose, Status
+from tests.campaign import in_workers
 from tools.bag import MAX_GAP_NS, Pacer
 
 FAST_CASES = 300
@@ -99,7 +100,9 @@ def _damage(data: bytes, rng: random.Random) -> bytes:
     return bytes(out)
 
 
-def _run(cases: int, tmp_path: Path) -> None:
+def cases(first: int, last: int, tmp_path: Path) -> dict[str, int]:
+    """Cases ``first .. last - 1`` (each seeded by its number), checked one by one: how many
+    read with damage reported, how many were refused, and the peak memory's growth, KiB."""
     messages = _recorded(240)
     frames = {message.frames for message in messages}
     chunked, unchunked = tmp_path / "chunked.mcap", tmp_path / "unchunked.mcap"
@@ -111,7 +114,7 @@ def _run(cases: int, tmp_path: Path) -> None:
     target = tmp_path / "case.mcap"
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     damaged = refused = 0
-    for case in range(cases):
+    for case in range(first, last):
         rng = random.Random(case)
         target.write_bytes(_damage(seeds[case % 2], rng))
         started = time.monotonic()
@@ -133,14 +136,21 @@ def _run(cases: int, tmp_path: Path) -> None:
         took = time.monotonic() - started
         assert took < CASE_SECONDS, f"case {case} took {took:.1f} s"
     grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
-    assert grown_kib < 200 * 1024, f"peak memory grew by {grown_kib} KiB"
-    assert damaged > cases // 2, (damaged, refused)
+    return {"damaged": damaged, "refused": refused, "grown_kib": grown_kib}
+
+
+def _check(reports: list[dict[str, int]], count: int) -> None:
+    for report in reports:
+        assert report["grown_kib"] < 200 * 1024, f"peak memory grew by {report['grown_kib']} KiB"
+    damaged = sum(report["damaged"] for report in reports)
+    assert damaged > count // 2, (damaged, sum(report["refused"] for report in reports))
 
 
 def test_damaged_bags_read_cleanly(tmp_path: Path) -> None:
-    _run(FAST_CASES, tmp_path)
+    _check([cases(0, FAST_CASES, tmp_path)], FAST_CASES)
 
 
 @pytest.mark.slow
 def test_damaged_bags_many(tmp_path: Path) -> None:
-    _run(FUZZ_SLOW_CASES, tmp_path)
+    """`FUZZ_SLOW_CASES` cases, split over the cores (`tests.campaign`)."""
+    _check(in_workers(__name__, "cases", FUZZ_SLOW_CASES, tmp_path), FUZZ_SLOW_CASES)

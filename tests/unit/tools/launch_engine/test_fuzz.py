@@ -1,7 +1,7 @@
 """Launch files mutated at random (from the repository's own, the README's example and the
 alias and size cases): each resolves, or is refused with ``LaunchError`` lines of the
 documented form, within a time bound; nothing else escapes. A few hundred cases by default,
-``FUZZ_SLOW_CASES`` in the slow run."""
+``FUZZ_SLOW_CASES`` in the slow run (split over the cores, `tests.campaign`)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.campaign import in_workers
 from tools.launch_engine import LaunchError, load
 from tools.launch_engine.limits import MAX_FILE_BYTES
 
@@ -77,15 +78,17 @@ def _mutate(data: bytes, rng: random.Random) -> bytes:
     return bytes(out[:MAX_FILE_BYTES + 100])
 
 
-def _run(cases: int, tmp_path: Path) -> None:
+def cases(first: int, last: int, tmp_path: Path) -> dict[str, int]:
+    """Cases ``first .. last - 1`` (each seeded by its number), checked one by one: how many
+    resolved, how many were refused, and the peak memory's growth, KiB."""
     for path in (ROOT / "launch").glob("*.launch.yaml"):
         shutil.copy(path, tmp_path / path.name)
     seeds = _seeds()
     environ = {"HOME": "/home/x"}
     target = tmp_path / "case.launch.yaml"
-    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     resolved = refused = 0
-    for case in range(cases):
+    for case in range(first, last):
         rng = random.Random(case)
         data = _mutate(rng.choice(seeds), rng)
         target.write_bytes(data)
@@ -99,15 +102,23 @@ def _run(cases: int, tmp_path: Path) -> None:
                 assert PROBLEM.fullmatch(str(problem)), (case, str(problem))
         took = time.monotonic() - started
         assert took < CASE_SECONDS, f"case {case} took {took:.1f} s"
-    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - grown_kib
-    assert grown_kib < 200 * 1024, f"peak memory grew by {grown_kib} KiB"
-    assert resolved > cases // 20 and refused > cases // 4, (resolved, refused)
+    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
+    return {"resolved": resolved, "refused": refused, "grown_kib": grown_kib}
+
+
+def _check(reports: list[dict[str, int]], count: int) -> None:
+    for report in reports:
+        assert report["grown_kib"] < 200 * 1024, f"peak memory grew by {report['grown_kib']} KiB"
+    resolved = sum(report["resolved"] for report in reports)
+    refused = sum(report["refused"] for report in reports)
+    assert resolved > count // 20 and refused > count // 4, (resolved, refused)
 
 
 def test_mutated_launch_files_resolve_or_are_refused_cleanly(tmp_path: Path) -> None:
-    _run(FAST_CASES, tmp_path)
+    _check([cases(0, FAST_CASES, tmp_path)], FAST_CASES)
 
 
 @pytest.mark.slow
 def test_mutated_launch_files_many(tmp_path: Path) -> None:
-    _run(FUZZ_SLOW_CASES, tmp_path)
+    """`FUZZ_SLOW_CASES` cases, split over the cores (`tests.campaign`)."""
+    _check(in_workers(__name__, "cases", FUZZ_SLOW_CASES, tmp_path), FUZZ_SLOW_CASES)
