@@ -5,7 +5,8 @@ directory) -> dict`` of that module over contiguous ranges of case numbers, each
 a fresh Python process with a directory of its own, and returns the workers' reports (JSON
 on their last line of output). A case that fails fails its worker, and the test with the
 worker's standard error. Each case is seeded by its number, so a split runs exactly the
-cases one process would.
+cases one process would. `totals` sums the reports' counts, checking each process's peak
+memory.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+MAX_GROWN_KIB = 200 * 1024
+"""Largest growth of a campaign's peak memory, KiB, in any one process."""
 WORKER = ("import json, sys\n"
           "from importlib import import_module\n"
           "from pathlib import Path\n"
@@ -51,3 +54,12 @@ def in_workers(module: str, function: str, cases: int, directory: Path, *,
             if worker.poll() is None:
                 worker.kill()
                 worker.communicate(timeout=10)
+
+
+def totals(reports: list[dict[str, int]]) -> dict[str, int]:
+    """The reports' counts summed, once each one's peak memory (``grown_kib``) is checked
+    against `MAX_GROWN_KIB`."""
+    for report in reports:
+        assert report["grown_kib"] < MAX_GROWN_KIB, f"peak memory grew by {report['grown_kib']} KiB"
+    return {key: sum(report[key] for report in reports) for key in reports[0]
+            if key != "grown_kib"}
