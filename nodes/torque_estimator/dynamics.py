@@ -493,10 +493,11 @@ def segment_kinematics(
     ground can explain: a window keeps its sharpened kinematics only if every frame of it is
     explained (`explained_impacts`), and otherwise the normal filter (a clean landing is
     sharpened; one whose sharpening brings out marker noise, e.g. the 480 Hz MHAD jumps, is
-    not); a window kept, but for those within `SHARP_EDGE_S` of an end, is then blended on
-    towards the signal filtered at the sharp cut-off, which it keeps where
-    ``explained_sharp`` (by default ``explained``), a stricter verdict, holds at every frame
-    of it. Causal: the live node's one-sided edges (`differences`).
+    not); a window kept, but for those within `SHARP_EDGE_S` of an end (and a landing's core
+    whose extension is), is then blended on towards the signal filtered at the sharp
+    cut-off, which it keeps where ``explained_sharp`` (by default ``explained``), a stricter
+    verdict, holds at every frame of it. Causal: the live node's one-sided edges
+    (`differences`).
     """
     model, rate_hz = smoother.body.model, smoother.rate_hz
     if smoother.causal:
@@ -507,17 +508,21 @@ def segment_kinematics(
     out = [extended[1:-1], qvel[1:-1], qacc[1:-1]]
     if not smoother.impacts:
         return out[0], out[1], out[2]
-    sharp = smoother.segment(qpos, margin=1, impact=True)
-    windows = impact_windows(smoother.body, sharp, rate_hz, smoother.config).trimmed(1)
-    if not any(windows.inside(w).size for w in range(len(windows))):
+    at_impact = smoother.segment(qpos, margin=1, impact=True)
+    windows = impact_windows(smoother.body, at_impact, rate_hz, smoother.config).trimmed(1)
+    inside = [windows.inside(w) for w in range(len(windows))]
+    if not any(frames.size for frames in inside):
         return out[0], out[1], out[2]
-    blend = _blending(smoother, windows, out, sharp)
+    blend = _blending(smoother, windows, out, at_impact)
     accepted = (np.ones(len(windows), dtype=bool) if explained is None else
                 explained_impacts(windows, blend, explained))
     blended = blend(accepted)
     edge = round(SHARP_EDGE_S * rate_hz)
     inner = np.array([frames.size > 0 and frames[0] >= edge and frames[-1] < len(qpos) - edge
-                      for frames in map(windows.inside, range(len(windows)))], dtype=bool)
+                      for frames in inside], dtype=bool)
+    # a landing takes the sharp band whole or not at all: its core not without its extension
+    extension = windows.core >= 0
+    inner[windows.core[extension][~inner[extension]]] = False
     if explained is not None and smoother.sharpens and (accepted & inner).any():
         sharper = _blending(smoother, windows, blended,
                             smoother.segment(qpos, margin=1, impact=True, sharp=True))
@@ -556,12 +561,11 @@ def explained_impacts(
     ground's verdict per frame (`segment_kinematics`). Every window (of ``among (W,) bool``,
     if given) starts accepted; each one with a frame unexplained falls back (to the normal
     filter, or the level below: an extension with its core), and the rest are checked again
-    without them, until every accepted window is
-    explained. Judged per window, not per overlapping run of windows, so one noisy landing
-    of a series does not cost the others theirs, and a landing whose aftermath the ground
-    does not explain keeps its core. The verdict is per frame and depends on that frame's
-    blend alone, so after the first round only the frames of the windows that fell, where
-    the blend changed, are judged again.
+    without them, until every accepted window is explained. Judged per window, not per
+    overlapping run of windows, so one noisy landing of a series does not cost the others
+    theirs, and a landing whose aftermath the ground does not explain keeps its core. The
+    verdict is per frame and depends on that frame's blend alone, so after the first round
+    only the frames of the windows that fell, where the blend changed, are judged again.
     """
     inside = [windows.inside(w) for w in range(len(windows))]
     accepted = np.array([frames.size > 0 for frames in inside], dtype=bool)

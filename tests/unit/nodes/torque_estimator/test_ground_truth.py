@@ -157,15 +157,16 @@ def test_a_hop_sharpens_its_take_offs(subject02, arms) -> None:
     force estimated while nothing touches falls from 1.5 BW (the push smeared into the air)
     to under 1 BW, the vertical force error from 48% to under 40% and the torques' from 68%
     to under 62%; without them (``take_offs=False``) the air keeps its 1.5 BW. With the
-    sharp cut-off (35 Hz where the ground explains it) the air gets under 0.3 BW (0.12) and
-    the force error falls under 30% (27%), while the torques go from 59% to 62% (the last
-    landing's right ankle); at the impact cut-off alone they stay under 60%."""
+    sharp cut-off (35 Hz where the ground explains it) the air gets under 0.3 BW (0.13), the
+    force error falls under 30% (28%) and the torques from 59% to under 57% (56%). (Its last
+    landing's core took 35 Hz while its extension, too near the clip's end, kept 20 Hz: the
+    torques were 62%, its right ankle worst, hence a landing's band whole or not at all.)"""
     recording = one_leg(subject02, arms, squat=0.0, hop=0.5, seconds=2.0)
     assert (~recording.touching).sum() > 0.1 * RATE and recording.touching[-1]   # it flew
     found = figures(recording)
     assert found.peak_grf_truth > 5.0                                           # a push
     assert found.in_flight < 0.3, found
-    assert found.grf_error < 0.30 and found.torque_error < 0.63, found
+    assert found.grf_error < 0.30 and found.torque_error < 0.57, found
     blunt = figures(recording, config=EstimatorConfig(max_root_speed=100.0, sharp_cutoff_hz=20.0))
     assert blunt.in_flight < 1.0, blunt
     assert blunt.grf_error < 0.40 and blunt.torque_error < 0.60, blunt
@@ -277,7 +278,8 @@ def test_a_landing_takes_the_sharp_band_only_where_the_ground_explains_it(subjec
     """The 10 cm drop's landing: kept at the impact cut-off, it is tried at the sharp one
     and keeps it only where the ground explains that too (else exactly the impact
     cut-off's kinematics); a landing within `SHARP_EDGE_S` of the segment's end is not
-    tried, and a sharp cut-off not above the impact one tries nothing."""
+    tried, nor its core alone when only its extension is, and a sharp cut-off not above the
+    impact one tries nothing."""
     recording = drops[0.10]
     root, rotations = poses_from_qpos(subject02, recording.qpos)
     qpos = qpos_from_poses(subject02, root, rotations)
@@ -303,11 +305,12 @@ def test_a_landing_takes_the_sharp_band_only_where_the_ground_explains_it(subjec
     for values, reference in zip(refused, impact, strict=True):
         np.testing.assert_allclose(values, reference, atol=1e-9)
     touch_down = int(np.flatnonzero(recording.touching[1:] & ~recording.touching[:-1])[-1]) + 1
-    cut = qpos[:touch_down + round(0.5 * SHARP_EDGE_S * RATE)]        # ends mid-landing
-    for values, reference in zip(segment_kinematics(smoother, cut, explained=always),
-                                 segment_kinematics(blunt, cut, explained=always),
-                                 strict=True):
-        np.testing.assert_allclose(values, reference, atol=1e-9)
+    for end_s in (0.5 * SHARP_EDGE_S, 0.35):       # mid-impact; after the core, before the
+        cut = qpos[:touch_down + round(end_s * RATE)]  # extension's end
+        for values, reference in zip(segment_kinematics(smoother, cut, explained=always),
+                                     segment_kinematics(blunt, cut, explained=always),
+                                     strict=True):
+            np.testing.assert_allclose(values, reference, atol=1e-9)
 
 
 UNFILTERED = EstimatorConfig(max_root_speed=100.0, cutoff_hz=RATE, impact_cutoff_hz=RATE)
