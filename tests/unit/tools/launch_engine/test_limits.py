@@ -4,7 +4,6 @@ allows: each refused with file:line, or accepted, and every problem of an entity
 from __future__ import annotations
 
 import os
-import re
 import textwrap
 import time
 from pathlib import Path
@@ -82,9 +81,11 @@ def test_a_file_over_the_size_limit_is_refused(tmp_path: Path) -> None:
     ]
 
 
-@pytest.mark.parametrize("target", ["/dev/zero", "fifo", "folder", "latin1.launch.yaml"])
-def test_includes_of_what_is_not_a_small_text_file_are_refused(tmp_path: Path,
-                                                               target: str) -> None:
+@pytest.mark.parametrize(("target", "reason"), [
+    ("/dev/zero", "not a regular file"), ("fifo", "not a regular file"),
+    ("folder", "not a regular file"), ("latin1.launch.yaml", "not UTF-8 text")])
+def test_includes_of_what_is_not_a_small_text_file_are_refused(tmp_path: Path, target: str,
+                                                               reason: str) -> None:
     os.mkfifo(tmp_path / "fifo")
     (tmp_path / "folder").mkdir()
     (tmp_path / "latin1.launch.yaml").write_bytes(b"launch: [] # caf\xe9\n")
@@ -94,7 +95,7 @@ def test_includes_of_what_is_not_a_small_text_file_are_refused(tmp_path: Path,
         load(main, packages=PACKAGES, environ={})
     (problem,) = (str(p) for p in caught.value.problems)
     assert problem.startswith(f"{main}:2: include '{target}': attribute 'file': cannot read ")
-    assert re.search(r"not a regular file|Is a directory|not UTF-8 text", problem)
+    assert problem.split("cannot read ", 1)[1].split(": ", 1)[1].startswith(reason), problem
 
 
 def test_more_nodes_than_the_limit_are_refused_at_the_first_one_past_it() -> None:
