@@ -182,6 +182,8 @@ def _load_manifest(path: Path) -> dict[str, Any]:
         manifest = json.loads(file.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise DatabaseError(f"{path}: not a database (no {MANIFEST})") from exc
+    except NotADirectoryError as exc:
+        raise DatabaseError(f"{path}: not a database (a database is a folder)") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatabaseError(f"{file}: {exc}") from exc
     if not isinstance(manifest, dict):

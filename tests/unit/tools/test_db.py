@@ -166,6 +166,8 @@ def test_open_database_names_the_broken_file(data: Path, tmp_path: Path) -> None
         open_database(out)
     with pytest.raises(DatabaseError, match="not a database"):
         open_database(tmp_path)
+    with pytest.raises(DatabaseError, match=r"T30\.npy: not a database \(a database is a folder\)"):
+        open_database(out / "T30.npy")
 
 
 def test_the_cache_key_follows_the_pipeline_code(tmp_path: Path, monkeypatch) -> None:
