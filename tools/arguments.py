@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 
+from protocol.codec import topic_prefix
 from protocol.endpoints import BusEndpoints
+from protocol.errors import ProtocolError
 from tools.errors import CommandError
 
 
@@ -42,6 +44,15 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
     return value
+
+
+def topic_name(text: str) -> str:
+    """A topic name the bus carries: absolute, like ``/mocap/pose``."""
+    try:
+        topic_prefix(text)
+    except ProtocolError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix("topic: ")) from None
+    return text
 
 
 def add_bus_option(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

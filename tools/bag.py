@@ -33,7 +33,13 @@ from protocol.bagfile import BagError, BagMessage, BagReader, BagWriter, summari
 from protocol.bus import Publisher, Subscriber
 from protocol.codec import ProtocolError, decode_header
 from protocol.endpoints import BusEndpoints
-from tools.arguments import add_bus_option, bus_endpoints, non_negative_float, positive_float
+from tools.arguments import (
+    add_bus_option,
+    bus_endpoints,
+    non_negative_float,
+    positive_float,
+    topic_name,
+)
 from tools.signals import stop_requested
 
 MAX_GAP_NS = 10 * 10**9
@@ -50,7 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="bag_verb", metavar="VERB", required=True)
     record = add_bus_option(verbs.add_parser("record", help="record topics into an MCAP bag"))
     record.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
-    record.add_argument("topics", metavar="TOPIC", nargs="*", help="topics (default: all)")
+    record.add_argument("topics", type=topic_name, metavar="TOPIC", nargs="*",
+                        help="topics (default: all)")
     record.add_argument("--duration", type=non_negative_float, metavar="S",
                         help="stop after S seconds")
     record.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
@@ -59,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     play.add_argument("--rate", type=positive_float, default=1.0, metavar="R",
                       help="speed factor (default 1: original timing)")
     play.add_argument("--loop", action="store_true", help="start again at the end")
-    play.add_argument("--topic", action="append", dest="topics", metavar="T",
+    play.add_argument("--topic", type=topic_name, action="append", dest="topics",
+                      metavar="T",
                       help="play only this topic (repeatable)")
     play.add_argument("--delay", type=non_negative_float, default=0.5, metavar="S",
                       help="seconds to wait after connecting, before the first message, so "

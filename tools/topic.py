@@ -30,7 +30,13 @@ import numpy as np
 
 from protocol.bus import MalformedMessage, Subscriber
 from protocol.codec import ProtocolError, decode_header
-from tools.arguments import add_bus_option, bus_endpoints, positive_float, positive_int
+from tools.arguments import (
+    add_bus_option,
+    bus_endpoints,
+    positive_float,
+    positive_int,
+    topic_name,
+)
 from tools.signals import stop_requested
 
 SUMMARY_ITEMS = 6
@@ -43,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     listing.add_argument("--duration", type=positive_float, default=1.5, metavar="S",
                          help="seconds to listen (default 1.5)")
     echo = add_bus_option(verbs.add_parser("echo", help="print the decoded messages of a topic"))
-    echo.add_argument("topic", metavar="TOPIC")
+    echo.add_argument("topic", type=topic_name, metavar="TOPIC")
     echo.add_argument("--once", action="store_true", help="print one message and exit")
     echo.add_argument("--field", metavar="a.b",
                       help="print only this field (attribute names, integer indices)")
@@ -52,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     echo.add_argument("--csv", action="store_true", help="one comma-separated line per message")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
     hz = add_bus_option(verbs.add_parser("hz", help="the rate of a topic"))
-    hz.add_argument("topic", metavar="TOPIC")
+    hz.add_argument("topic", type=topic_name, metavar="TOPIC")
     hz.add_argument("--window", type=positive_int, default=10000, metavar="N",
                     help="messages the statistics are over (default 10000)")
     hz.add_argument("--duration", type=positive_float, metavar="S",

@@ -34,6 +34,7 @@ from tools import cli
         (["features", "{tmp}/bad.bvh"], "torquematch features: error: nothing to do"),
         (["launch", "{tmp}/absent.launch.yaml"], "error: {tmp}/absent.launch.yaml: launch: "
                                                  "cannot read"),
+        (["launch", "{tmp}"], "error: {tmp}: launch: cannot read {tmp}: not a regular file"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(
@@ -49,6 +50,31 @@ def test_bad_input_is_one_line_and_exit_2(
     assert err.startswith(expected.format(tmp=tmp_path)), err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["topic", "echo", ""], "torquematch topic echo: error: argument TOPIC: expected an "
+                                "absolute name like /mocap/pose of at most 4096 chars, got str "
+                                "''"),
+        (["topic", "hz", "pose"], "torquematch topic hz: error: argument TOPIC: expected an "
+                                  "absolute name"),
+        (["bag", "record", "-o", "x.mcap", "/ok", "pose"],
+         "torquematch bag record: error: argument TOPIC: expected an absolute name"),
+        (["bag", "play", "x.mcap", "--topic", "pose"],
+         "torquematch bag play: error: argument --topic: expected an absolute name"),
+    ],
+)
+def test_a_topic_that_is_no_topic_name_is_a_usage_error(
+    argv: list[str], expected: str, capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exited:
+        cli.main(argv)
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith(expected), err
+    assert "Traceback" not in err
 
 
 def test_a_bad_bus_in_the_environment_is_one_line(capsys: pytest.CaptureFixture[str],
