@@ -330,6 +330,13 @@ def _exchange(a: Path, b: Path) -> bool:
     return bool(result == 0)
 
 
+def check_replaceable(target: Path) -> None:
+    """Raise `DatabaseError` unless ``target`` is absent or a database (which a build may
+    replace): a build checks this before its work, and again when it swaps."""
+    if target.exists() and not (target.is_dir() and (target / MANIFEST).is_file()):
+        raise DatabaseError(f"{target}: exists and is not a database; not replacing it")
+
+
 def _swap_into_place(temp: Path, target: Path) -> None:
     """Put folder ``temp`` at ``target``; the old ``target`` ends up at ``temp`` (removed by
     the caller)."""
@@ -337,8 +344,7 @@ def _swap_into_place(temp: Path, target: Path) -> None:
         os.rename(temp, target)
         temp.mkdir()
         return
-    if not target.is_dir() or not (target / MANIFEST).is_file():
-        raise DatabaseError(f"{target}: exists and is not a database; not replacing it")
+    check_replaceable(target)
     if _exchange(temp, target):
         return
     old = target.with_name(f".{target.name}.old-{os.getpid()}")

@@ -35,6 +35,7 @@ from protocol.database import (
     SCALINGS,
     DatabaseError,
     Motion,
+    check_replaceable,
     folder_bytes,
     open_database,
     write_database,
@@ -271,6 +272,11 @@ def build(args: argparse.Namespace) -> int:
     if args.labels is not None and labels is None:
         logger.error("%s: no such labels file", args.labels)
         return 2
+    try:
+        check_replaceable(args.output)
+    except DatabaseError as error:
+        logger.error("%s", error)
+        return 2
     clips = find_clips(data_dir, labels)
     if not clips:
         logger.error("%s: no clips found", data_dir)
@@ -362,6 +368,9 @@ def build(args: argparse.Namespace) -> int:
                 "failures": [{"file": f, "error": e} for f, e in failures]}
     try:
         write_database(args.output, motions=motions, parts=parts(), manifest=manifest)
+    except DatabaseError as error:
+        logger.error("%s", error)
+        return 1
     except (OSError, ValueError) as error:
         logger.error("%s: %s", args.output, error)
         return 1

@@ -128,6 +128,23 @@ def test_strict_stops_and_leaves_the_previous_database(
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".db.")]
 
 
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_an_output_that_is_no_database_is_refused_before_any_work(
+        kind: str, data: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    out, cache = tmp_path / "notes", tmp_path / "cache"
+    if kind == "file":
+        out.write_text("mine", encoding="utf-8")
+    else:
+        out.mkdir()
+        (out / "mine.txt").write_text("mine", encoding="utf-8")
+    assert build(data, out, cache) == 2
+    assert [r.getMessage() for r in caplog.records if r.levelname == "ERROR"] == [
+        f"{out}: exists and is not a database; not replacing it"]
+    assert not cache.exists() or not any(cache.iterdir())
+    assert (out.read_text(encoding="utf-8") if kind == "file"
+            else (out / "mine.txt").read_text(encoding="utf-8")) == "mine"
+
+
 def test_a_build_killed_midway_leaves_the_previous_database_whole(
         data: Path, tmp_path: Path) -> None:
     """SIGKILL once the new database is being written beside the old one (a causal build,
