@@ -510,7 +510,11 @@ def _summary(results: list[dict[str, Any]], service: list[dict[str, Any]]) -> di
 
 
 def main(args: argparse.Namespace) -> int:
-    db = open_database(args.db)
+    try:
+        db = open_database(args.db)
+    except DatabaseError as error:
+        print(f"bench knn: --db: {error}", file=sys.stderr)
+        return 2
     if args.holdout:
         holdout = {s.strip() for s in args.holdout.split(",") if s.strip()}
         unknown = holdout - set(db.subjects)

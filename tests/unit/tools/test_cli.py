@@ -35,6 +35,8 @@ from tools import cli
         (["launch", "{tmp}/absent.launch.yaml"], "error: {tmp}/absent.launch.yaml: launch: "
                                                  "cannot read"),
         (["launch", "{tmp}"], "error: {tmp}: launch: cannot read {tmp}: not a regular file"),
+        (["bench", "knn", "--db", "{tmp}"], "bench knn: --db: {tmp}: not a database"),
+        (["bench", "match", "--db", "{tmp}"], "bench match: --db: {tmp}: not a database"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(
