@@ -20,6 +20,7 @@ import csv
 import ctypes
 import ctypes.util
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -39,6 +40,8 @@ MOTIONS = "motions.csv"
 MOTION_COLUMNS = ("name", "file", "subject", "label", "first_row", "frames", "rate_hz")
 FILTERS = ("zero-phase", "causal")
 SCALINGS = ("raw", "standard", "log")
+BUILD_NUMBERS = ("rate_hz", "mass_kg", "cutoff_hz")
+"""Build parameters every database records as positive numbers (Hz, kg, Hz)."""
 MAX_MANIFEST_BYTES = 16 * 1024 * 1024
 MAX_MOTIONS = 10_000_000
 _CHUNK_ROWS = 65536
@@ -84,7 +87,10 @@ class SetScale:
             raise DatabaseError(f"{where}: expected an object")
         values = {}
         for key in cls.__slots__:
-            array = np.asarray(data.get(key), dtype=np.float64) if key in data else None
+            try:
+                array = np.asarray(data.get(key), dtype=np.float64) if key in data else None
+            except (TypeError, ValueError):
+                array = None
             if array is None or array.shape != (dim,) or not np.all(np.isfinite(array)):
                 raise DatabaseError(f"{where}.{key}: expected {dim} finite numbers")
             values[key] = array
@@ -197,8 +203,18 @@ def _load_manifest(path: Path) -> dict[str, Any]:
     if manifest["scaling"] not in SCALINGS:
         raise DatabaseError(f"{file}: scaling {manifest['scaling']!r} not one of "
                             f"{', '.join(SCALINGS)}")
-    if not isinstance(manifest["build"], dict) or manifest["build"].get("filter") not in FILTERS:
+    build = manifest["build"]
+    if not isinstance(build, dict) or build.get("filter") not in FILTERS:
         raise DatabaseError(f"{file}: build.filter must be one of {', '.join(FILTERS)}")
+    for key in BUILD_NUMBERS:
+        value = build.get(key)
+        if type(value) not in (int, float) or not (math.isfinite(value) and value > 0):
+            raise DatabaseError(f"{file}: build.{key} must be a positive number, got {value!r}")
+    if not isinstance(build.get("body"), str) or not isinstance(build.get("data_dir", ""), str):
+        raise DatabaseError(f"{file}: build.body and build.data_dir must be strings")
+    for key in ("scales", "software"):
+        if not isinstance(manifest.get(key, {}), dict):
+            raise DatabaseError(f"{file}: {key} must be an object")
     if manifest["features"] != FEATURE_SETS:
         raise DatabaseError(f"{file}: features {manifest['features']!r} differ from this "
                             f"software's layout {FEATURE_SETS!r}")
@@ -217,6 +233,8 @@ def _load_motions(path: Path) -> tuple[Motion, ...]:
             for line, row in enumerate(reader, start=2):
                 if len(motions) >= MAX_MOTIONS:
                     raise DatabaseError(f"{file}: more than {MAX_MOTIONS} motions")
+                if None in row or None in row.values():
+                    raise DatabaseError(f"{file}:{line}: expected {len(MOTION_COLUMNS)} fields")
                 try:
                     motion = Motion(name=row["name"], file=row["file"], subject=row["subject"],
                                     label=row["label"], first_row=int(row["first_row"]),
@@ -227,9 +245,14 @@ def _load_motions(path: Path) -> tuple[Motion, ...]:
                 if motion.first_row != expected or motion.frames < 0:
                     raise DatabaseError(f"{file}:{line}: first_row {motion.first_row} / frames "
                                         f"{motion.frames}, expected first_row {expected}")
+                if not (math.isfinite(motion.rate_hz) and motion.rate_hz > 0):
+                    raise DatabaseError(f"{file}:{line}: rate_hz must be a positive number, got "
+                                        f"{row['rate_hz']!r}")
                 motions.append(motion)
     except FileNotFoundError as exc:
         raise DatabaseError(f"{path}: no {MOTIONS}") from exc
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DatabaseError(f"{file}: {exc}") from exc
     return tuple(motions)
 
 
@@ -254,8 +277,8 @@ def open_database(path: Path | str) -> Database:
         file = path / f"{name}.npy"
         try:
             matrix = np.load(file, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DatabaseError(f"{file}: {exc}") from exc
+        except Exception as exc:  # numpy's header parser raises many kinds (tokenize too)
+            raise DatabaseError(f"{file}: not a readable .npy matrix ({exc})") from exc
         if matrix.dtype != np.float32 or matrix.shape != (rows, dim):
             raise DatabaseError(f"{file}: expected ({rows}, {dim}) float32, got "
                                 f"{matrix.shape} {matrix.dtype}")

@@ -406,7 +406,7 @@ def info(args: argparse.Namespace) -> int:
         f"{build_params['cutoff_hz']:g} Hz",
         f"failed     {build_params.get('failed', 0)} of {build_params.get('clips', '?')} clips",
         f"size       {folder_bytes(db.path) / 1e6:.1f} MB",
-        "software   " + ", ".join(f"{k} {v}" for k, v in db.manifest["software"].items()),
+        "software   " + ", ".join(f"{k} {v}" for k, v in db.manifest.get("software", {}).items()),
     ]
     print("\n".join(lines))
     return 0

@@ -162,7 +162,8 @@ def test_with_a_database_the_export_shows_the_match_figure(
                for i, name in enumerate(("a", "b"))]
     write_database(tmp_path / "db", motions=motions, parts=[
         {n: np.zeros((frames, d), np.float32) for n, d in FEATURE_SETS.items()}] * 2,
-        manifest={"build": {"rate_hz": 30.0, "filter": "causal", "data_dir": str(data_dir)},
+        manifest={"build": {"rate_hz": 30.0, "filter": "causal", "mass_kg": 70.0,
+                            "body": "canonical", "cutoff_hz": 6.0, "data_dir": str(data_dir)},
                   "scaling": "standard", "software": {}})
     bag, out = tmp_path / "session.mcap", tmp_path / "out.mcap"
     _bag(bag)

@@ -26,7 +26,8 @@ def _database(path: Path, data_dir: Path, frames: int) -> Path:
     parts = [{name: np.zeros((m.frames, dim), np.float32) for name, dim in FEATURE_SETS.items()}
              for m in motions]
     write_database(path, motions=motions, parts=parts, manifest={
-        "build": {"rate_hz": 30.0, "filter": "zero-phase", "data_dir": str(data_dir)},
+        "build": {"rate_hz": 30.0, "filter": "zero-phase", "mass_kg": 70.0,
+                  "body": "canonical", "cutoff_hz": 6.0, "data_dir": str(data_dir)},
         "scaling": "standard", "software": {}})
     return path
 
