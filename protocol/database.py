@@ -173,6 +173,19 @@ class Database:
     def scaling(self) -> str:
         return str(self.manifest["scaling"])
 
+    def check_finite(self, name: str) -> None:
+        """Raise `DatabaseError` naming the file and the first row if feature set ``name``
+        holds a NaN or an infinity (a damaged matrix: its scales may still be finite).
+        Reads the whole matrix, in chunks; the indexes read it anyway."""
+        matrix = self.features[name]
+        for start in range(0, self.rows, _CHUNK_ROWS):
+            finite = np.isfinite(matrix[start:start + _CHUNK_ROWS]).all(axis=1)
+            if not finite.all():
+                row = start + int(np.argmin(finite))
+                motion = self.motions[int(self.row_motion[row])]
+                raise DatabaseError(f"{self.path / name}.npy: row {row} (motion {motion.name}) "
+                                    f"holds a non-finite value")
+
     def locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Motion index and frame within the motion of database ``rows`` (any shape, int);
         ``-1`` rows (missing neighbours) give ``-1`` for both."""

@@ -336,6 +336,8 @@ def main(args: argparse.Namespace) -> int:
             return 2
     try:
         db = open_database(args.db)
+        for name in {part.name for spec in specs for part in spec.parts}:
+            db.check_finite(name)
     except DatabaseError as error:
         logger.error("--db: %s", error)
         return 2
@@ -359,6 +361,12 @@ def main(args: argparse.Namespace) -> int:
             stream_spec = parse_feature_spec(args.stream_features, scaling=args.scaling)
         except ValueError as error:
             logger.error("--stream-features: %s", error)
+            return 2
+        try:
+            for part in stream_spec.parts:
+                db.check_finite(part.name)
+        except DatabaseError as error:
+            logger.error("--db: %s", error)
             return 2
         return eval_stream.main(args, db, [stream_spec], queries, options)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -98,6 +98,8 @@ class Retrieval:
     """
 
     def __init__(self, db: Database, spec: FeatureSpec) -> None:
+        for part in spec.parts:
+            db.check_finite(part.name)
         self.db, self.spec = db, spec
         self._robust = {p.name: robust_statistics(db.features[p.name]) for p in spec.parts
                         if p.scaling == "robust"}
@@ -275,6 +277,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         db = open_database(args.db)
+        retrieval = Retrieval(db, spec)
     except DatabaseError as error:
         logger.error("--db: %s", error)
         return 2
@@ -283,7 +286,6 @@ def main(args: argparse.Namespace) -> int:
     except Exception as error:  # a reader or estimator error names the clip
         logger.error("%s: %s: %s", args.clip, type(error).__name__, error)
         return 2
-    retrieval = Retrieval(db, spec)
     own = own_motion(args.clip, db)
     X = retrieval.scale(raw)
     try:

@@ -109,6 +109,7 @@ class IndexCore:
         if found is not None:
             self._indexes.move_to_end(feature_set)
             return found
+        self.db.check_finite(feature_set)
         points = self.points(feature_set)
         motions = self.db.row_motion[self.rows]
         found = FeatureIndex(points, self.rows, motions, self.db.motion_subject[motions],

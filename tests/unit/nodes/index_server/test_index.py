@@ -8,10 +8,10 @@ import pytest
 from nodes.index_server.batches import CHUNK
 from nodes.index_server.core import IndexCore, Shard
 from nodes.index_server.index import FeatureIndex, brute_force, recall, tune_probes
-from protocol.database import Database
+from protocol.database import Database, DatabaseError, open_database
 from protocol.index_client import merge
 from protocol.messages import FEATURE_SETS, KnnRequest
-from tests.unit.nodes.index_server.conftest import assert_same_answer
+from tests.unit.nodes.index_server.conftest import assert_same_answer, write_synthetic
 
 QUERIES = 1000
 
@@ -101,6 +101,19 @@ def test_bad_queries_are_value_errors_naming_the_problem(synthetic_db: Database,
     core = IndexCore(synthetic_db)
     with pytest.raises(ValueError, match=message):
         core.knn(request("T30", bad, 16))
+
+
+@pytest.mark.parametrize("mode", ["exact", "fast"])
+def test_a_non_finite_database_row_is_refused_naming_file_and_row(tmp_path, mode: str) -> None:
+    db = write_synthetic(tmp_path / "db", [50, 60])
+    matrix = np.load(db.path / "T30.npy", mmap_mode="r+")
+    matrix[57, 3] = np.inf                            # a damaged row; the scales stay finite
+    matrix.flush()
+    core = IndexCore(open_database(db.path), mode=mode)
+    with pytest.raises(DatabaseError, match=rf"{db.path}/T30\.npy: row 57 \(motion m001\) "
+                                            r"holds a non-finite value"):
+        core.index("T30")
+    assert core.index("T10").dim == 10
 
 
 def test_bad_requests_name_the_field(synthetic_db: Database) -> None:
