@@ -117,17 +117,18 @@ def _record(args: argparse.Namespace) -> int:
 
 def _record_into(args: argparse.Namespace, endpoints: BusEndpoints) -> int:
     malformed = 0
+    # the subscriber first: a bus it cannot reach (bad keys) leaves no file behind
+    subscriber = Subscriber(endpoints, topics=args.topics, all_topics=not args.topics)
     try:
         bag = BagWriter(args.output, overwrite=args.force)
-    except FileExistsError:
-        print(f"bag record: {args.output} exists; use --force to overwrite it", file=sys.stderr)
-        return 2
     except OSError as error:
-        print(f"bag record: cannot create {args.output}: {error}", file=sys.stderr)
+        subscriber.close()
+        print(f"bag record: {args.output} exists; use --force to overwrite it"
+              if isinstance(error, FileExistsError)
+              else f"bag record: cannot create {args.output}: {error}", file=sys.stderr)
         return 2
     start = time.monotonic()
     deadline = None if args.duration is None else start + args.duration
-    subscriber = Subscriber(endpoints, topics=args.topics, all_topics=not args.topics)
     with _StopFlag() as stop, bag, subscriber:
         what = ", ".join(args.topics) if args.topics else "all topics"
         print(f"bag record: recording {what} to {args.output}", file=sys.stderr, flush=True)

@@ -60,6 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     except CommandError as error:
         print(f"torquematch {args.verb}: error: {error}", file=sys.stderr)
         return 2
+    except RuntimeError as error:
+        from protocol.endpoints import BusError  # imported here: it loads zmq
+
+        if not isinstance(error, BusError):
+            raise
+        print(f"torquematch {args.verb}: error: {error}", file=sys.stderr)  # keys, binds
+        return 2
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

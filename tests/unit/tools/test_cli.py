@@ -36,6 +36,11 @@ from tools import cli
                                                  "cannot read"),
         (["launch", "{tmp}"], "error: {tmp}: launch: cannot read {tmp}: not a regular file"),
         (["bench", "knn", "--db", "{tmp}"], "bench knn: --db: {tmp}: not a database"),
+        (["topic", "echo", "/x", "--bus", "tcp://127.0.0.1:1,tcp://127.0.0.1:2,curve={tmp}"],
+         "torquematch topic: error: {tmp}/server.key: cannot read CURVE certificate"),
+        (["bag", "record", "-o", "{tmp}/x.mcap", "--bus",
+          "tcp://127.0.0.1:1,tcp://127.0.0.1:2,curve={tmp}"],
+         "torquematch bag: error: {tmp}/server.key: cannot read CURVE certificate"),
         (["bench", "match", "--db", "{tmp}"], "bench match: --db: {tmp}: not a database"),
     ],
 )
