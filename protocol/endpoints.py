@@ -141,6 +141,12 @@ class KeyDirectory:
         authorized = self.path / self.AUTHORIZED
         if not authorized.is_dir():
             raise BusError(f"{authorized}: missing (the public keys of allowed clients)")
+        # pyzmq logs an unreadable key and then accepts no client at all: refuse it here
+        keys = sorted(authorized.glob("*.key"))
+        if not keys:
+            raise BusError(f"{authorized}: no *.key file (the public keys of allowed clients)")
+        for key in keys:
+            self._load(f"{self.AUTHORIZED}/{key.name}", secret=False)
         auth = ThreadAuthenticator(context)
         auth.start()
         auth.configure_curve(domain="*", location=str(authorized))

@@ -373,6 +373,19 @@ def test_generate_keys_layout(keys: KeyDirectory) -> None:
         KeyDirectory.generate(keys.path)
 
 
+def test_unreadable_or_absent_client_keys_stop_the_server_naming_the_file(
+        keys: KeyDirectory) -> None:
+    """pyzmq would log an unreadable key and then refuse every client, silently."""
+    secure = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", keys)
+    (keys.path / "authorized_clients" / "laptop.key").write_text("not a key\n")
+    with pytest.raises(BusError, match=r"authorized_clients/laptop\.key: cannot read CURVE"):
+        BusProxy(secure).start()
+    for key in (keys.path / "authorized_clients").iterdir():
+        key.unlink()
+    with pytest.raises(BusError, match=r"authorized_clients: no \*\.key file"):
+        BusProxy(secure).start()
+
+
 def test_curve_bus_accepts_authorised_clients_only(keys: KeyDirectory, tmp_path: Path) -> None:
     secure = BusEndpoints("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", keys)
     with BusProxy(secure) as proxy, Subscriber(proxy.endpoints, ["/secret"]) as sub, \
