@@ -48,7 +48,8 @@ logger = logging.getLogger(__name__)
 CACHE_VERSION = 1
 """Bump when the per-clip cache layout or the pipeline's meaning changes."""
 CLIP_SUFFIXES = (".bvh", ".amc", ".bvh.gz", ".amc.gz")
-MAX_LABEL_ROWS = 1_000_000
+MAX_CLIPS = 1_000_000
+"""Most clips a build takes: rows of a labels file, or clip files found in a folder."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -104,7 +105,23 @@ class Params:
 
 
 def read_labels(path: Path) -> dict[str, dict[str, str]]:
-    """``file -> row`` of a labels CSV (needs columns file, subject, clip_id, class)."""
+    """``file -> row`` of a labels CSV (needs columns file, subject, clip_id, class).
+
+    Raises
+    ------
+    OSError
+        If it cannot be read.
+    ValueError
+        Naming the file and line: not UTF-8, not CSV, a column or field missing, a file
+        outside the data folder, more than `MAX_CLIPS` rows.
+    """
+    try:
+        return _read_labels(path)
+    except csv.Error as error:
+        raise ValueError(f"{path}: {error}") from error
+
+
+def _read_labels(path: Path) -> dict[str, dict[str, str]]:
     with open(path, newline="", encoding="utf-8") as handle:
         reader = csv.DictReader(handle)
         missing = {"file", "subject", "clip_id", "class"} - set(reader.fieldnames or ())
@@ -112,21 +129,53 @@ def read_labels(path: Path) -> dict[str, dict[str, str]]:
             raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
         rows: dict[str, dict[str, str]] = {}
         for line, row in enumerate(reader, start=2):
-            if len(rows) >= MAX_LABEL_ROWS:
-                raise ValueError(f"{path}: more than {MAX_LABEL_ROWS} rows")
-            if not row["file"]:
+            if len(rows) >= MAX_CLIPS:
+                raise ValueError(f"{path}: more than {MAX_CLIPS} rows")
+            if None in row or None in row.values():
+                raise ValueError(f"{path}:{line}: expected {len(reader.fieldnames or ())} fields")
+            file = row["file"]
+            if not file:
                 raise ValueError(f"{path}:{line}: empty field 'file'")
-            rows[row["file"]] = row
+            if Path(file).is_absolute() or ".." in Path(file).parts:
+                raise ValueError(f"{path}:{line}: file {file!r} is not a path inside the data "
+                                 f"folder")
+            rows[file] = row
     return rows
 
 
+def clip_files(data_dir: Path) -> list[str]:
+    """The clip files under ``data_dir`` as sorted POSIX paths relative to it.
+
+    An explicit walk (no recursion, so any depth), not into symbolic links to folders (no
+    loops); a folder that cannot be read is logged and skipped.
+
+    Raises
+    ------
+    ValueError
+        Past `MAX_CLIPS` clip files.
+    """
+    found: list[str] = []
+    pending = [data_dir]
+    while pending:
+        folder = pending.pop()
+        try:
+            with os.scandir(folder) as entries:
+                for entry in entries:
+                    if entry.is_dir(follow_symlinks=False):
+                        pending.append(Path(entry.path))
+                    elif entry.name.lower().endswith(CLIP_SUFFIXES) and entry.is_file():
+                        if len(found) == MAX_CLIPS:
+                            raise ValueError(f"{data_dir}: more than {MAX_CLIPS} clip files")
+                        found.append(Path(entry.path).relative_to(data_dir).as_posix())
+        except OSError as error:
+            logger.warning("%s: skipped, cannot be read (%s)", folder, error.strerror or error)
+    return sorted(found)
+
+
 def find_clips(data_dir: Path, labels: dict[str, dict[str, str]] | None) -> list[Clip]:
-    """The clips to build, sorted by file: the labelled files, or every clip file."""
-    if labels is not None:
-        files = sorted(labels)
-    else:
-        files = sorted(p.relative_to(data_dir).as_posix() for p in data_dir.rglob("*")
-                       if p.is_file() and p.name.lower().endswith(CLIP_SUFFIXES))
+    """The clips to build, sorted by file: the labelled files, or every clip file
+    (`clip_files`)."""
+    files = sorted(labels) if labels is not None else clip_files(data_dir)
     clips, names = [], set()
     for file in files:
         row = (labels or {}).get(file, {})
@@ -277,7 +326,11 @@ def build(args: argparse.Namespace) -> int:
     except DatabaseError as error:
         logger.error("%s", error)
         return 2
-    clips = find_clips(data_dir, labels)
+    try:
+        clips = find_clips(data_dir, labels)
+    except ValueError as error:
+        logger.error("%s", error)
+        return 2
     if not clips:
         logger.error("%s: no clips found", data_dir)
         return 1

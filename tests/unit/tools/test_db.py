@@ -202,3 +202,50 @@ def test_the_cache_key_follows_the_pipeline_code(tmp_path: Path, monkeypatch) ->
     edited = db.pipeline_fingerprint()
     assert edited != before
     assert db.software_versions()["pipeline"] == edited
+
+
+def test_clip_files_walks_any_depth_without_following_folder_links(tmp_path: Path) -> None:
+    """Deeper than Python's recursion limit, with a link back to the top (a loop for any
+    walk that follows it) and files that are no clips."""
+    from tools.db import clip_files
+
+    deep = tmp_path
+    for _ in range(sys.getrecursionlimit() + 200):  # (mkdir(parents=True) recurses)
+        deep = deep / "a"
+        deep.mkdir()
+    (deep / "walk.BVH").write_text("x", encoding="utf-8")
+    (deep / "notes.txt").write_text("x", encoding="utf-8")
+    (tmp_path / "a" / "loop").symlink_to(tmp_path, target_is_directory=True)
+    (tmp_path / "top.amc").write_text("x", encoding="utf-8")
+    (tmp_path / "linked.bvh").symlink_to(deep / "walk.BVH")
+    try:
+        found = clip_files(tmp_path)
+    finally:  # bottom up: shutil.rmtree, hence pytest's clean-up, recurses
+        (tmp_path / "a" / "loop").unlink()
+        for file in deep.iterdir():
+            file.unlink()
+        while deep != tmp_path:
+            deep.rmdir()
+            deep = deep.parent
+    assert found == sorted([f"{'a/' * (sys.getrecursionlimit() + 200)}walk.BVH", "linked.bvh",
+                            "top.amc"]), [f[-40:] for f in found]
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    (b"a.bvh,s1,c1\n", r"labels\.csv:2: expected 4 fields"),
+    (b"a.bvh,s1,c1,walk,extra\n", r"labels\.csv:2: expected 4 fields"),
+    (b",s1,c1,walk\n", r"labels\.csv:2: empty field 'file'"),
+    (b"../../etc/a.bvh,s1,c1,walk\n", r"labels\.csv:2: file '\.\./\.\./etc/a\.bvh' is not a "
+                                      r"path inside the data folder"),
+    (b"/etc/a.bvh,s1,c1,walk\n", r"labels\.csv:2: file '/etc/a\.bvh' is not a path inside"),
+    (b'"' + b"x" * 200_000 + b'",s1,c1,walk\n', r"labels\.csv: field larger than field limit"),
+    (b"a.bvh,s\xff,c1,walk\n", r"'utf-8' codec can't decode"),
+])
+def test_a_bad_labels_file_is_a_value_error_naming_file_and_line(
+        tmp_path: Path, body: bytes, message: str) -> None:
+    from tools.db import read_labels
+
+    labels = tmp_path / "labels.csv"
+    labels.write_bytes(b"file,subject,clip_id,class\n" + body)
+    with pytest.raises(ValueError, match=message):
+        read_labels(labels)
