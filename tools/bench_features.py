@@ -16,7 +16,6 @@ clock starts.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
 import os
@@ -56,6 +55,7 @@ def main(args: argparse.Namespace) -> int:
     from nodes.mocap_streamer import load_clip
     from nodes.torque_estimator import BodyConfig, build_body, estimate
     from nodes.torque_estimator.dynamics import Stopwatch
+    from tools.db import read_labels
 
     data = args.data or (Path(os.environ["TORQUEMATCH_DATA"]) if os.environ.get(
         "TORQUEMATCH_DATA") else None)
@@ -63,8 +63,15 @@ def main(args: argparse.Namespace) -> int:
         print("torquematch bench features: error: give --data DIR (a folder with labels.csv) "
               "or set TORQUEMATCH_DATA", file=sys.stderr)
         return 2
-    with open(data / "labels.csv", newline="", encoding="utf-8") as handle:
-        rows = sample(list(csv.DictReader(handle)), args.limit)
+    try:
+        rows = sample(list(read_labels(data / "labels.csv").values()), args.limit)
+    except (OSError, ValueError) as error:
+        print(f"torquematch bench features: error: {error}", file=sys.stderr)
+        return 2
+    if not rows:
+        print(f"torquematch bench features: error: {data / 'labels.csv'} lists no clip",
+              file=sys.stderr)
+        return 2
 
     config = BodyConfig(body=args.body)
     warm = load_clip(data / rows[0]["file"])
