@@ -20,6 +20,7 @@ import csv
 import ctypes
 import ctypes.util
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -39,6 +40,8 @@ MOTIONS = "motions.csv"
 MOTION_COLUMNS = ("name", "file", "subject", "label", "first_row", "frames", "rate_hz")
 FILTERS = ("zero-phase", "causal")
 SCALINGS = ("raw", "standard", "log")
+BUILD_NUMBERS = ("rate_hz", "mass_kg", "cutoff_hz")
+"""Build parameters every database records as positive numbers (Hz, kg, Hz)."""
 MAX_MANIFEST_BYTES = 16 * 1024 * 1024
 MAX_MOTIONS = 10_000_000
 _CHUNK_ROWS = 65536
@@ -84,7 +87,10 @@ class SetScale:
             raise DatabaseError(f"{where}: expected an object")
         values = {}
         for key in cls.__slots__:
-            array = np.asarray(data.get(key), dtype=np.float64) if key in data else None
+            try:
+                array = np.asarray(data.get(key), dtype=np.float64) if key in data else None
+            except (TypeError, ValueError):
+                array = None
             if array is None or array.shape != (dim,) or not np.all(np.isfinite(array)):
                 raise DatabaseError(f"{where}.{key}: expected {dim} finite numbers")
             values[key] = array
@@ -167,6 +173,19 @@ class Database:
     def scaling(self) -> str:
         return str(self.manifest["scaling"])
 
+    def check_finite(self, name: str) -> None:
+        """Raise `DatabaseError` naming the file and the first row if feature set ``name``
+        holds a NaN or an infinity (a damaged matrix: its scales may still be finite).
+        Reads the whole matrix, in chunks; the indexes read it anyway."""
+        matrix = self.features[name]
+        for start in range(0, self.rows, _CHUNK_ROWS):
+            finite = np.isfinite(matrix[start:start + _CHUNK_ROWS]).all(axis=1)
+            if not finite.all():
+                row = start + int(np.argmin(finite))
+                motion = self.motions[int(self.row_motion[row])]
+                raise DatabaseError(f"{self.path / name}.npy: row {row} (motion {motion.name}) "
+                                    f"holds a non-finite value")
+
     def locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Motion index and frame within the motion of database ``rows`` (any shape, int);
         ``-1`` rows (missing neighbours) give ``-1`` for both."""
@@ -182,6 +201,8 @@ def _load_manifest(path: Path) -> dict[str, Any]:
         manifest = json.loads(file.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise DatabaseError(f"{path}: not a database (no {MANIFEST})") from exc
+    except NotADirectoryError as exc:
+        raise DatabaseError(f"{path}: not a database (a database is a folder)") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatabaseError(f"{file}: {exc}") from exc
     if not isinstance(manifest, dict):
@@ -195,8 +216,18 @@ def _load_manifest(path: Path) -> dict[str, Any]:
     if manifest["scaling"] not in SCALINGS:
         raise DatabaseError(f"{file}: scaling {manifest['scaling']!r} not one of "
                             f"{', '.join(SCALINGS)}")
-    if not isinstance(manifest["build"], dict) or manifest["build"].get("filter") not in FILTERS:
+    build = manifest["build"]
+    if not isinstance(build, dict) or build.get("filter") not in FILTERS:
         raise DatabaseError(f"{file}: build.filter must be one of {', '.join(FILTERS)}")
+    for key in BUILD_NUMBERS:
+        value = build.get(key)
+        if type(value) not in (int, float) or not (math.isfinite(value) and value > 0):
+            raise DatabaseError(f"{file}: build.{key} must be a positive number, got {value!r}")
+    if not isinstance(build.get("body"), str) or not isinstance(build.get("data_dir", ""), str):
+        raise DatabaseError(f"{file}: build.body and build.data_dir must be strings")
+    for key in ("scales", "software"):
+        if not isinstance(manifest.get(key, {}), dict):
+            raise DatabaseError(f"{file}: {key} must be an object")
     if manifest["features"] != FEATURE_SETS:
         raise DatabaseError(f"{file}: features {manifest['features']!r} differ from this "
                             f"software's layout {FEATURE_SETS!r}")
@@ -215,6 +246,8 @@ def _load_motions(path: Path) -> tuple[Motion, ...]:
             for line, row in enumerate(reader, start=2):
                 if len(motions) >= MAX_MOTIONS:
                     raise DatabaseError(f"{file}: more than {MAX_MOTIONS} motions")
+                if None in row or None in row.values():
+                    raise DatabaseError(f"{file}:{line}: expected {len(MOTION_COLUMNS)} fields")
                 try:
                     motion = Motion(name=row["name"], file=row["file"], subject=row["subject"],
                                     label=row["label"], first_row=int(row["first_row"]),
@@ -225,9 +258,14 @@ def _load_motions(path: Path) -> tuple[Motion, ...]:
                 if motion.first_row != expected or motion.frames < 0:
                     raise DatabaseError(f"{file}:{line}: first_row {motion.first_row} / frames "
                                         f"{motion.frames}, expected first_row {expected}")
+                if not (math.isfinite(motion.rate_hz) and motion.rate_hz > 0):
+                    raise DatabaseError(f"{file}:{line}: rate_hz must be a positive number, got "
+                                        f"{row['rate_hz']!r}")
                 motions.append(motion)
     except FileNotFoundError as exc:
         raise DatabaseError(f"{path}: no {MOTIONS}") from exc
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DatabaseError(f"{file}: {exc}") from exc
     return tuple(motions)
 
 
@@ -252,8 +290,8 @@ def open_database(path: Path | str) -> Database:
         file = path / f"{name}.npy"
         try:
             matrix = np.load(file, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DatabaseError(f"{file}: {exc}") from exc
+        except Exception as exc:  # numpy's header parser raises many kinds (tokenize too)
+            raise DatabaseError(f"{file}: not a readable .npy matrix ({exc})") from exc
         if matrix.dtype != np.float32 or matrix.shape != (rows, dim):
             raise DatabaseError(f"{file}: expected ({rows}, {dim}) float32, got "
                                 f"{matrix.shape} {matrix.dtype}")
@@ -328,6 +366,13 @@ def _exchange(a: Path, b: Path) -> bool:
     return bool(result == 0)
 
 
+def check_replaceable(target: Path) -> None:
+    """Raise `DatabaseError` unless ``target`` is absent or a database (which a build may
+    replace): a build checks this before its work, and again when it swaps."""
+    if target.exists() and not (target.is_dir() and (target / MANIFEST).is_file()):
+        raise DatabaseError(f"{target}: exists and is not a database; not replacing it")
+
+
 def _swap_into_place(temp: Path, target: Path) -> None:
     """Put folder ``temp`` at ``target``; the old ``target`` ends up at ``temp`` (removed by
     the caller)."""
@@ -335,8 +380,7 @@ def _swap_into_place(temp: Path, target: Path) -> None:
         os.rename(temp, target)
         temp.mkdir()
         return
-    if not target.is_dir() or not (target / MANIFEST).is_file():
-        raise DatabaseError(f"{target}: exists and is not a database; not replacing it")
+    check_replaceable(target)
     if _exchange(temp, target):
         return
     old = target.with_name(f".{target.name}.old-{os.getpid()}")

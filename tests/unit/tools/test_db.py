@@ -128,6 +128,23 @@ def test_strict_stops_and_leaves_the_previous_database(
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".db.")]
 
 
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_an_output_that_is_no_database_is_refused_before_any_work(
+        kind: str, data: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    out, cache = tmp_path / "notes", tmp_path / "cache"
+    if kind == "file":
+        out.write_text("mine", encoding="utf-8")
+    else:
+        out.mkdir()
+        (out / "mine.txt").write_text("mine", encoding="utf-8")
+    assert build(data, out, cache) == 2
+    assert [r.getMessage() for r in caplog.records if r.levelname == "ERROR"] == [
+        f"{out}: exists and is not a database; not replacing it"]
+    assert not cache.exists() or not any(cache.iterdir())
+    assert (out.read_text(encoding="utf-8") if kind == "file"
+            else (out / "mine.txt").read_text(encoding="utf-8")) == "mine"
+
+
 def test_a_build_killed_midway_leaves_the_previous_database_whole(
         data: Path, tmp_path: Path) -> None:
     """SIGKILL once the new database is being written beside the old one (a causal build,
@@ -166,6 +183,8 @@ def test_open_database_names_the_broken_file(data: Path, tmp_path: Path) -> None
         open_database(out)
     with pytest.raises(DatabaseError, match="not a database"):
         open_database(tmp_path)
+    with pytest.raises(DatabaseError, match=r"T30\.npy: not a database \(a database is a folder\)"):
+        open_database(out / "T30.npy")
 
 
 def test_the_cache_key_follows_the_pipeline_code(tmp_path: Path, monkeypatch) -> None:
@@ -183,3 +202,50 @@ def test_the_cache_key_follows_the_pipeline_code(tmp_path: Path, monkeypatch) ->
     edited = db.pipeline_fingerprint()
     assert edited != before
     assert db.software_versions()["pipeline"] == edited
+
+
+def test_clip_files_walks_any_depth_without_following_folder_links(tmp_path: Path) -> None:
+    """Deeper than Python's recursion limit, with a link back to the top (a loop for any
+    walk that follows it) and files that are no clips."""
+    from tools.db import clip_files
+
+    deep = tmp_path
+    for _ in range(sys.getrecursionlimit() + 200):  # (mkdir(parents=True) recurses)
+        deep = deep / "a"
+        deep.mkdir()
+    (deep / "walk.BVH").write_text("x", encoding="utf-8")
+    (deep / "notes.txt").write_text("x", encoding="utf-8")
+    (tmp_path / "a" / "loop").symlink_to(tmp_path, target_is_directory=True)
+    (tmp_path / "top.amc").write_text("x", encoding="utf-8")
+    (tmp_path / "linked.bvh").symlink_to(deep / "walk.BVH")
+    try:
+        found = clip_files(tmp_path)
+    finally:  # bottom up: shutil.rmtree, hence pytest's clean-up, recurses
+        (tmp_path / "a" / "loop").unlink()
+        for file in deep.iterdir():
+            file.unlink()
+        while deep != tmp_path:
+            deep.rmdir()
+            deep = deep.parent
+    assert found == sorted([f"{'a/' * (sys.getrecursionlimit() + 200)}walk.BVH", "linked.bvh",
+                            "top.amc"]), [f[-40:] for f in found]
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    (b"a.bvh,s1,c1\n", r"labels\.csv:2: expected 4 fields"),
+    (b"a.bvh,s1,c1,walk,extra\n", r"labels\.csv:2: expected 4 fields"),
+    (b",s1,c1,walk\n", r"labels\.csv:2: empty field 'file'"),
+    (b"../../etc/a.bvh,s1,c1,walk\n", r"labels\.csv:2: file '\.\./\.\./etc/a\.bvh' is not a "
+                                      r"path inside the data folder"),
+    (b"/etc/a.bvh,s1,c1,walk\n", r"labels\.csv:2: file '/etc/a\.bvh' is not a path inside"),
+    (b'"' + b"x" * 200_000 + b'",s1,c1,walk\n', r"labels\.csv: field larger than field limit"),
+    (b"a.bvh,s\xff,c1,walk\n", r"'utf-8' codec can't decode"),
+])
+def test_a_bad_labels_file_is_a_value_error_naming_file_and_line(
+        tmp_path: Path, body: bytes, message: str) -> None:
+    from tools.db import read_labels
+
+    labels = tmp_path / "labels.csv"
+    labels.write_bytes(b"file,subject,clip_id,class\n" + body)
+    with pytest.raises(ValueError, match=message):
+        read_labels(labels)
