@@ -205,6 +205,8 @@ def _load_manifest(path: Path) -> dict[str, Any]:
         raise DatabaseError(f"{path}: not a database (a database is a folder)") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatabaseError(f"{file}: {exc}") from exc
+    except RecursionError as exc:
+        raise DatabaseError(f"{file}: nests arrays or objects too deeply") from exc
     if not isinstance(manifest, dict):
         raise DatabaseError(f"{file}: expected a JSON object")
     if manifest.get("format_version") != FORMAT_VERSION:

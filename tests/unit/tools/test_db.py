@@ -181,6 +181,9 @@ def test_open_database_names_the_broken_file(data: Path, tmp_path: Path) -> None
     (out / "manifest.json").write_text("{", encoding="utf-8")
     with pytest.raises(DatabaseError, match=r"manifest\.json"):
         open_database(out)
+    (out / "manifest.json").write_text("[" * 100_000 + "]" * 100_000, encoding="utf-8")
+    with pytest.raises(DatabaseError, match=r"manifest\.json: nests arrays or objects too"):
+        open_database(out)
     with pytest.raises(DatabaseError, match="not a database"):
         open_database(tmp_path)
     with pytest.raises(DatabaseError, match=r"T30\.npy: not a database \(a database is a folder\)"):
