@@ -223,7 +223,8 @@ def _load_manifest(path: Path) -> dict[str, Any]:
         raise DatabaseError(f"{file}: build.filter must be one of {', '.join(FILTERS)}")
     for key in BUILD_NUMBERS:
         value = build.get(key)
-        if type(value) not in (int, float) or not (math.isfinite(value) and value > 0):
+        if (not isinstance(value, int | float) or isinstance(value, bool)
+                or not (math.isfinite(value) and value > 0)):
             raise DatabaseError(f"{file}: build.{key} must be a positive number, got {value!r}")
     if not isinstance(build.get("body"), str) or not isinstance(build.get("data_dir", ""), str):
         raise DatabaseError(f"{file}: build.body and build.data_dir must be strings")
