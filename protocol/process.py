@@ -45,14 +45,21 @@ def is_respawn() -> bool:
 
 
 class ZmqPort:
-    """A node's connection to the real bus: a `Publisher` and a `Subscriber`, plus a
-    wake-up socket pair that `wake` and signal handlers (``signal.set_wakeup_fd``) write to.
+    """A node's connection to the real bus: a `Publisher` and a `Subscriber` in a ZeroMQ
+    context of their own, plus a wake-up socket pair that `wake` and signal handlers
+    (``signal.set_wakeup_fd``) write to.
     """
 
     def __init__(self, endpoints: BusEndpoints, *, source: str,
                  limits: Limits = DEFAULT_LIMITS) -> None:
-        self._publisher = Publisher(endpoints, source=source, limits=limits)
-        self._subscriber = Subscriber(endpoints, limits=limits)
+        self._context: zmq.Context[Any] = zmq.Context()
+        try:
+            self._publisher = Publisher(endpoints, source=source, context=self._context,
+                                        limits=limits)
+            self._subscriber = Subscriber(endpoints, context=self._context, limits=limits)
+        except BaseException:
+            self._context.destroy(0)
+            raise
         self._wake_read, self._wake_write = socket.socketpair()
         self._wake_read.setblocking(False)
         self._wake_write.setblocking(False)
@@ -108,8 +115,13 @@ class ZmqPort:
             self._wake_write.send(b"\0")
 
     def close(self) -> None:
+        """Close the sockets, first delivering what is still queued to publish (what
+        `Node.teardown` flushed, the last heartbeat) for up to
+        `protocol.bus.PUBLISHER_LINGER_MS`: ZeroMQ sends from a thread of its own, which
+        the end of the process would cut short."""
         self._publisher.close()
         self._subscriber.close()
+        self._context.term()
         self._wake_read.close()
         self._wake_write.close()
 
