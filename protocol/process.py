@@ -11,6 +11,7 @@ exit 0, once its callbacks return.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import os
 import signal
@@ -19,7 +20,7 @@ import sys
 import time
 import types
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import zmq
 
@@ -31,7 +32,8 @@ from protocol.messages import Message
 from protocol.node import Node, qualified_name
 from protocol.params import build_config, parameters_help, parse_param, parse_remap
 
-__all__ = ["ZmqPort", "install_stop_handlers", "main", "swallowed_interrupts_silenced"]
+__all__ = ["ZmqPort", "exit_quickly", "install_stop_handlers", "main",
+           "swallowed_interrupts_silenced"]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 RESPAWN_VARIABLE = "TORQUEMATCH_RESPAWN"
@@ -124,6 +126,24 @@ class ZmqPort:
         self._context.term()
         self._wake_read.close()
         self._wake_write.close()
+
+
+def exit_quickly(code: int) -> NoReturn:
+    """End the process with ``code`` once its work is done: run the `atexit` handlers
+    (logging's flush among them), flush the standard streams, then `os._exit`, skipping
+    the interpreter's teardown of every module and object.
+
+    That teardown is mostly garbage collection over what scipy, numba and MuJoCo loaded:
+    0.2-0.7 s of CPU for a node, over a second when a graph's nodes stop together on two
+    cores, which is past the launcher's grace. What it would still do is lost: buffers of
+    files left open, and threads still running are ended where they are, so a caller
+    closes its files and stops its threads first (a node does so in `Node.teardown`).
+    """
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(code)
 
 
 def install_stop_handlers(stop: Callable[[int], None]) -> dict[int, Any]:

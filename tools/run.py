@@ -5,7 +5,8 @@
 every argument after ``NODE`` (see `protocol.process.main` for the options and exit codes).
 With ``--standby`` the node's module is imported and then a line is read from stdin: the
 node runs only if it is ``go``, and the command exits 0 at anything else or at the end of
-input (the launcher's warm spare, `tools.launch_engine.supervisor`).
+input (the launcher's warm spare, `tools.launch_engine.supervisor`). The process then
+ends without the interpreter's teardown (`protocol.process.exit_quickly`).
 """
 
 from __future__ import annotations
@@ -14,8 +15,10 @@ import argparse
 import importlib
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import nodes
+from protocol.process import exit_quickly
 
 
 def available_nodes() -> list[str]:
@@ -51,6 +54,11 @@ def main(args: argparse.Namespace) -> int:
               f"{', '.join(known) or 'none'}", file=sys.stderr)
         return 2
     module = importlib.import_module(f"nodes.{args.node}.node")
+    exit_quickly(_run(module, args))
+
+
+def _run(module: ModuleType, args: argparse.Namespace) -> int:
+    """The node's exit code; 0 for a spare that is not told to go."""
     if args.standby:
         _load_numba_lowering()
         try:

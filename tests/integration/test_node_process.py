@@ -1,8 +1,8 @@
 """A node as a real process on a real bus: garbage on its topic is counted in its /status
 heartbeat and it keeps working; a bug in a callback is logged with its traceback, counted
-as an error, and the node keeps serving; SIGINT/SIGTERM stop it within 2 s; it stops by itself
-when its launcher is SIGKILLed; bad start-ups exit with one line. The node class is
-defined here, in a script in the test's tmp dir."""
+as an error, and the node keeps serving; SIGINT/SIGTERM stop it within 2 s, its last
+heartbeat sent; it stops by itself when its launcher is SIGKILLed; bad start-ups exit with
+one line. The node class is defined here, in a script in the test's tmp dir."""
 
 from __future__ import annotations
 
@@ -38,12 +38,13 @@ NODE_SCRIPT = textwrap.dedent('''
 
     from protocol.messages import Pose
     from protocol.node import Node, Rejected
-    from protocol.process import main
+    from protocol.process import exit_quickly, main
 
 
     @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
     class EchoConfig:
         offset: int = 0
+        farewell: int = 0   # poses published in teardown, as a node flushes what it holds
 
         def __post_init__(self) -> None:
             if self.offset < 0:
@@ -64,10 +65,16 @@ NODE_SCRIPT = textwrap.dedent('''
             if pose.frame == 13:
                 self.names[pose.clip]       # a bug: KeyError
             self.publish("/echo", dataclasses.replace(pose, frame=pose.frame + self.config.offset))
+            self.last_pose = pose
+
+        def teardown(self) -> None:
+            for frame in range(self.config.farewell):
+                self.publish("/echo", dataclasses.replace(self.last_pose, clip="farewell",
+                                                          frame=frame))
 
 
     if __name__ == "__main__":
-        sys.exit(main(EchoNode, sys.argv[1:]))
+        exit_quickly(main(EchoNode, sys.argv[1:]))     # as `torquematch run` ends a node
 ''')
 
 
@@ -235,18 +242,32 @@ def test_a_bug_in_a_callback_is_logged_counted_and_the_node_keeps_serving(
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_signals_stop_the_node_within_two_seconds(
         bus: str, script: Path, children: list[Child], signum: signal.Signals) -> None:
-    node = start_node(children, script, "--bus", bus)
+    """What the node publishes in its teardown, and then its last heartbeat, all get out
+    before the process ends (which it does without the interpreter's teardown)."""
+    farewell = 2000
+    node = start_node(children, script, "--bus", bus, "--param", f"farewell={farewell}")
     endpoints = BusEndpoints.parse(bus)
-    with Subscriber(endpoints, ["/status"]) as sub:
+    with Subscriber(endpoints, ["/status", "/echo"]) as sub, \
+            Publisher(endpoints, source="/feeder") as pub:
         heartbeat(sub, "/echo", 20, lambda s: s.state == "running")
+        echo_of(sub, pub, 1, 10)
         start = time.monotonic()
         node.process.send_signal(signum)
         code = node.wait(10)
         elapsed = time.monotonic() - start
-        last = heartbeat(sub, "/echo", 5, lambda s: s.state == "stopping")
+        flushed, last = 0, None
+        end = time.monotonic() + 5
+        while last is None and time.monotonic() < end:
+            got = sub.receive(0.2)
+            if got is not None and isinstance(got.message, Pose):
+                flushed += got.message.clip == "farewell"
+            elif got is not None and isinstance(got.message, Status) \
+                    and got.message.state == "stopping":
+                last = got.message
     assert code == 0
     assert elapsed < 2.0, f"stopping took {elapsed:.2f} s"
-    assert last.state == "stopping"
+    assert flushed == farewell
+    assert last is not None and last.received >= 1 and last.sent >= farewell + 1
 
 
 def test_a_node_started_with_sigint_ignored_still_stops_on_sigint(
