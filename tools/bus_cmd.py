@@ -7,7 +7,8 @@ The launch engine starts it as its own process::
 (``--bus`` defaults to ``$TORQUEMATCH_BUS``, else `protocol.endpoints.DEFAULT_BUS`; add
 ``,curve=DIR`` for CURVE). Once both endpoints are bound it prints one JSON line on
 stdout, ``{"publish": ..., "subscribe": ..., "pid": ...}`` with the bound addresses (so
-``tcp://127.0.0.1:*`` works), and runs until a signal, then exits 0. A port in use or a
+``tcp://127.0.0.1:*`` works), and runs until a signal, then exits 0 (without the
+interpreter's teardown, `protocol.process.exit_quickly`). A port in use or a
 bad spec exits 1 or 2 with one line on stderr. With ``--exit-with-parent[=PID]`` (the
 launch engine passes its pid) it also stops, exit 0, when its parent process goes away,
 like a node (`protocol.node.PARENT_CHECK_S`).
@@ -30,6 +31,7 @@ from pathlib import Path
 from protocol.bus import BUS_MESSAGE_BYTES, GUARD_SLACK_BYTES, QUEUE_BYTES, run_bus
 from protocol.endpoints import BusEndpoints, BusError, KeyDirectory
 from protocol.node import PARENT_CHECK_S
+from protocol.process import exit_quickly
 from tools.arguments import positive_int
 
 logger = logging.getLogger(__name__)
@@ -103,4 +105,4 @@ def main(args: argparse.Namespace) -> int:
     except BusError as exc:
         print(f"torquematch bus: error: {exc}", file=sys.stderr)
         return 1
-    return 0
+    exit_quickly(0)  # the proxy is closed: nothing is left for the interpreter's teardown
