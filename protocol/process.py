@@ -11,6 +11,7 @@ exit 0, once its callbacks return.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import os
 import signal
@@ -19,7 +20,7 @@ import sys
 import time
 import types
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import zmq
 
@@ -31,7 +32,8 @@ from protocol.messages import Message
 from protocol.node import Node, qualified_name
 from protocol.params import build_config, parameters_help, parse_param, parse_remap
 
-__all__ = ["ZmqPort", "install_stop_handlers", "main", "swallowed_interrupts_silenced"]
+__all__ = ["ZmqPort", "exit_quickly", "install_stop_handlers", "main",
+           "swallowed_interrupts_silenced"]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 RESPAWN_VARIABLE = "TORQUEMATCH_RESPAWN"
@@ -45,14 +47,21 @@ def is_respawn() -> bool:
 
 
 class ZmqPort:
-    """A node's connection to the real bus: a `Publisher` and a `Subscriber`, plus a
-    wake-up socket pair that `wake` and signal handlers (``signal.set_wakeup_fd``) write to.
+    """A node's connection to the real bus: a `Publisher` and a `Subscriber` in a ZeroMQ
+    context of their own, plus a wake-up socket pair that `wake` and signal handlers
+    (``signal.set_wakeup_fd``) write to.
     """
 
     def __init__(self, endpoints: BusEndpoints, *, source: str,
                  limits: Limits = DEFAULT_LIMITS) -> None:
-        self._publisher = Publisher(endpoints, source=source, limits=limits)
-        self._subscriber = Subscriber(endpoints, limits=limits)
+        self._context: zmq.Context[Any] = zmq.Context()
+        try:
+            self._publisher = Publisher(endpoints, source=source, context=self._context,
+                                        limits=limits)
+            self._subscriber = Subscriber(endpoints, context=self._context, limits=limits)
+        except BaseException:
+            self._context.destroy(0)
+            raise
         self._wake_read, self._wake_write = socket.socketpair()
         self._wake_read.setblocking(False)
         self._wake_write.setblocking(False)
@@ -108,10 +117,33 @@ class ZmqPort:
             self._wake_write.send(b"\0")
 
     def close(self) -> None:
+        """Close the sockets, first delivering what is still queued to publish (what
+        `Node.teardown` flushed, the last heartbeat) for up to
+        `protocol.bus.PUBLISHER_LINGER_MS`: ZeroMQ sends from a thread of its own, which
+        the end of the process would cut short."""
         self._publisher.close()
         self._subscriber.close()
+        self._context.term()
         self._wake_read.close()
         self._wake_write.close()
+
+
+def exit_quickly(code: int) -> NoReturn:
+    """End the process with ``code`` once its work is done: run the `atexit` handlers
+    (logging's flush among them), flush the standard streams, then `os._exit`, skipping
+    the interpreter's teardown of every module and object.
+
+    That teardown is mostly garbage collection over what scipy, numba and MuJoCo loaded:
+    0.2-0.7 s of CPU for a node, over a second when a graph's nodes stop together on two
+    cores, which is past the launcher's grace. What it would still do is lost: buffers of
+    files left open, and threads still running are ended where they are, so a caller
+    closes its files and stops its threads first (a node does so in `Node.teardown`).
+    """
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(code)
 
 
 def install_stop_handlers(stop: Callable[[int], None]) -> dict[int, Any]:
