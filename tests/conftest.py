@@ -13,7 +13,9 @@ from pathlib import Path
 import pytest
 
 
-def _data_dir() -> Path:
+def find_data_dir() -> Path:
+    """The shared mocap folder, or a skip (a failure when required) saying why not; for a
+    campaign's workers too (`tests.campaign`), which have no fixtures."""
     value = os.environ.get("TORQUEMATCH_DATA", "")
     path = Path(value) if value else None
     if path is not None and (path / "labels.csv").is_file():
@@ -31,7 +33,7 @@ def _data_dir() -> Path:
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     """The shared mocap folder (with labels.csv and manifest.csv)."""
-    return _data_dir()
+    return find_data_dir()
 
 
 @pytest.fixture(scope="session")

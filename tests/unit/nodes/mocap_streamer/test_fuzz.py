@@ -6,12 +6,14 @@ Every case either loads, giving finite arrays within the limits, or raises `Moca
 nothing else escapes, and each case ends within `CASE_BUDGET_S`. Every other BVH case is
 also fed to `BvhStream`, which must return events and never raise. The seeds are the synthetic
 files of ``conftest.py`` and, where the data folder is set, real files cut to a few frames.
-The default run tries `QUICK_CASES` cases; the slow one `SLOW_CASES`.
+The default run tries `QUICK_CASES` cases; the slow one `SLOW_CASES`, split over the cores
+(`tests.campaign`).
 """
 
 from __future__ import annotations
 
 import gzip
+import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +24,13 @@ import pytest
 from nodes.mocap_streamer import MocapFormatError, load_clip
 from nodes.mocap_streamer.limits import MAX_DEPTH, MAX_JOINTS
 from nodes.mocap_streamer.streaming import BvhStream, StreamFrame, StreamSkeleton
+from tests.campaign import in_workers, totals
+from tests.conftest import find_data_dir
+
+from .conftest import ASF_TEXT, amc_text, amc_values, bvh_text, bvh_values
+
+Seed = tuple[str, bytes, bytes | None]
+"""A seed's name, its BVH text (or ASF) and, for ASF/AMC, its AMC."""
 
 QUICK_CASES = 300
 SLOW_CASES = 10_000
@@ -215,10 +224,12 @@ def _stream(data: bytes, rng: np.random.Generator) -> None:
                 assert np.isfinite(event.rotations).all()
 
 
-def run_cases(seeds: list[tuple[str, bytes, bytes | None]], cases: int, folder: Path) -> dict:
-    """Mutate the seeds ``cases`` times; returns counts of outcomes per format."""
-    outcomes: dict[str, int] = {}
-    for case in range(cases):
+def run_cases(seeds: list[Seed], cases: range, folder: Path) -> dict[str, int]:
+    """Cases ``cases`` (each seeded by its number) of mutated seeds; returns counts of
+    outcomes per format."""
+    outcomes = dict.fromkeys(
+        (f"{kind} {result}" for kind in ("bvh", "asfamc") for result in ("loaded", "refused")), 0)
+    for case in cases:
         rng = np.random.default_rng(case)
         name, first, second = seeds[case % len(seeds)]
         began = time.monotonic()
@@ -242,22 +253,21 @@ def run_cases(seeds: list[tuple[str, bytes, bytes | None]], cases: int, folder: 
         spent = time.monotonic() - began
         assert spent < CASE_BUDGET_S, f"case {case} ({name}) took {spent:.1f} s"
         key = f"{'bvh' if second is None else 'asfamc'} {result}"
-        outcomes[key] = outcomes.get(key, 0) + 1
+        outcomes[key] += 1
     return outcomes
 
 
-@pytest.fixture
-def synthetic_seeds(synthetic) -> list[tuple[str, bytes, bytes | None]]:
-    amc = synthetic.amc_text(synthetic.amc_values(FRAMES))
+def make_synthetic_seeds() -> list[Seed]:
+    """The synthetic BVH and ASF/AMC of ``conftest.py``, `FRAMES` frames each."""
     return [
-        ("synthetic.bvh", synthetic.bvh_text(synthetic.bvh_values(FRAMES)).encode(), None),
-        ("synthetic.asf", synthetic.asf_text.encode(), amc.encode()),
+        ("synthetic.bvh", bvh_text(bvh_values(FRAMES)).encode(), None),
+        ("synthetic.asf", ASF_TEXT.encode(), amc_text(amc_values(FRAMES)).encode()),
     ]
 
 
-@pytest.fixture(scope="module")
-def real_seeds(data_dir: Path) -> list[tuple[str, bytes, bytes | None]]:
-    seeds: list[tuple[str, bytes, bytes | None]] = [
+def read_real_seeds(data_dir: Path) -> list[Seed]:
+    """`REAL_BVH` and `REAL_ASFAMC` of the data folder, cut to `FRAMES` frames."""
+    seeds: list[Seed] = [
         (name, _cut_bvh((data_dir / name).read_bytes()), None) for name in REAL_BVH
     ]
     seeds += [
@@ -265,6 +275,25 @@ def real_seeds(data_dir: Path) -> list[tuple[str, bytes, bytes | None]]:
         for asf, amc in REAL_ASFAMC
     ]
     return seeds
+
+
+def slow_cases(first: int, last: int, folder: Path) -> dict[str, int]:
+    """Cases ``first .. last - 1`` of the slow campaign, over every seed: the outcomes'
+    counts and the peak memory's growth, KiB."""
+    seeds = make_synthetic_seeds() + read_real_seeds(find_data_dir())
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    outcomes = run_cases(seeds, range(first, last), folder)
+    return {**outcomes, "grown_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib}
+
+
+@pytest.fixture
+def synthetic_seeds() -> list[Seed]:
+    return make_synthetic_seeds()
+
+
+@pytest.fixture(scope="module")
+def real_seeds(data_dir: Path) -> list[Seed]:
+    return read_real_seeds(data_dir)
 
 
 def test_the_seeds_load(synthetic_seeds, real_seeds, tmp_path):
@@ -281,20 +310,20 @@ def test_the_seeds_load(synthetic_seeds, real_seeds, tmp_path):
 
 
 def test_fuzz_synthetic_quick(synthetic_seeds, tmp_path):
-    outcomes = run_cases(synthetic_seeds, QUICK_CASES, tmp_path)
+    outcomes = run_cases(synthetic_seeds, range(QUICK_CASES), tmp_path)
     assert sum(outcomes.values()) == QUICK_CASES
-    assert outcomes.get("bvh loaded", 0) > 0 and outcomes.get("bvh refused", 0) > 0
-    assert outcomes.get("asfamc loaded", 0) > 0 and outcomes.get("asfamc refused", 0) > 0
+    assert all(outcomes.values()), outcomes
 
 
 def test_fuzz_real_quick(real_seeds, tmp_path):
-    outcomes = run_cases(real_seeds, QUICK_CASES, tmp_path)
+    outcomes = run_cases(real_seeds, range(QUICK_CASES), tmp_path)
     assert sum(outcomes.values()) == QUICK_CASES
 
 
 @pytest.mark.slow
-def test_fuzz_slow(synthetic_seeds, real_seeds, tmp_path):
-    outcomes = run_cases(synthetic_seeds + real_seeds, SLOW_CASES, tmp_path)
+def test_fuzz_slow(data_dir, tmp_path):
+    """`SLOW_CASES` cases, split over the cores (`tests.campaign`); ``data_dir`` skips (or
+    fails) here, before the workers, when the data folder is missing."""
+    outcomes = totals(in_workers(__name__, "slow_cases", SLOW_CASES, tmp_path))
     assert sum(outcomes.values()) == SLOW_CASES
-    assert all(outcomes.get(f"{kind} {result}", 0) > 100
-               for kind in ("bvh", "asfamc") for result in ("loaded", "refused")), outcomes
+    assert all(count > 100 for count in outcomes.values()), outcomes
