@@ -1,14 +1,18 @@
 """Fuzz the live torque estimator node on a FakeBus with Skeleton and Pose messages: mutated
 skeletons (trees, numbers, names, sizes) and poses (shapes, numbers, times) in any order.
 No case may raise out of the node, hold its loop for seconds, write a file, provoke a
-MuJoCo warning or grow memory; after them all the node still serves a good skeleton."""
+MuJoCo warning or grow memory; after them all the node still serves a good skeleton. The
+slow campaigns are split over the cores (`tests.campaign`), a node a worker."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import os
+import resource
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +24,8 @@ from nodes.torque_estimator.node import TorqueEstimatorNode
 from protocol.codec import ProtocolError, encode
 from protocol.messages import MAX_JOINTS, SEMANTIC_JOINTS, Features, Pose, Skeleton
 from protocol.testing import FakeBus
+from tests.campaign import in_workers, totals
+from tests.conftest import find_data_dir
 
 from .conftest import make_motion, make_skeleton
 
@@ -191,82 +197,132 @@ def rss_bytes() -> int:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def fuzz(cases: int, seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-         caplog: pytest.LogCaptureFixture, good: Skeleton | None = None,
-         motion: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-    """``cases`` messages mutated from ``good`` (default: the hand-made humanoid) and its
-    120 Hz ``motion`` (root positions (T, 3), rotations (T, J, 4); T >= 40)."""
-    monkeypatch.chdir(tmp_path)
-    rng = np.random.default_rng(seed)
+class _Tracebacks(logging.Handler):
+    """The records with a traceback that reach it, formatted."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.texts: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.exc_info:
+            self.texts.append(self.format(record))
+
+
+@contextlib.contextmanager
+def _tracebacks_logged() -> Iterator[list[str]]:
+    """The tracebacks logged (to the root logger) in the block."""
+    handler = _Tracebacks()
+    logging.getLogger().addHandler(handler)
+    try:
+        yield handler.texts
+    finally:
+        logging.getLogger().removeHandler(handler)
+
+
+def _send(rng: np.random.Generator, bus: FakeBus, good: Skeleton, root: np.ndarray,
+          rotations: np.ndarray, frame: int) -> int:
+    """One case's messages, drawn with ``rng``, injected into ``bus``; returns the frame
+    of the next good pose."""
+    kind = rng.random()
+    if kind < 0.25:
+        bus.inject("/mocap/skeleton", mutated(rng, good))
+    elif kind < 0.3:
+        message = good if rng.integers(2) else odd_pose(rng, good, root, rotations, frame)
+        topic = "/mocap/skeleton" if isinstance(message, Skeleton) else "/mocap/pose"
+        bus.inject_frames(flipped(rng, topic, message))
+    elif kind < 0.35:
+        bus.inject("/mocap/skeleton", good)
+    elif kind < 0.65:
+        bus.inject("/mocap/pose", odd_pose(rng, good, root, rotations, frame))
+    else:
+        for _ in range(int(rng.integers(1, 8))):
+            bus.inject("/mocap/pose", Pose(
+                skeleton=good.fingerprint(), clip="clip0", frame=frame,
+                time_ns=round(frame * 1e9 / 120), root_position=root[frame % len(root)],
+                rotations=rotations[frame % len(root)]))
+            frame += 1
+    return frame
+
+
+def fuzz(cases: range, seed: int, directory: Path, good: Skeleton | None = None,
+         motion: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, int]:
+    """Cases ``cases``, each seeded by ``seed`` and its number, through a new node working in
+    ``directory``: messages mutated from ``good`` (default: the hand-made humanoid) and its
+    120 Hz ``motion`` (root positions (T, 3), rotations (T, J, 4); T >= 40). Returns how many
+    cases reached the node, how many the codec refused on the way out, and the peak
+    memory's growth, KiB."""
     good = make_skeleton() if good is None else good
     root, rotations = make_motion(good, frames=120) if motion is None else motion
-    bus = FakeBus()
-    node = TorqueEstimatorNode(port=bus)
-    node.start()
-    bus.inject("/mocap/skeleton", good)
-    warnings = WARNINGS.count
-    frame = 0
-    baseline = 0
-    for case in range(cases):
-        if case == min(200, cases // 2):
-            baseline = rss_bytes()  # after the allocator and the caches have warmed up
-        kind = rng.random()
-        try:
-            if kind < 0.25:
-                bus.inject("/mocap/skeleton", mutated(rng, good))
-            elif kind < 0.3:
-                message = good if rng.integers(2) else odd_pose(rng, good, root, rotations, frame)
-                topic = "/mocap/skeleton" if isinstance(message, Skeleton) else "/mocap/pose"
-                bus.inject_frames(flipped(rng, topic, message))
-            elif kind < 0.35:
-                bus.inject("/mocap/skeleton", good)
-            elif kind < 0.65:
-                bus.inject("/mocap/pose", odd_pose(rng, good, root, rotations, frame))
-            else:
-                for _ in range(int(rng.integers(1, 8))):
-                    bus.inject("/mocap/pose", Pose(
-                        skeleton=good.fingerprint(), clip="clip0", frame=frame,
-                        time_ns=round(frame * 1e9 / 120), root_position=root[frame % len(root)],
-                        rotations=rotations[frame % len(root)]))
-                    frame += 1
-        except ProtocolError:
-            continue  # the codec refuses it on the way out: not the node's business
-        started = time.monotonic()
+    with contextlib.chdir(directory), _tracebacks_logged() as tracebacks:
+        bus = FakeBus()
+        node = TorqueEstimatorNode(port=bus)
+        node.start()
+        bus.inject("/mocap/skeleton", good)
+        warnings = WARNINGS.count
+        peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        frame = baseline = refused = 0
+        for case in cases:
+            if case == cases[min(200, len(cases) // 2)]:
+                baseline = rss_bytes()  # after the allocator and the caches have warmed up
+            try:
+                frame = _send(np.random.default_rng((seed, case)), bus, good, root, rotations,
+                              frame)
+            except ProtocolError:
+                refused += 1  # the codec refuses it on the way out: not the node's business
+                continue
+            started = time.monotonic()
+            node.spin_once(0.0)
+            assert time.monotonic() - started < HANG_S, f"case {case} blocked the loop"
+        assert os.listdir(directory) == []
+        assert WARNINGS.count == warnings
+        assert not tracebacks, f"a traceback was logged:\n{tracebacks[0]}"
+        growth = rss_bytes() - baseline
+        assert growth < 64 << 20, f"memory grew by {growth / 2**20:.0f} MB over {len(cases)} cases"
+        bus.inject("/mocap/skeleton", good)
+        published = len(bus.messages("/features"))
+        for k in range(40):
+            bus.inject("/mocap/pose", Pose(
+                skeleton=good.fingerprint(), clip="after", frame=k, time_ns=round(k * 1e9 / 120),
+                root_position=root[k], rotations=rotations[k]))
         node.spin_once(0.0)
-        assert time.monotonic() - started < HANG_S, f"case {case} blocked the loop"
-    assert os.listdir(tmp_path) == []
-    assert WARNINGS.count == warnings
-    assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
-    growth = rss_bytes() - baseline
-    assert growth < 64 << 20, f"memory grew by {growth / 2**20:.0f} MB over {cases} cases"
-    bus.inject("/mocap/skeleton", good)
-    published = len(bus.messages("/features"))
-    for k in range(40):
-        bus.inject("/mocap/pose", Pose(
-            skeleton=good.fingerprint(), clip="after", frame=k, time_ns=round(k * 1e9 / 120),
-            root_position=root[k], rotations=rotations[k]))
-    node.spin_once(0.0)
-    after = [m for m in bus.messages("/features")[published:] if isinstance(m, Features)]
-    assert len(after) >= 8 and all(np.isfinite(m.torques).all() for m in after)
+        after = [m for m in bus.messages("/features")[published:] if isinstance(m, Features)]
+        assert len(after) >= 8 and all(np.isfinite(m.torques).all() for m in after)
+        grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
+    return {"reached": len(cases) - refused, "refused": refused, "grown_kib": grown_kib}
 
 
-def test_fuzz_a_few_hundred_messages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                     caplog: pytest.LogCaptureFixture) -> None:
-    fuzz(300, 0, tmp_path, monkeypatch, caplog)
+def _check(reports: list[dict[str, int]], cases: int) -> None:
+    counts = totals(reports)
+    assert sum(counts.values()) == cases and counts["reached"] > cases // 2, counts
 
 
-@pytest.mark.slow
-def test_fuzz_a_real_skeleton_with_fingers(data_dir: Path, tmp_path: Path,
-                                           monkeypatch: pytest.MonkeyPatch,
-                                           caplog: pytest.LogCaptureFixture) -> None:
-    """CMU's BVH skeleton: 57 joints with fingers and eyes (rigid small bones)."""
-    clip = load_clip(data_dir / "cmu_bvh/10/10_01.bvh").slice(0, 240)
+def humanoid_cases(first: int, last: int, directory: Path) -> dict[str, int]:
+    """Cases ``first .. last - 1`` of the ten thousand of the hand-made humanoid."""
+    return fuzz(range(first, last), 1, directory)
+
+
+def finger_cases(first: int, last: int, directory: Path) -> dict[str, int]:
+    """Cases ``first .. last - 1`` of CMU's BVH skeleton: 57 joints with fingers and eyes
+    (rigid small bones)."""
+    clip = load_clip(find_data_dir() / "cmu_bvh/10/10_01.bvh").slice(0, 240)
     assert clip.rate_hz == 120.0
-    fuzz(3000, 2, tmp_path, monkeypatch, caplog, clip.skeleton,
-         (clip.root_positions, clip.rotations))
+    return fuzz(range(first, last), 2, directory, clip.skeleton,
+                (clip.root_positions, clip.rotations))
+
+
+def test_fuzz_a_few_hundred_messages(tmp_path: Path) -> None:
+    _check([fuzz(range(300), 0, tmp_path)], 300)
 
 
 @pytest.mark.slow
-def test_fuzz_ten_thousand_messages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                    caplog: pytest.LogCaptureFixture) -> None:
-    fuzz(10_000, 1, tmp_path, monkeypatch, caplog)
+def test_fuzz_a_real_skeleton_with_fingers(data_dir: Path, tmp_path: Path) -> None:
+    """3,000 cases (`finger_cases`), split over the cores (`tests.campaign`); ``data_dir``
+    skips (or fails) here, before the workers, when the data folder is missing."""
+    _check(in_workers(__name__, "finger_cases", 3000, tmp_path), 3000)
+
+
+@pytest.mark.slow
+def test_fuzz_ten_thousand_messages(tmp_path: Path) -> None:
+    """Split over the cores (`tests.campaign`)."""
+    _check(in_workers(__name__, "humanoid_cases", 10_000, tmp_path), 10_000)
