@@ -274,8 +274,8 @@ def fuzz(cases: range, seed: int, directory: Path, good: Skeleton | None = None,
             started = time.monotonic()
             node.spin_once(0.0)
             assert time.monotonic() - started < HANG_S, f"case {case} blocked the loop"
-        assert os.listdir(directory) == []
-        assert WARNINGS.count == warnings
+        assert not os.listdir(directory), f"files written: {os.listdir(directory)}"
+        assert WARNINGS.count == warnings, f"{WARNINGS.count - warnings} MuJoCo warnings"
         assert not tracebacks, f"a traceback was logged:\n{tracebacks[0]}"
         growth = rss_bytes() - baseline
         assert growth < 64 << 20, f"memory grew by {growth / 2**20:.0f} MB over {len(cases)} cases"
@@ -287,7 +287,8 @@ def fuzz(cases: range, seed: int, directory: Path, good: Skeleton | None = None,
                 root_position=root[k], rotations=rotations[k]))
         node.spin_once(0.0)
         after = [m for m in bus.messages("/features")[published:] if isinstance(m, Features)]
-        assert len(after) >= 8 and all(np.isfinite(m.torques).all() for m in after)
+        assert len(after) >= 8 and all(np.isfinite(m.torques).all() for m in after), (
+            f"{len(after)} features after the campaign")
         grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
     return {"reached": len(cases) - refused, "refused": refused, "grown_kib": grown_kib}
 
