@@ -36,8 +36,13 @@ def data_dir() -> Path:
     return find_data_dir()
 
 
-@pytest.fixture(scope="session")
-def labelled_clips(data_dir: Path) -> list[dict[str, str]]:
+def read_labelled_clips(data_dir: Path) -> list[dict[str, str]]:
     """Rows of labels.csv: one per motion clip (file, subject, clip_id, class, ...)."""
     with open(data_dir / "labels.csv", newline="", encoding="utf-8") as handle:
         return list(csv.DictReader(handle))
+
+
+@pytest.fixture(scope="session")
+def labelled_clips(data_dir: Path) -> list[dict[str, str]]:
+    """Rows of labels.csv (`read_labelled_clips`)."""
+    return read_labelled_clips(data_dir)

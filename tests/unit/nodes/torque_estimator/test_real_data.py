@@ -2,7 +2,7 @@
 
 - Every clip gives finite features for every output frame, and no torque peaks above 10
   N·m/kg but the knee flip of HDM05 dg lieDownFloor 014 (the data README's glitch), whose
-  implausible frames are reported.
+  implausible frames are reported (the clips split over the cores, `tests.campaign`).
 - Level walking (CMU 02_01 and 02_02, the ACCAD and Bandai-Namco walks; not CMU subject 03
   on uneven terrain): per clip, the median over strides of the per-stride peak sagittal
   ankle torque (plantarflexion, about the heading frame's medio-lateral axis) is between 0.8
@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -35,6 +36,8 @@ from scipy import signal
 from nodes.mocap_streamer import load_clip
 from nodes.torque_estimator import BodyConfig, BodyModel, build_body, estimate
 from nodes.torque_estimator.model import GRAVITY, qpos_from_poses
+from tests.campaign import in_workers
+from tests.conftest import find_data_dir, read_labelled_clips
 
 pytestmark = pytest.mark.slow
 
@@ -44,10 +47,14 @@ NO_KNEELING = {"kicking", "jumping_jacks", "jumping_in_place", "forward_jumping"
 FIELDS = ("com", "torques", "positions", "rotations", "contact_force", "residual")
 
 
-def test_every_clip_gives_finite_features(labelled_clips, data_dir) -> None:
+def finite_features(first: int, last: int, directory: Path) -> dict[str, int]:
+    """Clips ``first .. last - 1`` of labels.csv checked as the module docstring says; how
+    many of them are of a class in `NO_KNEELING` (``directory``, which `tests.campaign` gives
+    each worker, is not needed)."""
+    data_dir = find_data_dir()
     bodies = {}
     kneeless = 0
-    for row in labelled_clips:
+    for row in read_labelled_clips(data_dir)[first:last]:
         motion = load_clip(data_dir / row["file"])
         key = motion.skeleton.fingerprint()
         if key not in bodies:
@@ -66,7 +73,13 @@ def test_every_clip_gives_finite_features(labelled_clips, data_dir) -> None:
                      if c.name in ("l_knee", "r_knee")]
             assert not track.features.weights[:, knees].any(), row["file"]
             kneeless += 1
-    assert kneeless >= 100
+    return {"kneeless": kneeless}
+
+
+def test_every_clip_gives_finite_features(labelled_clips, tmp_path) -> None:
+    """`finite_features` of every clip, split over the cores (`tests.campaign`)."""
+    reports = in_workers(__name__, "finite_features", len(labelled_clips), tmp_path)
+    assert sum(report["kneeless"] for report in reports) >= 100
 
 
 def strides(weights_force: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
