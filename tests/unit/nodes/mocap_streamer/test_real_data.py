@@ -1,15 +1,16 @@
 """Every clip of the shared data folder loads, with rigid bones, a human height, and BVH world
 positions that agree with an independent reader (bvhio).
 
-One pass over the folder (module fixture) loads each file once and records what the tests
-check; bvhio reads a copy of each BVH cut down to 24 evenly spaced frames (its parser is too
-slow for every frame), written to a temporary folder.
+One pass over the folder (module fixture, the files split over the cores, `tests.campaign`)
+loads each file once and records what the tests check; bvhio reads a copy of each BVH cut
+down to 24 evenly spaced frames (its parser is too slow for every frame), written to a
+temporary folder.
 """
 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import bvhio
@@ -24,6 +25,8 @@ from nodes.mocap_streamer import (
 )
 from nodes.mocap_streamer.motion import Y_UP_TO_Z_UP
 from protocol.messages import SEMANTIC_JOINTS
+from tests.campaign import in_workers
+from tests.conftest import find_data_dir
 
 pytestmark = pytest.mark.slow
 
@@ -117,11 +120,26 @@ def _survey_one(data_dir: Path, path: Path, scratch: Path) -> Clip:
     )
 
 
+def _files(data_dir: Path) -> list[Path]:
+    """The folder's BVH and AMC files, sorted."""
+    return sorted(p for p in data_dir.rglob("*") if p.suffix in (".bvh", ".amc"))
+
+
+def surveyed(first: int, last: int, scratch: Path) -> dict[str, list[dict[str, object]]]:
+    """The `Clip` fields of files ``first .. last - 1`` (`_files`), bvhio's copies written to
+    ``scratch``."""
+    data_dir = find_data_dir()
+    return {"clips": [asdict(_survey_one(data_dir, path, scratch))
+                      for path in _files(data_dir)[first:last]]}
+
+
 @pytest.fixture(scope="module")
 def survey(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Clip]:
-    scratch = tmp_path_factory.mktemp("bvhio")
-    files = sorted(p for p in data_dir.rglob("*") if p.suffix in (".bvh", ".amc"))
-    return [_survey_one(data_dir, path, scratch) for path in files]
+    """Every file's `Clip` (`surveyed`, split over the cores), its names a tuple again."""
+    reports = in_workers(__name__, "surveyed", len(_files(data_dir)),
+                         tmp_path_factory.mktemp("bvhio"))
+    return [Clip(**{**fields, "semantic": tuple(fields["semantic"])})
+            for report in reports for fields in report["clips"]]
 
 
 def test_every_file_loads(survey, data_dir, labelled_clips):
