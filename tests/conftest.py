@@ -13,7 +13,9 @@ from pathlib import Path
 import pytest
 
 
-def _data_dir() -> Path:
+def find_data_dir() -> Path:
+    """The shared mocap folder, or a skip (a failure when required) saying why not; for a
+    campaign's workers too (`tests.campaign`), which have no fixtures."""
     value = os.environ.get("TORQUEMATCH_DATA", "")
     path = Path(value) if value else None
     if path is not None and (path / "labels.csv").is_file():
@@ -31,11 +33,16 @@ def _data_dir() -> Path:
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     """The shared mocap folder (with labels.csv and manifest.csv)."""
-    return _data_dir()
+    return find_data_dir()
+
+
+def read_labelled_clips(data_dir: Path) -> list[dict[str, str]]:
+    """Rows of labels.csv: one per motion clip (file, subject, clip_id, class, ...)."""
+    with open(data_dir / "labels.csv", newline="", encoding="utf-8") as handle:
+        return list(csv.DictReader(handle))
 
 
 @pytest.fixture(scope="session")
 def labelled_clips(data_dir: Path) -> list[dict[str, str]]:
-    """Rows of labels.csv: one per motion clip (file, subject, clip_id, class, ...)."""
-    with open(data_dir / "labels.csv", newline="", encoding="utf-8") as handle:
-        return list(csv.DictReader(handle))
+    """Rows of labels.csv (`read_labelled_clips`)."""
+    return read_labelled_clips(data_dir)
