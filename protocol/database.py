@@ -160,6 +160,7 @@ class Database:
         self.subjects = tuple(subjects)
         index = {s: i for i, s in enumerate(subjects)}
         self.motion_subject = np.array([index[m.subject] for m in motions], dtype=np.int32)
+        self._finite: set[str] = set()   # sets `check_finite` has passed
 
     @property
     def rows(self) -> int:
@@ -176,7 +177,9 @@ class Database:
     def check_finite(self, name: str) -> None:
         """Raise `DatabaseError` naming the file and the first row if feature set ``name``
         holds a NaN or an infinity (a damaged matrix: its scales may still be finite).
-        Reads the whole matrix, in chunks; the indexes read it anyway."""
+        Reads the whole matrix, in chunks, once (the indexes read it anyway)."""
+        if name in self._finite:
+            return
         matrix = self.features[name]
         for start in range(0, self.rows, _CHUNK_ROWS):
             finite = np.isfinite(matrix[start:start + _CHUNK_ROWS]).all(axis=1)
@@ -185,6 +188,7 @@ class Database:
                 motion = self.motions[int(self.row_motion[row])]
                 raise DatabaseError(f"{self.path / name}.npy: row {row} (motion {motion.name}) "
                                     f"holds a non-finite value")
+        self._finite.add(name)
 
     def locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Motion index and frame within the motion of database ``rows`` (any shape, int);

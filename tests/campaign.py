@@ -5,14 +5,15 @@ directory) -> dict`` of that module over contiguous ranges of case numbers, each
 a fresh Python process with a directory of its own, and returns the workers' reports (JSON
 on their last line of output). A case that fails fails its worker, and the test with the
 worker's standard error. Each case is seeded by its number, so a split runs exactly the
-cases one process would. `totals` sums the reports' counts, checking each process's peak
-memory.
+cases one process would. A worker reports its peak memory's growth (`peak_kib` before and
+after) as ``grown_kib``; `totals` sums the reports' counts, checking that growth.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -54,6 +55,12 @@ def in_workers(module: str, function: str, cases: int, directory: Path, *,
             if worker.poll() is None:
                 worker.kill()
                 worker.communicate(timeout=10)
+
+
+def peak_kib() -> int:
+    """This process's peak resident memory so far, KiB (a worker reports its growth over
+    the campaign as ``grown_kib``, which `totals` checks)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def totals(reports: list[dict[str, int]]) -> dict[str, int]:

@@ -7,7 +7,6 @@ default, ``FUZZ_SLOW_CASES`` in the slow run (split over the cores, `tests.campa
 from __future__ import annotations
 
 import random
-import resource
 import struct
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from protocol.bagfile import (
 )
 from protocol.codec import encode
 from protocol.messages import Pose, Status
-from tests.campaign import in_workers, totals
+from tests.campaign import in_workers, peak_kib, totals
 from tools.bag import MAX_GAP_NS, Pacer
 
 FAST_CASES = 300
@@ -112,7 +111,7 @@ def cases(first: int, last: int, tmp_path: Path) -> dict[str, int]:
     _unchunked(unchunked, messages)
     seeds = [chunked.read_bytes(), unchunked.read_bytes()]
     target = tmp_path / "case.mcap"
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    start_kib = peak_kib()
     damaged = refused = 0
     for case in range(first, last):
         rng = random.Random(case)
@@ -135,7 +134,7 @@ def cases(first: int, last: int, tmp_path: Path) -> dict[str, int]:
             refused += 1
         took = time.monotonic() - started
         assert took < CASE_SECONDS, f"case {case} took {took:.1f} s"
-    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
+    grown_kib = peak_kib() - start_kib
     return {"damaged": damaged, "refused": refused, "grown_kib": grown_kib}
 
 

@@ -13,7 +13,6 @@ The default run tries `QUICK_CASES` cases; the slow one `SLOW_CASES`, split over
 from __future__ import annotations
 
 import gzip
-import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,7 +23,7 @@ import pytest
 from nodes.mocap_streamer import MocapFormatError, load_clip
 from nodes.mocap_streamer.limits import MAX_DEPTH, MAX_JOINTS
 from nodes.mocap_streamer.streaming import BvhStream, StreamFrame, StreamSkeleton
-from tests.campaign import in_workers, totals
+from tests.campaign import in_workers, peak_kib, totals
 from tests.conftest import find_data_dir
 
 from .conftest import ASF_TEXT, amc_text, amc_values, bvh_text, bvh_values
@@ -281,9 +280,9 @@ def slow_cases(first: int, last: int, folder: Path) -> dict[str, int]:
     """Cases ``first .. last - 1`` of the slow campaign, over every seed: the outcomes'
     counts and the peak memory's growth, KiB."""
     seeds = make_synthetic_seeds() + read_real_seeds(find_data_dir())
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    start_kib = peak_kib()
     outcomes = run_cases(seeds, range(first, last), folder)
-    return {**outcomes, "grown_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib}
+    return {**outcomes, "grown_kib": peak_kib() - start_kib}
 
 
 @pytest.fixture

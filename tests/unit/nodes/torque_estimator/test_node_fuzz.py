@@ -10,7 +10,6 @@ import contextlib
 import dataclasses
 import logging
 import os
-import resource
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -24,7 +23,7 @@ from nodes.torque_estimator.node import TorqueEstimatorNode
 from protocol.codec import ProtocolError, encode
 from protocol.messages import MAX_JOINTS, SEMANTIC_JOINTS, Features, Pose, Skeleton
 from protocol.testing import FakeBus
-from tests.campaign import in_workers, totals
+from tests.campaign import in_workers, peak_kib, totals
 from tests.conftest import find_data_dir
 
 from .conftest import make_motion, make_skeleton
@@ -260,7 +259,7 @@ def fuzz(cases: range, seed: int, directory: Path, good: Skeleton | None = None,
         node.start()
         bus.inject("/mocap/skeleton", good)
         warnings = WARNINGS.count
-        peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        start_kib = peak_kib()
         frame = baseline = refused = 0
         for case in cases:
             if case == cases[min(200, len(cases) // 2)]:
@@ -289,7 +288,7 @@ def fuzz(cases: range, seed: int, directory: Path, good: Skeleton | None = None,
         after = [m for m in bus.messages("/features")[published:] if isinstance(m, Features)]
         assert len(after) >= 8 and all(np.isfinite(m.torques).all() for m in after), (
             f"{len(after)} features after the campaign")
-        grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
+        grown_kib = peak_kib() - start_kib
     return {"reached": len(cases) - refused, "refused": refused, "grown_kib": grown_kib}
 
 

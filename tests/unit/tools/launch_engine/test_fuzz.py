@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import random
 import re
-import resource
 import shutil
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.campaign import in_workers, totals
+from tests.campaign import in_workers, peak_kib, totals
 from tools.launch_engine import LaunchError, load
 from tools.launch_engine.limits import MAX_FILE_BYTES
 
@@ -86,7 +85,7 @@ def cases(first: int, last: int, tmp_path: Path) -> dict[str, int]:
     seeds = _seeds()
     environ = {"HOME": "/home/x"}
     target = tmp_path / "case.launch.yaml"
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    start_kib = peak_kib()
     resolved = refused = 0
     for case in range(first, last):
         rng = random.Random(case)
@@ -102,7 +101,7 @@ def cases(first: int, last: int, tmp_path: Path) -> dict[str, int]:
                 assert PROBLEM.fullmatch(str(problem)), (case, str(problem))
         took = time.monotonic() - started
         assert took < CASE_SECONDS, f"case {case} took {took:.1f} s"
-    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
+    grown_kib = peak_kib() - start_kib
     return {"resolved": resolved, "refused": refused, "grown_kib": grown_kib}
 
 
