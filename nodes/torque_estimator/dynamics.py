@@ -26,10 +26,16 @@ runs them one frame at a time and gets the same numbers):
    `EstimatorConfig.sharp_cutoff_hz`, which it keeps where the ground explains that closely
    (`estimator.SHARP_EXPLAINED_BW`: a clean landing keeps the impact's band above 20 Hz, a
    noisy one the 20 Hz it had). Walking never flies, so its heel strikes keep the normal
-   filter. (A higher cut-off everywhere, the unfiltered signal at landings, and a higher
-   cut-off for the whole-body wrench alone, hence the ground forces, were measured and
-   rejected: marker noise then makes force and torque peaks that no human produces; the
-   README has the figures.)
+   filter. **Quiet support** (offline only, `quiet_windows`): long single support, one foot
+   still on the floor and the other lifted with no change of either within
+   `QUIET_MARGIN_S` and no impact window, is blended towards the impact cut-off too, where
+   the segment's marker noise allows it (`quiet_support_allowed`, measured above
+   `NOISE_BAND_HZ`) and the ground explains the sharper band as well as the normal one
+   (`explained_quiet`): a one-leg balance keeps the swing of its ground force. (A higher
+   cut-off everywhere, the unfiltered signal at landings, and a higher cut-off for the
+   whole-body wrench alone, hence the ground forces, were measured and rejected: marker
+   noise then makes force and torque peaks that no human produces; the README has the
+   figures.)
 3. **Differences** (`differences`, `segment_kinematics`): ``d_i = mj_differentiatePos(q_i,
    q_{i+1}) / dt``; velocity ``(d_{i-1} + d_i) / 2`` and acceleration ``(d_i - d_{i-1}) /
    dt`` (central differences, so the live node lags one input frame). Offline, a segment's
@@ -108,6 +114,8 @@ class EstimatorConfig:
     transition: bool = True       # smooth transition ratio over handovers (zero-phase only)
     planted_hands: bool = True    # on hands and feet alone the palms get the feet's prior
     take_offs: bool = True        # take-offs into flight are impacts too (zero-phase only)
+    quiet: bool = True            # quiet support of a low-noise clip takes the impact
+                                  # cut-off (zero-phase only)
     contact: ContactRule = field(default_factory=ContactRule)
 
     def __post_init__(self) -> None:
@@ -275,6 +283,8 @@ class Smoother:
         self.sharpens = self.impact_sos is not None and (
             config.sharp_cutoff_hz > config.impact_cutoff_hz)
         self.impacts = config.impact_speed > 0.0 and not config.causal and (
+            config.impact_cutoff_hz > config.cutoff_hz)
+        self.quiets = config.quiet and not config.causal and (
             config.impact_cutoff_hz > config.cutoff_hz)
 
     def normalise(self, qpos: np.ndarray) -> np.ndarray:
@@ -469,18 +479,112 @@ def impact_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float,
         begin = np.concatenate([begin, landings[:, 1] / rate_hz + IMPACT_CORE_S])
         end = np.concatenate([end, landings[:, 1] / rate_hz + IMPACT_TAIL_S])
         core = np.concatenate([core, np.arange(len(landings))])
+    return _windows(len(qpos), begin, end, core, rate_hz)
+
+
+def _windows(frames: int, begin: np.ndarray, end: np.ndarray, core: np.ndarray,
+             rate_hz: float) -> ImpactWindows:
+    """Windows of weight 1 from ``begin`` to ``end (W,)`` (seconds) and a raised cosine over
+    `IMPACT_RAMP_S` down to 0 outside, over a segment of ``frames``."""
     first = np.floor((begin - IMPACT_RAMP_S) * rate_hz).astype(np.int64)
     span = int(np.ceil((end - begin).max(initial=0.0) * rate_hz + 2 * IMPACT_RAMP_S * rate_hz)) + 2
     times = (first[:, None] + np.arange(span)[None, :]) / rate_hz           # (W, L)
     gap = np.maximum(np.maximum(begin[:, None] - times, times - end[:, None]), 0.0)
     ramp = np.clip(gap / IMPACT_RAMP_S, 0.0, 1.0)
-    return ImpactWindows(len(qpos), first, np.asarray(0.5 * (1.0 + np.cos(np.pi * ramp))), core)
+    return ImpactWindows(frames, first, np.asarray(0.5 * (1.0 + np.cos(np.pi * ramp))), core)
+
+
+QUIET_MARGIN_S = 0.25
+"""Seconds from the nearest change of support (a foot set down or lifted, still or moving:
+a heel strike, a toe-off) within which a frame is not quiet support."""
+
+NOISE_BAND_HZ = 30.0
+"""Lower edge, Hz, of the band in which a segment's marker noise is measured (no human
+motion there: the root's power above it is noise)."""
+
+QUIET_NOISE_BW = 0.01
+"""Standard deviation, body weights, of the vertical force that the root's marker noise may
+add at the impact cut-off for quiet support to take it (`quiet_support_allowed`)."""
+
+NOISE_BLOCK_S = 0.25
+"""Seconds per block over which the high band's RMS is taken (`high_band_noise`)."""
+
+
+def high_band_noise(root: np.ndarray, rate_hz: float) -> float | None:
+    """RMS, m, of the root positions ``(n, 3)`` above `NOISE_BAND_HZ` (4th-order Butterworth
+    high-pass, zero-phase, a tenth of a second at each end left out): the median over
+    `NOISE_BLOCK_S` blocks of each block's RMS, mean over the axes, so that an impact's own
+    high band (a landing's few blocks) does not count as noise. None if the rate has no
+    such band or the segment is under half a second."""
+    edge = round(0.1 * rate_hz)
+    block = round(NOISE_BLOCK_S * rate_hz)
+    if rate_hz < 2.6 * NOISE_BAND_HZ or len(root) < 5 * edge:
+        return None
+    sos = signal.butter(4, NOISE_BAND_HZ, btype="high", fs=rate_hz, output="sos")
+    high = signal.sosfiltfilt(sos, root, axis=0)[edge:-edge]
+    blocks = high[: len(high) // block * block].reshape(-1, block, 3) if len(high) >= block \
+        else high[None]
+    return float(np.median(np.sqrt(np.mean(blocks**2, axis=1)).mean(axis=1)))
+
+
+def quiet_support_allowed(root: np.ndarray, rate_hz: float, cutoff_hz: float) -> bool:
+    """Whether the root positions' ``(n, 3)`` marker noise allows ``cutoff_hz`` in quiet
+    support: taken as white at the level measured above `NOISE_BAND_HZ`, noise of RMS ``σ``
+    over a band ``B`` Hz wide gives an acceleration of RMS ``σ (2π)² √(f⁵ / 5B)`` below
+    ``f``, which must stay under `QUIET_NOISE_BW` g. (At 120 Hz and 20 Hz that is 0.017 mm:
+    the simulations carry 0.00003-0.01, ACCAD's 120 Hz clips 0.0014-0.0077, HDM05's
+    0.0067-0.15, CMU's 0.067-0.34; at 480 Hz it is 0.045 mm, and MHAD's carry 0.046-0.35.)"""
+    noise = high_band_noise(root, rate_hz)
+    if noise is None:
+        return False
+    band = 0.5 * rate_hz - NOISE_BAND_HZ
+    acceleration = noise * (2.0 * math.pi) ** 2 * math.sqrt(cutoff_hz**5 / (5.0 * band))
+    return acceleration <= QUIET_NOISE_BW * GRAVITY
+
+
+def quiet_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: EstimatorConfig,
+                  busy: np.ndarray) -> ImpactWindows:
+    """Windows of quiet support in ``qpos (n, nq)`` (filtered at the impact cut-off): runs of
+    frames of single support, one foot supporting (some point still, under
+    `ContactRule.still_speed`, and its lowest point less than `ContactRule.fade_height`
+    above the other foot's) and the other not, with no change of either foot's support
+    within `QUIET_MARGIN_S` and no frame of ``busy (n,) bool`` (the impacts' windows). Each
+    window has weight 1 over its run less `IMPACT_RAMP_S` at each end, where a raised
+    cosine takes it to 0. One-leg balance is quiet throughout; a walk, whose feet change
+    every 0.1-0.5 s, is not between strides. Double support (a squat, standing) is not:
+    two planted feet explain almost any vertical force, so the ground's verdict
+    (`explained_quiet`) cannot judge the sharper band there: HDM05's fast squats took up to
+    0.42 BW and 0.64 N·m/kg more peak from it, ACCAD's crouch 0.94 N·m/kg."""
+    frames = len(qpos)
+    look = max(1, round(IMPACT_LOOK_S * rate_hz))
+    margin = round(QUIET_MARGIN_S * rate_hz)
+    if frames < 2 * margin + look + 1:
+        return _windows(frames, np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64), rate_hz)
+    points = foot_points(body, qpos)
+    moving = np.linalg.norm(points[look:] - points[:-look], axis=3) * (rate_hz / look)
+    still = np.zeros((frames, 2), dtype=bool)
+    still[look // 2 : look // 2 + len(moving)] = (moving < config.contact.still_speed).any(axis=2)
+    still[: look // 2] = still[look // 2]
+    still[look // 2 + len(moving) :] = still[look // 2 + len(moving) - 1]
+    lowest = points[..., 2].min(axis=2)                                 # (n, 2)
+    lifted = lowest - lowest.min(axis=1, keepdims=True) >= config.contact.fade_height
+    support = still & ~lifted
+    change = np.zeros(frames)
+    change[1:] = (support[1:] != support[:-1]).any(axis=1)
+    near = np.convolve(change, np.ones(2 * margin + 1), mode="same") > 0
+    spans = runs((support.sum(axis=1) == 1) & ~near & ~busy)
+    # the ramps inside the run: no weight on a busy or changing frame
+    begin, end = spans[:, 0] / rate_hz + IMPACT_RAMP_S, spans[:, 1] / rate_hz - IMPACT_RAMP_S
+    kept = end > begin
+    return _windows(frames, begin[kept], end[kept], np.full(int(kept.sum()), -1, dtype=np.int64),
+                    rate_hz)
 
 
 def segment_kinematics(
     smoother: Smoother, qpos: np.ndarray, *,
     explained: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
     explained_sharp: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Filtered ``qpos``, velocities and accelerations of one segment ``(n, nq)``.
 
@@ -496,8 +600,11 @@ def segment_kinematics(
     not); a window kept, but for those within `SHARP_EDGE_S` of an end (and a landing's core
     whose extension is), is then blended on towards the signal filtered at the sharp
     cut-off, which it keeps where ``explained_sharp`` (by default ``explained``), a stricter
-    verdict, holds at every frame of it. Causal: the live node's one-sided edges
-    (`differences`).
+    verdict, holds at every frame of it. Then quiet support (`quiet_windows`), in a segment
+    whose noise allows it (`quiet_support_allowed`), is blended towards the impact cut-off
+    where ``residual(qpos, qvel, qacc) -> (m,)`` (body weights), when given, says the ground
+    explains it as well as the normal filter (`explained_quiet`). Causal: the live node's
+    one-sided edges (`differences`).
     """
     model, rate_hz = smoother.body.model, smoother.rate_hz
     if smoother.causal:
@@ -506,13 +613,65 @@ def segment_kinematics(
     extended = smoother.segment(qpos, margin=1)
     qvel, qacc = differences(model, extended, rate_hz)
     out = [extended[1:-1], qvel[1:-1], qacc[1:-1]]
-    if not smoother.impacts:
+    if not (smoother.impacts or smoother.quiets):
         return out[0], out[1], out[2]
     at_impact = smoother.segment(qpos, margin=1, impact=True)
+    blended = out
+    busy = np.zeros(len(qpos), dtype=bool)
+    if smoother.impacts:
+        blended, busy = _impacts(smoother, qpos, out, at_impact, explained, explained_sharp)
+    if smoother.quiets and quiet_support_allowed(qpos[:, :3], rate_hz,
+                                                 smoother.config.impact_cutoff_hz):
+        quiet = quiet_windows(smoother.body, at_impact[1:-1], rate_hz, smoother.config, busy)
+        if len(quiet):
+            blend = _blending(smoother, quiet, blended, at_impact)
+            chosen = np.ones(len(quiet), dtype=bool)
+            if residual is not None:
+                chosen = explained_quiet(quiet, blended, blend(chosen), residual)
+            blended = blend(chosen)
+    return blended[0], blended[1], blended[2]
+
+
+QUIET_RESIDUAL_BW = 0.02
+"""Body weights by which the impact cut-off may raise a frame's residual root force over the
+normal filter's for its quiet support window to keep it (`explained_quiet`)."""
+
+
+def explained_quiet(windows: ImpactWindows, base: list[np.ndarray], blended: list[np.ndarray],
+                    residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+                    ) -> np.ndarray:
+    """``(W,)`` bool: the quiet support windows (`quiet_windows`) that keep the impact
+    cut-off: those where at no frame the ground explains the sharper kinematics (``blended``
+    over every window) worse than the normal ones (``base``) by over `QUIET_RESIDUAL_BW`.
+    Quiet support has no impact that the sharper band would be the ground's answer to, so a
+    band the ground does not answer is the recording's, not the body's (HDM05's single-frame
+    spikes and 12 Hz wobbles: a kick's 1.2 BW stance jumping to 2.1 for one frame).
+    ``residual(qpos, qvel, qacc) -> (m,)`` is the residual root force in body weights. The
+    windows do not overlap, so each is judged alone."""
+    inside = [windows.inside(w) for w in range(len(windows))]
+    frames = np.unique(np.concatenate(inside or [np.zeros(0, dtype=np.int64)]))
+    if not frames.size:
+        return np.zeros(len(windows), dtype=bool)
+    raised = np.zeros(windows.frames)
+    raised[frames] = (residual(*(values[frames] for values in blended))
+                      - residual(*(values[frames] for values in base)))
+    return np.array([frames_w.size > 0 and bool((raised[frames_w] <= QUIET_RESIDUAL_BW).all())
+                     for frames_w in inside], dtype=bool)
+
+
+def _impacts(
+    smoother: Smoother, qpos: np.ndarray, out: list[np.ndarray], at_impact: np.ndarray,
+    explained: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
+    explained_sharp: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """``out``'s ``[qpos, qvel, qacc]`` blended over the impact windows (`segment_kinematics`),
+    and ``(n,) bool`` the frames any impact window weighs, kept or not."""
+    rate_hz = smoother.rate_hz
     windows = impact_windows(smoother.body, at_impact, rate_hz, smoother.config).trimmed(1)
     inside = [windows.inside(w) for w in range(len(windows))]
+    busy = windows.keep(np.ones(len(windows), dtype=bool)) > 0.0
     if not any(frames.size for frames in inside):
-        return out[0], out[1], out[2]
+        return out, busy
     blend = _blending(smoother, windows, out, at_impact)
     accepted = (np.ones(len(windows), dtype=bool) if explained is None else
                 explained_impacts(windows, blend, explained))
@@ -528,7 +687,7 @@ def segment_kinematics(
                             smoother.segment(qpos, margin=1, impact=True, sharp=True))
         blended = sharper(explained_impacts(windows, sharper, explained_sharp or explained,
                                             among=accepted & inner))
-    return blended[0], blended[1], blended[2]
+    return blended, busy
 
 
 def _blending(smoother: Smoother, windows: ImpactWindows, base: list[np.ndarray],

@@ -179,17 +179,20 @@ def estimate(
         timer.lap("qpos_segments")
     dynamics = InverseDynamics(body, config, rate_hz=rate_hz)
 
+    def residual_bw(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        force = np.linalg.norm(dynamics.run(q, v, a).residual[:, 0:3], axis=1)
+        return np.asarray(force / (body.mass_kg * GRAVITY))
+
     def residual_under(limit_bw: float) -> Callable[[np.ndarray, np.ndarray, np.ndarray],
                                                     np.ndarray]:
         def explained(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-            force = np.linalg.norm(dynamics.run(q, v, a).residual[:, 0:3], axis=1)
-            return np.asarray(force <= limit_bw * body.mass_kg * GRAVITY)
+            return np.asarray(residual_bw(q, v, a) <= limit_bw)
         return explained
 
     for begin, end in bounds:
         filtered[begin:end], qvel[begin:end], qacc[begin:end] = segment_kinematics(
             smoother, qpos[begin:end], explained=residual_under(IMPLAUSIBLE_BW),
-            explained_sharp=residual_under(SHARP_EXPLAINED_BW))
+            explained_sharp=residual_under(SHARP_EXPLAINED_BW), residual=residual_bw)
     if timer is not None:
         timer.lap("filter_differences")
     selected, ticks = output_selection(times, output_rate_hz, rate_hz)

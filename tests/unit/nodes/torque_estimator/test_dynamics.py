@@ -12,6 +12,7 @@ from nodes.torque_estimator.dynamics import (
     IMPACT_LEAD_S,
     IMPACT_RAMP_S,
     IMPACT_TAIL_S,
+    QUIET_RESIDUAL_BW,
     EstimatorConfig,
     ImpactWindows,
     InverseDynamics,
@@ -20,6 +21,7 @@ from nodes.torque_estimator.dynamics import (
     continuous_signs,
     differences,
     explained_impacts,
+    explained_quiet,
     impact_events,
     impact_windows,
     jump_starts,
@@ -293,6 +295,30 @@ def test_impact_windows_are_short_on_the_flight_side_and_long_on_the_support_sid
     alone = impact_windows(body, qpos, rate, EstimatorConfig(take_offs=False))
     kept = alone.keep(np.ones(len(alone), dtype=bool))
     assert len(alone) == 2 and kept[times < leave + IMPACT_LEAD_S].max() == 0.0
+
+
+def test_a_quiet_window_keeps_the_impact_cut_off_only_where_the_ground_answers_it() -> None:
+    """`explained_quiet`: a window falls back to the normal filter if at any of its frames
+    the sharper kinematics raise the residual by over `QUIET_RESIDUAL_BW`; the others keep
+    theirs, a raise up to that bound is kept, and a residual already high in the normal
+    filter's kinematics (which the sharper band does not raise) counts against nobody."""
+    frames = 30
+    weights = np.zeros((3, 8))
+    weights[:, 1:7] = 1.0
+    windows = ImpactWindows(frames, np.array([0, 10, 20]), weights, np.full(3, -1))
+    base = [np.zeros((frames, 1)) for _ in range(3)]
+    base[2][12] = 5.0                           # unexplained by the normal filter already
+    sharp = [values.copy() for values in base]
+    sharp[2][4] += QUIET_RESIDUAL_BW            # raised, but within the bound
+    sharp[2][24] += 2.0 * QUIET_RESIDUAL_BW     # a spike the ground does not answer
+
+    def residual(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        return np.abs(a[:, 0])
+
+    assert explained_quiet(windows, base, sharp, residual).tolist() == [True, True, False]
+    empty = ImpactWindows(frames, np.zeros(0, dtype=np.int64), np.zeros((0, 8)),
+                          np.zeros(0, dtype=np.int64))
+    assert explained_quiet(empty, base, sharp, residual).tolist() == []
 
 
 def test_impact_windows_are_judged_one_by_one() -> None:

@@ -23,9 +23,10 @@ sequence at 120 Hz (and every 4th frame at 30 Hz), which is all the estimator ge
 - *Where the rest of the error is*: from the exact, unfiltered poses the dynamics are
   within 15% on the drops and reproduce the one-leg force swing; with the 20 Hz impact
   cut-off the drops' torque error is that of the truth low-passed at 15 Hz, and the one-leg
-  force that of the truth low-passed at 6 Hz. What is missing is the band above, which the
-  real clips' noise rules out outside the windows the ground explains (README,
-  `torquematch features`).
+  force, quiet support (`quiet_windows`) at the same cut-off, that of the truth low-passed
+  at 20 Hz, its swing within 20% of the truth's (the 6 Hz filter alone: 29% short). What
+  is missing is the band above, which the real clips' noise rules out outside the windows
+  the ground explains (README, `torquematch features`).
 - *Two feet*: standing on both, the weight shifted from side to side (`two_feet`): the
   vertical split between the feet within 25%.
 - *Seated* on a box, leaning (`seated`): the seat carries most of the weight and the
@@ -36,6 +37,8 @@ sequence at 120 Hz (and every 4th frame at 30 Hz), which is all the estimator ge
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -58,6 +61,9 @@ from nodes.torque_estimator.dynamics import (
     InverseDynamics,
     Smoother,
     differences,
+    impact_windows,
+    quiet_support_allowed,
+    quiet_windows,
     segment_kinematics,
 )
 from nodes.torque_estimator.model import BodyModel, qpos_from_poses
@@ -128,9 +134,10 @@ def test_single_support_torques_and_ground_reaction(subject02, balance) -> None:
     assert grf_error < 0.10, f"vertical GRF: {grf_error:.2%} relative RMS error"
     # the issue's measure, the 10 semantic joints through the whole estimator: 10.5% while
     # the force solve's regularisation pulled the centre of pressure to the foot's middle,
-    # 9.2% while the heel was one point (no room for the centre of pressure across it)
+    # 9.2% while the heel was one point (no room for the centre of pressure across it),
+    # 7.2% at the 6 Hz filter, 4.4% with quiet support at the impact cut-off
     found = figures(recording, start_s=0.2)
-    assert found.torque_error < 0.085, found
+    assert found.torque_error < 0.06, found
 
 
 @pytest.fixture(scope="module")
@@ -245,12 +252,12 @@ def test_a_landing_is_sharpened_only_if_the_ground_explains_it(subject02, drops)
     """The 4 cm drop's landing: sharpened when its window's motion is explained (as the
     simulated one is), the normal filter's kinematics when it is not. Its window (core and
     extension) runs from `IMPACT_LEAD_S` before the touch-down to `IMPACT_TAIL_S` after it,
-    plus the ramps."""
+    plus the ramps. (The quiet support after it, judged apart, is left out here.)"""
     recording = drops[0.04]
     body = subject02
     root, rotations = poses_from_qpos(body, recording.qpos)
     qpos = qpos_from_poses(body, root, rotations)
-    config = EstimatorConfig(max_root_speed=100.0)
+    config = EstimatorConfig(max_root_speed=100.0, quiet=False)
     smoother = Smoother(body, RATE, config)
     plain = segment_kinematics(Smoother(body, RATE, EstimatorConfig(
         max_root_speed=100.0, impact_cutoff_hz=config.cutoff_hz)), qpos)
@@ -279,12 +286,12 @@ def test_a_landing_takes_the_sharp_band_only_where_the_ground_explains_it(subjec
     and keeps it only where the ground explains that too (else exactly the impact
     cut-off's kinematics); a landing within `SHARP_EDGE_S` of the segment's end is not
     tried, nor its core alone when only its extension is, and a sharp cut-off not above the
-    impact one tries nothing."""
+    impact one tries nothing. (The quiet support after it is left out.)"""
     recording = drops[0.10]
     root, rotations = poses_from_qpos(subject02, recording.qpos)
     qpos = qpos_from_poses(subject02, root, rotations)
-    smoother = Smoother(subject02, RATE, EstimatorConfig(max_root_speed=100.0))
-    blunt = Smoother(subject02, RATE, EstimatorConfig(max_root_speed=100.0,
+    smoother = Smoother(subject02, RATE, EstimatorConfig(max_root_speed=100.0, quiet=False))
+    blunt = Smoother(subject02, RATE, EstimatorConfig(max_root_speed=100.0, quiet=False,
                                                       sharp_cutoff_hz=20.0))
     assert smoother.sharpens and not blunt.sharpens
 
@@ -325,33 +332,87 @@ def band_limited(truth: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndar
     return np.asarray(signal.sosfiltfilt(sos, truth, axis=0))
 
 
-def test_the_one_leg_swing_is_in_the_poses_and_the_filter_keeps_its_band(balance) -> None:
-    """The truth's vertical force swing on one leg (std 0.067 BW) lies mostly above 6 Hz
-    (the truth low-passed at 6 Hz keeps 0.042). The noise-free poses carry all of it: with
-    no filter the estimate's swing is the truth's within 5% and its force within 1.5%. With
-    the default 6 Hz filter the estimate is the truth low-passed at 6 Hz within 2% (4.8%
-    against the full truth) and swings like it within 20% (0.047 BW): what the issue's 20%
-    of the full swing misses is the band above 6 Hz, which a higher cut-off for the ground
-    force would need and the real clips do not allow (the README's measurement)."""
+def test_the_one_leg_swing_is_in_the_poses_and_quiet_support_keeps_its_band(balance) -> None:
+    """The truth's vertical force swing on one leg (std 0.066 BW) lies mostly above 6 Hz
+    (the truth low-passed at 6 Hz keeps 0.041). The noise-free poses carry all of it: with
+    no filter the estimate's swing is the truth's within 5% and its force within 1.5%. The
+    6 Hz filter alone (``quiet=False``) gives the truth low-passed at 6 Hz within 2% and
+    swings 29% short of the full truth. The balance is quiet support in poses whose noise
+    allows the impact cut-off (`quiet_support_allowed`), so by default the estimate is the
+    truth low-passed at 20 Hz within 2% and swings within the issue's 20% of the truth
+    (0.059 BW, 10.5% short)."""
     recording = balance
     body = recording.body
     window = slice(round(0.2 * RATE), -2)
     truth = recording.grf[:, 2] / (body.mass_kg * 9.81)
-    kept = band_limited(truth, EstimatorConfig().cutoff_hz, RATE)
+    config = EstimatorConfig(max_root_speed=100.0)
+    kept = band_limited(truth, config.cutoff_hz, RATE)[window]
+    quiet_band = band_limited(truth, config.impact_cutoff_hz, RATE)[window]
 
     def vertical(config: EstimatorConfig) -> np.ndarray:
         root, rotations = poses_from_qpos(body, recording.qpos)
         track = estimate(body, root, rotations, RATE, config=config, output_rate_hz=RATE)
-        return np.asarray(track.features.contact_force[:, 2] / 9.81)
+        return np.asarray(track.features.contact_force[:, 2] / 9.81)[window]
 
-    default = vertical(EstimatorConfig(max_root_speed=100.0))[window]
-    raw = vertical(UNFILTERED)[window]
-    truth, kept = truth[window], kept[window]
+    default = vertical(config)
+    normal = vertical(dataclasses.replace(config, quiet=False))
+    raw = vertical(UNFILTERED)
+    truth = truth[window]
     assert kept.std() < 0.75 * truth.std()                    # mostly above 6 Hz
     assert abs(raw.std() / truth.std() - 1.0) < 0.05, (raw.std(), truth.std())
     assert relative_rms(raw, truth) < 0.015
-    assert relative_rms(default, kept) < 0.02 < relative_rms(default, truth)
-    assert abs(default.std() / kept.std() - 1.0) < 0.20, (default.std(), kept.std())
+    assert relative_rms(normal, kept) < 0.02 < relative_rms(normal, truth)
+    assert normal.std() < 0.8 * truth.std(), (normal.std(), truth.std())
+    assert relative_rms(default, quiet_band) < 0.02 < relative_rms(default, truth)
+    assert abs(default.std() / truth.std() - 1.0) < 0.20, (default.std(), truth.std())
+
+
+def test_quiet_support_is_the_balance_and_the_settled_drop_not_its_landing(subject02, balance,
+                                                                         drops) -> None:
+    """`quiet_windows`: the whole one-leg balance is quiet support (weight 1 on all but its
+    ends' ramps); on the 4 cm drop nothing before the end of the landing's windows
+    (`impact_windows`) is (its 0.3 s on the platform end in the fall, within `QUIET_MARGIN_S`
+    and the ramps), and the settled stance after them is."""
+    config = EstimatorConfig(max_root_speed=100.0)
+    smoother = Smoother(subject02, RATE, config)
+
+    def weights(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
+        at_impact = smoother.segment(recording.qpos, impact=True)
+        busy = impact_windows(subject02, at_impact, RATE, config)
+        busy = busy.keep(np.ones(len(busy), dtype=bool)) > 0.0
+        quiet = quiet_windows(subject02, at_impact, RATE, config, busy)
+        return quiet.keep(np.ones(len(quiet), dtype=bool)), busy
+
+    balance_weight, balance_busy = weights(balance)
+    assert not balance_busy.any()
+    assert (balance_weight == 1.0).mean() > 0.95, (balance_weight == 1.0).mean()
+    drop_weight, drop_busy = weights(drops[0.04])
+    last_busy = np.flatnonzero(drop_busy)[-1]
+    assert drop_busy.any() and not drop_weight[: last_busy + 1].any()
+    settled = drop_weight[last_busy + round(IMPACT_RAMP_S * RATE) + 2 : -12]
+    assert settled.size > 0.25 * RATE and (settled == 1.0).all()
+
+
+def test_quiet_support_needs_poses_whose_noise_allows_the_impact_cut_off(balance) -> None:
+    """`quiet_support_allowed` admits the simulation's poses and those with ACCAD's noise
+    (0.005 mm white), and refuses CMU's quietest (0.1 mm) and a 30 Hz recording, which has
+    no band above `NOISE_BAND_HZ` to measure; refused, the estimate is the normal filter's."""
+    root = balance.qpos[:, :3]
+    cutoff = EstimatorConfig().impact_cutoff_hz
+    rng = np.random.default_rng(7)
+    assert quiet_support_allowed(root, RATE, cutoff)
+    assert quiet_support_allowed(root + rng.normal(0.0, 5e-6, root.shape), RATE, cutoff)
+    noisy = root + rng.normal(0.0, 1e-4, root.shape)
+    assert not quiet_support_allowed(noisy, RATE, cutoff)
+    assert not quiet_support_allowed(root[::4], RATE / 4, cutoff)
+    body = balance.body
+    qpos = balance.qpos.copy()
+    qpos[:, :3] = noisy
+    root_noisy, rotations = poses_from_qpos(body, qpos)
+    config = EstimatorConfig(max_root_speed=100.0)
+    forces = [estimate(body, root_noisy, rotations, RATE, config=c).features.contact_force
+              for c in (config, dataclasses.replace(config, quiet=False))]
+    np.testing.assert_array_equal(forces[0], forces[1])
 
 
 @pytest.mark.parametrize("drop_m", [0.04, 0.10])

@@ -16,6 +16,9 @@
 - Over every walking frame, subject 03's uneven terrain included, the median residual root
   force is under 10% of body weight, and no frame (broken ones of 03_02 included) has a
   joint torque spike; over the level walks the median ankle peak is within 1.2-1.8 N·m/kg.
+- Level walks never take quiet support (`quiet_windows`, the impact cut-off in long single
+  support) between strides: their feet change every 0.1-0.5 s, so it can appear only where
+  the clip cuts a stride, within half a second of its ends.
 - Sitting down and the cartwheel: the median residual root force of each class under
   10% BW.
 - Kicks, jumps and runs: no knee is ever a support (a still knee above its moving foot
@@ -34,7 +37,8 @@ import pytest
 from scipy import signal
 
 from nodes.mocap_streamer import load_clip
-from nodes.torque_estimator import BodyConfig, BodyModel, build_body, estimate
+from nodes.torque_estimator import BodyConfig, BodyModel, EstimatorConfig, build_body, estimate
+from nodes.torque_estimator.dynamics import Smoother, quiet_windows
 from nodes.torque_estimator.model import GRAVITY, qpos_from_poses
 from tests.campaign import in_workers
 from tests.conftest import find_data_dir, read_labelled_clips
@@ -197,3 +201,22 @@ def test_walking_residual_and_no_spikes(walks) -> None:
     assert np.median(uneven) < 0.10
     for clip, result in walks.items():
         assert result["torque_max"] < 5.0, f"{clip}: a torque of {result['torque_max']:.1f}"
+
+
+def test_level_walks_take_no_quiet_support_between_strides(walking_rows, data_dir) -> None:
+    config = EstimatorConfig()
+    checked = 0
+    for row in walking_rows:
+        if row["subject"] == "cmu03":                     # stepping over obstacles, slowly
+            continue
+        motion = load_clip(data_dir / row["file"])
+        body = build_body(motion.skeleton, BodyConfig())
+        qpos = qpos_from_poses(body, motion.root_positions, motion.rotations)
+        at_impact = Smoother(body, motion.rate_hz, config).segment(qpos, impact=True)
+        quiet = quiet_windows(body, at_impact, motion.rate_hz, config,
+                              np.zeros(len(qpos), dtype=bool))
+        weight = quiet.keep(np.ones(len(quiet), dtype=bool))
+        half = round(0.5 * motion.rate_hz)
+        assert not weight[half:-half].any(), (row["file"], np.flatnonzero(weight) / motion.rate_hz)
+        checked += 1
+    assert checked >= 11
