@@ -28,10 +28,11 @@ runs them one frame at a time and gets the same numbers):
    noisy one the 20 Hz it had). Walking never flies, so its heel strikes keep the normal
    filter. **Quiet support** (offline only, `quiet_windows`): long single support, one foot
    still on the floor and the other lifted with no change of either within
-   `QUIET_MARGIN_S` and no impact window, is blended towards the impact cut-off too, where
-   the segment's marker noise allows it (`quiet_support_allowed`, measured above
-   `NOISE_BAND_HZ`) and the ground explains the sharper band as well as the normal one
-   (`explained_quiet`): a one-leg balance keeps the swing of its ground force. (A higher
+   `QUIET_MARGIN_S` and no impact window, is blended towards the impact cut-off too, and on
+   towards the sharp one, each where the segment's marker noise allows it
+   (`quiet_support_allowed`, measured above `NOISE_BAND_HZ`) and the ground explains the
+   sharper band as well as the one below (`explained_quiet`): a one-leg balance keeps the
+   swing of its ground force. (A higher
    cut-off everywhere, the unfiltered signal at landings, and a higher cut-off for the
    whole-body wrench alone, hence the ground forces, were measured and rejected: marker
    noise then makes force and torque peaks that no human produces; the README has the
@@ -504,7 +505,7 @@ motion there: the root's power above it is noise)."""
 
 QUIET_NOISE_BW = 0.01
 """Standard deviation, body weights, of the vertical force that the root's marker noise may
-add at the impact cut-off for quiet support to take it (`quiet_support_allowed`)."""
+add at a cut-off for quiet support to take it (`quiet_support_allowed`)."""
 
 NOISE_BLOCK_S = 0.25
 """Seconds per block over which the high band's RMS is taken (`high_band_noise`)."""
@@ -531,9 +532,10 @@ def quiet_support_allowed(root: np.ndarray, rate_hz: float, cutoff_hz: float) ->
     """Whether the root positions' ``(n, 3)`` marker noise allows ``cutoff_hz`` in quiet
     support: taken as white at the level measured above `NOISE_BAND_HZ`, noise of RMS ``σ``
     over a band ``B`` Hz wide gives an acceleration of RMS ``σ (2π)² √(f⁵ / 5B)`` below
-    ``f``, which must stay under `QUIET_NOISE_BW` g. (At 120 Hz and 20 Hz that is 0.017 mm:
-    the simulations carry 0.00003-0.01, ACCAD's 120 Hz clips 0.0014-0.0077, HDM05's
-    0.0067-0.15, CMU's 0.067-0.34; at 480 Hz it is 0.045 mm, and MHAD's carry 0.046-0.35.)"""
+    ``f``, which must stay under `QUIET_NOISE_BW` g. (At 120 Hz that is 0.017 mm at 20 Hz
+    and 0.0042 at 35 Hz: the simulations carry 0.00003-0.01 (the hop 0.024), ACCAD's 120 Hz
+    clips 0.0014-0.0077, HDM05's 0.0067-0.15, CMU's 0.067-0.34; at 480 Hz and 20 Hz it is
+    0.045 mm, and MHAD's carry 0.046-0.35.)"""
     noise = high_band_noise(root, rate_hz)
     if noise is None:
         return False
@@ -601,9 +603,10 @@ def segment_kinematics(
     whose extension is), is then blended on towards the signal filtered at the sharp
     cut-off, which it keeps where ``explained_sharp`` (by default ``explained``), a stricter
     verdict, holds at every frame of it. Then quiet support (`quiet_windows`), in a segment
-    whose noise allows it (`quiet_support_allowed`), is blended towards the impact cut-off
-    where ``residual(qpos, qvel, qacc) -> (m,)`` (body weights), when given, says the ground
-    explains it as well as the normal filter (`explained_quiet`). Causal: the live node's
+    whose noise allows it (`quiet_support_allowed`), is blended towards the impact cut-off,
+    and on towards the sharp one where the noise allows that too, each where
+    ``residual(qpos, qvel, qacc) -> (m,)`` (body weights), when given, says the ground
+    explains it as well as the band below (`explained_quiet`). Causal: the live node's
     one-sided edges (`differences`).
     """
     model, rate_hz = smoother.body.model, smoother.rate_hz
@@ -620,29 +623,61 @@ def segment_kinematics(
     busy = np.zeros(len(qpos), dtype=bool)
     if smoother.impacts:
         blended, busy = _impacts(smoother, qpos, out, at_impact, explained, explained_sharp)
-    if smoother.quiets and quiet_support_allowed(qpos[:, :3], rate_hz,
-                                                 smoother.config.impact_cutoff_hz):
-        quiet = quiet_windows(smoother.body, at_impact[1:-1], rate_hz, smoother.config, busy)
-        if len(quiet):
-            blend = _blending(smoother, quiet, blended, at_impact)
-            chosen = np.ones(len(quiet), dtype=bool)
-            if residual is not None:
-                chosen = explained_quiet(quiet, blended, blend(chosen), residual)
-            blended = blend(chosen)
+    if smoother.quiets:
+        blended = _quiet(smoother, qpos, blended, at_impact, busy, residual)
     return blended[0], blended[1], blended[2]
 
 
+def _quiet(
+    smoother: Smoother, qpos: np.ndarray, base: list[np.ndarray], at_impact: np.ndarray,
+    busy: np.ndarray, residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
+) -> list[np.ndarray]:
+    """``base``'s ``[qpos, qvel, qacc]`` blended over the quiet support windows
+    (`segment_kinematics`): towards the impact cut-off where the segment's noise allows it
+    and the ground answers it (`explained_quiet`), then, in the windows kept, on towards the
+    sharp cut-off where the noise allows that too and the ground answers it. Unlike an
+    impact's, a quiet window takes the sharp band up to the segment's ends: no impact lies
+    there to be cut, and the verdict judges the edge frames like every other."""
+    body, rate_hz, config = smoother.body, smoother.rate_hz, smoother.config
+    root = qpos[:, :3]
+    if not quiet_support_allowed(root, rate_hz, config.impact_cutoff_hz):
+        return base
+    windows = quiet_windows(body, at_impact[1:-1], rate_hz, config, busy)
+    blended, kept = _quiet_level(smoother, windows, base, at_impact, residual,
+                                 np.ones(len(windows), dtype=bool))
+    if not (kept.any() and smoother.sharpens
+            and quiet_support_allowed(root, rate_hz, config.sharp_cutoff_hz)):
+        return blended
+    sharp = smoother.segment(qpos, margin=1, impact=True, sharp=True)
+    return _quiet_level(smoother, windows, blended, sharp, residual, kept)[0]
+
+
+def _quiet_level(
+    smoother: Smoother, windows: ImpactWindows, base: list[np.ndarray], extended: np.ndarray,
+    residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
+    among: np.ndarray,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """``base`` blended over those of ``among (W,) bool`` of the quiet ``windows`` towards
+    ``extended`` (filtered otherwise, a frame of margin at each end) that the ground answers
+    (`explained_quiet`, every one without ``residual``), and ``(W,) bool`` which."""
+    blend = _blending(smoother, windows, base, extended)
+    chosen = among.copy()
+    if residual is not None and chosen.any():
+        chosen &= explained_quiet(windows, base, blend(chosen), residual)
+    return blend(chosen), chosen
+
+
 QUIET_RESIDUAL_BW = 0.02
-"""Body weights by which the impact cut-off may raise a frame's residual root force over the
-normal filter's for its quiet support window to keep it (`explained_quiet`)."""
+"""Body weights by which a sharper band may raise a frame's residual root force over the band
+below for its quiet support window to keep it (`explained_quiet`)."""
 
 
 def explained_quiet(windows: ImpactWindows, base: list[np.ndarray], blended: list[np.ndarray],
                     residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
                     ) -> np.ndarray:
-    """``(W,)`` bool: the quiet support windows (`quiet_windows`) that keep the impact
-    cut-off: those where at no frame the ground explains the sharper kinematics (``blended``
-    over every window) worse than the normal ones (``base``) by over `QUIET_RESIDUAL_BW`.
+    """``(W,)`` bool: the quiet support windows (`quiet_windows`) that keep a sharper band:
+    those where at no frame the ground explains the sharper kinematics (``blended`` over the
+    windows tried) worse than those of the band below (``base``) by over `QUIET_RESIDUAL_BW`.
     Quiet support has no impact that the sharper band would be the ground's answer to, so a
     band the ground does not answer is the recording's, not the body's (HDM05's single-frame
     spikes and 12 Hz wobbles: a kick's 1.2 BW stance jumping to 2.1 for one frame).

@@ -23,8 +23,8 @@ sequence at 120 Hz (and every 4th frame at 30 Hz), which is all the estimator ge
 - *Where the rest of the error is*: from the exact, unfiltered poses the dynamics are
   within 15% on the drops and reproduce the one-leg force swing; with the 20 Hz impact
   cut-off the drops' torque error is that of the truth low-passed at 15 Hz, and the one-leg
-  force, quiet support (`quiet_windows`) at the same cut-off, that of the truth low-passed
-  at 20 Hz, its swing within 20% of the truth's (the 6 Hz filter alone: 29% short). What
+  force, quiet support (`quiet_windows`) at the sharp cut-off, that of the truth low-passed
+  at 35 Hz, its swing within 20% of the truth's (the 6 Hz filter alone: 29% short). What
   is missing is the band above, which the real clips' noise rules out outside the windows
   the ground explains (README, `torquematch features`).
 - *Two feet*: standing on both, the weight shifted from side to side (`two_feet`): the
@@ -135,9 +135,9 @@ def test_single_support_torques_and_ground_reaction(subject02, balance) -> None:
     # the issue's measure, the 10 semantic joints through the whole estimator: 10.5% while
     # the force solve's regularisation pulled the centre of pressure to the foot's middle,
     # 9.2% while the heel was one point (no room for the centre of pressure across it),
-    # 7.2% at the 6 Hz filter, 4.4% with quiet support at the impact cut-off
+    # 7.2% at the 6 Hz filter, 3.5% with quiet support at the sharp cut-off
     found = figures(recording, start_s=0.2)
-    assert found.torque_error < 0.06, found
+    assert found.torque_error < 0.05, found
 
 
 @pytest.fixture(scope="module")
@@ -333,21 +333,22 @@ def band_limited(truth: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndar
 
 
 def test_the_one_leg_swing_is_in_the_poses_and_quiet_support_keeps_its_band(balance) -> None:
-    """The truth's vertical force swing on one leg (std 0.066 BW) lies mostly above 6 Hz
-    (the truth low-passed at 6 Hz keeps 0.041). The noise-free poses carry all of it: with
-    no filter the estimate's swing is the truth's within 5% and its force within 1.5%. The
-    6 Hz filter alone (``quiet=False``) gives the truth low-passed at 6 Hz within 2% and
-    swings 29% short of the full truth. The balance is quiet support in poses whose noise
-    allows the impact cut-off (`quiet_support_allowed`), so by default the estimate is the
-    truth low-passed at 20 Hz within 2% and swings within the issue's 20% of the truth
-    (0.059 BW, 10.5% short)."""
+    """The truth's vertical force swing on one leg (std 0.066 BW, range 0.61) lies mostly
+    above 6 Hz (the truth low-passed at 6 Hz keeps a std of 0.041). The noise-free poses
+    carry all of it: with no filter the estimate's swing is the truth's within 5% and its
+    force within 1.5%. The 6 Hz filter alone (``quiet=False``) gives the truth low-passed
+    at 6 Hz within 2% and swings 29% short of the full truth (its range 61% short). The
+    balance is quiet support in poses whose noise allows the sharp cut-off
+    (`quiet_support_allowed`), so by default the estimate is the truth low-passed there
+    (35 Hz) within 1.5% and swings within the issue's 20% of the truth, as a standard
+    deviation (0.064 BW, 3% short) and as a range (0.56, 8% short)."""
     recording = balance
     body = recording.body
     window = slice(round(0.2 * RATE), -2)
     truth = recording.grf[:, 2] / (body.mass_kg * 9.81)
     config = EstimatorConfig(max_root_speed=100.0)
     kept = band_limited(truth, config.cutoff_hz, RATE)[window]
-    quiet_band = band_limited(truth, config.impact_cutoff_hz, RATE)[window]
+    quiet_band = band_limited(truth, config.sharp_cutoff_hz, RATE)[window]
 
     def vertical(config: EstimatorConfig) -> np.ndarray:
         root, rotations = poses_from_qpos(body, recording.qpos)
@@ -363,8 +364,9 @@ def test_the_one_leg_swing_is_in_the_poses_and_quiet_support_keeps_its_band(bala
     assert relative_rms(raw, truth) < 0.015
     assert relative_rms(normal, kept) < 0.02 < relative_rms(normal, truth)
     assert normal.std() < 0.8 * truth.std(), (normal.std(), truth.std())
-    assert relative_rms(default, quiet_band) < 0.02 < relative_rms(default, truth)
+    assert relative_rms(default, quiet_band) < 0.015 < relative_rms(default, truth)
     assert abs(default.std() / truth.std() - 1.0) < 0.20, (default.std(), truth.std())
+    assert abs(np.ptp(default) / np.ptp(truth) - 1.0) < 0.20, (np.ptp(default), np.ptp(truth))
 
 
 def test_quiet_support_is_the_balance_and_the_settled_drop_not_its_landing(subject02, balance,
@@ -393,26 +395,37 @@ def test_quiet_support_is_the_balance_and_the_settled_drop_not_its_landing(subje
     assert settled.size > 0.25 * RATE and (settled == 1.0).all()
 
 
-def test_quiet_support_needs_poses_whose_noise_allows_the_impact_cut_off(balance) -> None:
+def test_quiet_support_takes_the_band_the_poses_noise_allows(balance) -> None:
     """`quiet_support_allowed` admits the simulation's poses and those with ACCAD's noise
-    (0.005 mm white), and refuses CMU's quietest (0.1 mm) and a 30 Hz recording, which has
-    no band above `NOISE_BAND_HZ` to measure; refused, the estimate is the normal filter's."""
+    (0.001 mm white) at the sharp cut-off, poses with 0.012 mm (HDM05's quieter clips) at
+    the impact cut-off alone, and refuses CMU's quietest (0.1 mm) and a 30 Hz recording,
+    which has no band above `NOISE_BAND_HZ` to measure. The estimate follows: the 0.012 mm
+    balance takes the impact cut-off and not the sharp one, the 0.1 mm one neither."""
     root = balance.qpos[:, :3]
-    cutoff = EstimatorConfig().impact_cutoff_hz
-    rng = np.random.default_rng(7)
-    assert quiet_support_allowed(root, RATE, cutoff)
-    assert quiet_support_allowed(root + rng.normal(0.0, 5e-6, root.shape), RATE, cutoff)
-    noisy = root + rng.normal(0.0, 1e-4, root.shape)
-    assert not quiet_support_allowed(noisy, RATE, cutoff)
-    assert not quiet_support_allowed(root[::4], RATE / 4, cutoff)
-    body = balance.body
-    qpos = balance.qpos.copy()
-    qpos[:, :3] = noisy
-    root_noisy, rotations = poses_from_qpos(body, qpos)
     config = EstimatorConfig(max_root_speed=100.0)
-    forces = [estimate(body, root_noisy, rotations, RATE, config=c).features.contact_force
-              for c in (config, dataclasses.replace(config, quiet=False))]
-    np.testing.assert_array_equal(forces[0], forces[1])
+    impact, sharp = config.impact_cutoff_hz, config.sharp_cutoff_hz
+    rng = np.random.default_rng(7)
+    middling = root + rng.normal(0.0, 1.2e-5, root.shape)
+    noisy = root + rng.normal(0.0, 1e-4, root.shape)
+    assert quiet_support_allowed(root, RATE, sharp)
+    assert quiet_support_allowed(root + rng.normal(0.0, 1e-6, root.shape), RATE, sharp)
+    assert quiet_support_allowed(middling, RATE, impact)
+    assert not quiet_support_allowed(middling, RATE, sharp)
+    assert not quiet_support_allowed(noisy, RATE, impact)
+    assert not quiet_support_allowed(root[::4], RATE / 4, impact)
+    body = balance.body
+
+    def forces(root: np.ndarray, config: EstimatorConfig) -> np.ndarray:
+        qpos = balance.qpos.copy()
+        qpos[:, :3] = root
+        moved, rotations = poses_from_qpos(body, qpos)
+        return estimate(body, moved, rotations, RATE, config=config).features.contact_force
+
+    blunt = dataclasses.replace(config, sharp_cutoff_hz=impact)       # no sharp level
+    plain = dataclasses.replace(config, quiet=False)
+    np.testing.assert_array_equal(forces(middling, config), forces(middling, blunt))
+    assert np.abs(forces(middling, config) - forces(middling, plain)).max() > 0.05 * 9.81
+    np.testing.assert_array_equal(forces(noisy, config), forces(noisy, plain))
 
 
 @pytest.mark.parametrize("drop_m", [0.04, 0.10])
