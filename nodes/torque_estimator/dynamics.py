@@ -663,7 +663,7 @@ def _quiet_level(
     blend = _blending(smoother, windows, base, extended)
     chosen = among.copy()
     if residual is not None and chosen.any():
-        chosen &= explained_quiet(windows, base, blend(chosen), residual)
+        chosen = explained_quiet(windows, base, blend(chosen), residual, among=chosen)
     return blend(chosen), chosen
 
 
@@ -673,17 +673,20 @@ below for its quiet support window to keep it (`explained_quiet`)."""
 
 
 def explained_quiet(windows: ImpactWindows, base: list[np.ndarray], blended: list[np.ndarray],
-                    residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-                    ) -> np.ndarray:
+                    residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *,
+                    among: np.ndarray | None = None) -> np.ndarray:
     """``(W,)`` bool: the quiet support windows (`quiet_windows`) that keep a sharper band:
     those where at no frame the ground explains the sharper kinematics (``blended`` over the
     windows tried) worse than those of the band below (``base``) by over `QUIET_RESIDUAL_BW`.
     Quiet support has no impact that the sharper band would be the ground's answer to, so a
     band the ground does not answer is the recording's, not the body's (HDM05's single-frame
     spikes and 12 Hz wobbles: a kick's 1.2 BW stance jumping to 2.1 for one frame).
-    ``residual(qpos, qvel, qacc) -> (m,)`` is the residual root force in body weights. The
+    ``residual(qpos, qvel, qacc) -> (m,)`` is the residual root force in body weights; only
+    the windows of ``among (W,) bool``, if given, are judged (the others are not kept). The
     windows do not overlap, so each is judged alone."""
-    inside = [windows.inside(w) for w in range(len(windows))]
+    tried = np.ones(len(windows), dtype=bool) if among is None else among
+    inside = [windows.inside(w) if tried[w] else np.zeros(0, dtype=np.int64)
+              for w in range(len(windows))]
     frames = np.unique(np.concatenate(inside or [np.zeros(0, dtype=np.int64)]))
     if not frames.size:
         return np.zeros(len(windows), dtype=bool)

@@ -301,7 +301,8 @@ def test_a_quiet_window_keeps_the_impact_cut_off_only_where_the_ground_answers_i
     """`explained_quiet`: a window falls back to the normal filter if at any of its frames
     the sharper kinematics raise the residual by over `QUIET_RESIDUAL_BW`; the others keep
     theirs, a raise up to that bound is kept, and a residual already high in the normal
-    filter's kinematics (which the sharper band does not raise) counts against nobody."""
+    filter's kinematics (which the sharper band does not raise) counts against nobody; with
+    ``among``, only those windows are judged and kept."""
     frames = 30
     weights = np.zeros((3, 8))
     weights[:, 1:7] = 1.0
@@ -316,6 +317,9 @@ def test_a_quiet_window_keeps_the_impact_cut_off_only_where_the_ground_answers_i
         return np.abs(a[:, 0])
 
     assert explained_quiet(windows, base, sharp, residual).tolist() == [True, True, False]
+    among = np.array([False, True, True])                           # a second level's
+    assert explained_quiet(windows, base, sharp, residual, among=among).tolist() == [
+        False, True, False]
     empty = ImpactWindows(frames, np.zeros(0, dtype=np.int64), np.zeros((0, 8)),
                           np.zeros(0, dtype=np.int64))
     assert explained_quiet(empty, base, sharp, residual).tolist() == []
