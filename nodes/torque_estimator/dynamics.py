@@ -365,9 +365,17 @@ def foot_points(body: BodyModel, qpos: np.ndarray) -> np.ndarray:
     return points
 
 
-def impact_events(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: EstimatorConfig
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """The touch-downs and take-offs of ``qpos (n, nq)`` (filtered at the impact cut-off):
+def foot_speeds(points: np.ndarray, rate_hz: float) -> np.ndarray:
+    """``(n - look, 2, P)`` m/s: each foot point's speed over the ``look`` frames of
+    `IMPACT_LOOK_S` from each frame, of ``points (n, 2, P, 3)`` (`foot_points`)."""
+    look = max(1, round(IMPACT_LOOK_S * rate_hz))
+    return np.asarray(np.linalg.norm(points[look:] - points[:-look], axis=3) * (rate_hz / look))
+
+
+def impact_events(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: EstimatorConfig,
+                  *, points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The touch-downs and take-offs of ``qpos (n, nq)`` (filtered at the impact cut-off;
+    ``points``, if given, its `foot_points`):
     ``(landings, take_offs)``, each ``(E, 2)`` int64, the first and last frame of each run of
     consecutive frames that qualify (at high rates several do).
 
@@ -388,7 +396,7 @@ def impact_events(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: Est
     flight = max(1, round(FLIGHT_S * rate_hz))
     if frames < 2 * look + flight + 1:
         return none, none
-    points = foot_points(body, qpos)
+    points = foot_points(body, qpos) if points is None else points
     heights = points[..., 2].min(axis=2)                                # (n, 2)
     speed = (heights[look:] - heights[:-look]) * (rate_hz / look)       # (n - look, 2)
     before, after = speed[: frames - 2 * look], speed[look:]            # frames look..n-look
@@ -399,8 +407,7 @@ def impact_events(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: Est
     if config.take_offs:
         rise = 0.5 * fast
         leave[look : frames - look] = ((before < 0.5 * rise) & (after > rise)).any(axis=1)
-    moving = np.linalg.norm(points[look:] - points[:-look], axis=3) * (rate_hz / look)
-    planted = (moving < config.contact.still_speed).any(axis=(1, 2))    # (n - look,)
+    planted = (foot_speeds(points, rate_hz) < config.contact.still_speed).any(axis=(1, 2))
     # planted[k]: some point still over frames k..k+look; idle[k]: none planted in the
     # windows starting in [k, k + flight]. Flight before frame t's arrival (which starts at
     # t - look) is idle[t - 2 look - flight]; after its departure (ending at t + look),
@@ -459,9 +466,10 @@ class ImpactWindows:
 
 
 def impact_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float,
-                   config: EstimatorConfig) -> ImpactWindows:
+                   config: EstimatorConfig, *, points: np.ndarray | None = None
+                   ) -> ImpactWindows:
     """The windows of the impact-filtered signal around the impacts of ``qpos (n, nq)``
-    (`impact_events`).
+    (`impact_events`; ``points``, if given, its `foot_points`).
 
     Each impact has a *core* window (``core`` -1): weight 1 from `IMPACT_LEAD_S` before a
     touch-down to `IMPACT_CORE_S` after it, or from `IMPACT_CORE_S` before a take-off to
@@ -470,7 +478,7 @@ def impact_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float,
     on over the support to `IMPACT_TAIL_S` after the touch-down: the foot's bounce and
     rocking after the impact.
     """
-    landings, take_offs = impact_events(body, qpos, rate_hz, config)
+    landings, take_offs = impact_events(body, qpos, rate_hz, config, points=points)
     begin = np.concatenate([landings[:, 0] / rate_hz - IMPACT_LEAD_S,
                             take_offs[:, 0] / rate_hz - IMPACT_CORE_S])
     end = np.concatenate([landings[:, 1] / rate_hz + IMPACT_CORE_S,
@@ -536,7 +544,11 @@ def quiet_support_allowed(root: np.ndarray, rate_hz: float, cutoff_hz: float) ->
     and 0.0042 at 35 Hz: the simulations carry 0.00003-0.01 (the hop 0.024), ACCAD's 120 Hz
     clips 0.0014-0.0077, HDM05's 0.0067-0.15, CMU's 0.067-0.34; at 480 Hz and 20 Hz it is
     0.045 mm, and MHAD's carry 0.046-0.35.)"""
-    noise = high_band_noise(root, rate_hz)
+    return _noise_allows(high_band_noise(root, rate_hz), rate_hz, cutoff_hz)
+
+
+def _noise_allows(noise: float | None, rate_hz: float, cutoff_hz: float) -> bool:
+    """`quiet_support_allowed` of a measured `high_band_noise`."""
     if noise is None:
         return False
     band = 0.5 * rate_hz - NOISE_BAND_HZ
@@ -545,8 +557,9 @@ def quiet_support_allowed(root: np.ndarray, rate_hz: float, cutoff_hz: float) ->
 
 
 def quiet_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: EstimatorConfig,
-                  busy: np.ndarray) -> ImpactWindows:
-    """Windows of quiet support in ``qpos (n, nq)`` (filtered at the impact cut-off): runs of
+                  busy: np.ndarray, *, points: np.ndarray | None = None) -> ImpactWindows:
+    """Windows of quiet support in ``qpos (n, nq)`` (filtered at the impact cut-off;
+    ``points``, if given, its `foot_points`): runs of
     frames of single support, one foot supporting (some point still, under
     `ContactRule.still_speed`, and its lowest point less than `ContactRule.fade_height`
     above the other foot's) and the other not, with no change of either foot's support
@@ -562,8 +575,8 @@ def quiet_windows(body: BodyModel, qpos: np.ndarray, rate_hz: float, config: Est
     margin = round(QUIET_MARGIN_S * rate_hz)
     if frames < 2 * margin + look + 1:
         return _windows(frames, np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64), rate_hz)
-    points = foot_points(body, qpos)
-    moving = np.linalg.norm(points[look:] - points[:-look], axis=3) * (rate_hz / look)
+    points = foot_points(body, qpos) if points is None else points
+    moving = foot_speeds(points, rate_hz)
     still = np.zeros((frames, 2), dtype=bool)
     still[look // 2 : look // 2 + len(moving)] = (moving < config.contact.still_speed).any(axis=2)
     still[: look // 2] = still[look // 2]
@@ -619,18 +632,21 @@ def segment_kinematics(
     if not (smoother.impacts or smoother.quiets):
         return out[0], out[1], out[2]
     at_impact = smoother.segment(qpos, margin=1, impact=True)
+    points = foot_points(smoother.body, at_impact)          # for impacts and quiet support
     blended = out
     busy = np.zeros(len(qpos), dtype=bool)
     if smoother.impacts:
-        blended, busy = _impacts(smoother, qpos, out, at_impact, explained, explained_sharp)
+        blended, busy = _impacts(smoother, qpos, out, at_impact, points, explained,
+                                 explained_sharp)
     if smoother.quiets:
-        blended = _quiet(smoother, qpos, blended, at_impact, busy, residual)
+        blended = _quiet(smoother, qpos, blended, at_impact, points, busy, residual)
     return blended[0], blended[1], blended[2]
 
 
 def _quiet(
     smoother: Smoother, qpos: np.ndarray, base: list[np.ndarray], at_impact: np.ndarray,
-    busy: np.ndarray, residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
+    points: np.ndarray, busy: np.ndarray,
+    residual: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
 ) -> list[np.ndarray]:
     """``base``'s ``[qpos, qvel, qacc]`` blended over the quiet support windows
     (`segment_kinematics`): towards the impact cut-off where the segment's noise allows it
@@ -639,14 +655,14 @@ def _quiet(
     impact's, a quiet window takes the sharp band up to the segment's ends: no impact lies
     there to be cut, and the verdict judges the edge frames like every other."""
     body, rate_hz, config = smoother.body, smoother.rate_hz, smoother.config
-    root = qpos[:, :3]
-    if not quiet_support_allowed(root, rate_hz, config.impact_cutoff_hz):
+    noise = high_band_noise(qpos[:, :3], rate_hz)
+    if not _noise_allows(noise, rate_hz, config.impact_cutoff_hz):
         return base
-    windows = quiet_windows(body, at_impact[1:-1], rate_hz, config, busy)
+    windows = quiet_windows(body, at_impact[1:-1], rate_hz, config, busy, points=points[1:-1])
     blended, kept = _quiet_level(smoother, windows, base, at_impact, residual,
                                  np.ones(len(windows), dtype=bool))
     if not (kept.any() and smoother.sharpens
-            and quiet_support_allowed(root, rate_hz, config.sharp_cutoff_hz)):
+            and _noise_allows(noise, rate_hz, config.sharp_cutoff_hz)):
         return blended
     sharp = smoother.segment(qpos, margin=1, impact=True, sharp=True)
     return _quiet_level(smoother, windows, blended, sharp, residual, kept)[0]
@@ -699,13 +715,16 @@ def explained_quiet(windows: ImpactWindows, base: list[np.ndarray], blended: lis
 
 def _impacts(
     smoother: Smoother, qpos: np.ndarray, out: list[np.ndarray], at_impact: np.ndarray,
+    points: np.ndarray,
     explained: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
     explained_sharp: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """``out``'s ``[qpos, qvel, qacc]`` blended over the impact windows (`segment_kinematics`),
-    and ``(n,) bool`` the frames any impact window weighs, kept or not."""
+    """``out``'s ``[qpos, qvel, qacc]`` blended over the impact windows (`segment_kinematics`;
+    ``points`` the `foot_points` of ``at_impact``), and ``(n,) bool`` the frames any impact
+    window weighs, kept or not."""
     rate_hz = smoother.rate_hz
-    windows = impact_windows(smoother.body, at_impact, rate_hz, smoother.config).trimmed(1)
+    windows = impact_windows(smoother.body, at_impact, rate_hz, smoother.config,
+                             points=points).trimmed(1)
     inside = [windows.inside(w) for w in range(len(windows))]
     busy = windows.keep(np.ones(len(windows), dtype=bool)) > 0.0
     if not any(frames.size for frames in inside):
